@@ -1,0 +1,30 @@
+# The two commands of the README: `make demo` (main job) and `make test` (test suite).
+# Both create .venv if missing and install torch==2.13.0 (CPU build) before anything that pulls torch.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench install clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+
+$(STAMP): $(BIN)/python pyproject.toml
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[all]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/piezo-lab evaluate --baseline thesis --json out/thesis.json --plots out/plots
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/piezo-lab bench --json out/bench.json
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

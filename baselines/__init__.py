@@ -1,0 +1,1 @@
+"""Baseline controllers: the thesis's own (Table 7-1) and, later, the methods it compares against."""

@@ -1,0 +1,191 @@
+"""``piezo-lab``: command-line entry point (simulate, evaluate, bench)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+class CliError(Exception):
+    """A user error: printed without a traceback, exit code 2."""
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        out = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: expected integers separated by commas, e.g. 0,1,2") from None
+    if not out:
+        raise argparse.ArgumentTypeError("--seeds: at least one seed")
+    return out
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a positive finite number")
+    return v
+
+
+def _load_params(path):
+    from .params import TwinParams
+
+    return TwinParams.load(path) if path else TwinParams()
+
+
+def _nearest_row(freq_hz: float) -> str:
+    from baselines.thesis import TABLE_7_1
+
+    f = min(TABLE_7_1, key=lambda r: abs(math.log(r / freq_hz)))
+    return f"sine{f:g}"
+
+
+def cmd_simulate(a) -> int:
+    from baselines.thesis import thesis_gains
+    from . import references
+    from .control.gains import Gains
+    from .recording import write_recording_csv
+    from .simulator import Simulator
+
+    params = _load_params(a.params)
+    if a.reference_file:
+        try:
+            vals = np.loadtxt(a.reference_file, delimiter=",", ndmin=1)
+        except (OSError, ValueError) as e:
+            raise CliError(f"--reference-file {a.reference_file}: {e}") from None
+        ref = references.from_array(vals, kind=a.kind, name=Path(a.reference_file).stem)
+        row = "sine30"
+    else:
+        ref = references.by_name(a.reference, a.duration)
+        row = a.reference if a.reference == "stair" else (_nearest_row(ref.freq_hz) if ref.freq_hz else "sine30")
+    if a.gains:
+        try:
+            gains = Gains.from_dict(json.loads(Path(a.gains).read_text()))
+        except (OSError, json.JSONDecodeError) as e:
+            raise CliError(f"--gains {a.gains}: {e}") from None
+    else:
+        gains = thesis_gains(row, a.config, a.sync_mode)
+    sim = Simulator(params)
+    t0 = time.perf_counter()
+    res = sim.run(ref, gains, seed=a.seed, record=True)
+    wall = time.perf_counter() - t0
+    m = res.metrics
+    print(f"{ref.name}: {ref.n} ticks ({ref.n / 5000:.3f} s simulated) in {wall:.3f} s wall; gains {gains.as_dict()}")
+    print(f"  error std  A {m['error_std_nm']['a']:.2f} nm, B {m['error_std_nm']['b']:.2f} nm; sync std {m['sync_std_nm']:.2f} nm")
+    print(f"  error range A {np.round(m['error_range_nm']['a'], 1)} nm, B {np.round(m['error_range_nm']['b'], 1)} nm")
+    print(f"  counts {m['counts']}{'  DIVERGED at tick %d' % m['stop_tick'] if m['diverged'] else ''}")
+    if a.out:
+        p = write_recording_csv(res, a.out, params=params, overwrite=a.overwrite)
+        print(f"  recording written to {p}")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps({"reference": ref.name, "gains": gains.as_dict(), "seed": a.seed, **m}, indent=2) + "\n")
+        print(f"  metrics written to {a.json}")
+    if a.plot:
+        from .plots import tracking_plot
+
+        print(f"  plot written to {tracking_plot(res, a.plot, f'{ref.name}, {a.config}')}")
+    return 1 if m["diverged"] else 0
+
+
+def cmd_evaluate(a) -> int:
+    if a.baseline != "thesis":
+        raise CliError(f"--baseline {a.baseline!r}: only 'thesis' exists so far (the other baselines come with issue 3)")
+    from baselines.reproduce import format_table, reproduce, write_json
+
+    params = _load_params(a.params)
+    t0 = time.perf_counter()
+    n = [0]
+
+    def progress(entry):
+        n[0] += 1
+        print(f"  [{n[0]:2d}/12] {entry['config']:8s} {entry['reference']:8s} std B {entry['error_std_nm']['b']:8.1f} nm",
+              file=sys.stderr, flush=True)
+
+    report = reproduce(params, seeds=a.seeds, duration_s=a.duration, sync_mode=a.sync_mode, progress=progress)
+    report["settings"]["wall_s"] = time.perf_counter() - t0
+    print(format_table(report))
+    print(f"\n{len(report['results'])} runs x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
+    if a.json:
+        print(f"JSON written to {write_json(report, a.json)}")
+    if a.plots:
+        from baselines.figures import thesis_figures
+
+        for p in thesis_figures(params, a.plots, seed=a.seeds[0], duration_s=a.duration, sync_mode=a.sync_mode):
+            print(f"plot: {p}")
+    return 0
+
+
+def cmd_bench(a) -> int:
+    from .bench import run_bench
+
+    res = run_bench(json_path=a.json, quick=a.quick)
+    return 0 if res.get("all_targets_met", True) or a.no_fail else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("simulate", help="run one closed-loop (or open-loop) episode of the twin",
+                       description="Run one episode of the twin at 5 kHz with the thesis controller and print its metrics.")
+    s.add_argument("--reference", default="sine30", help="stair | sine<f> with f in Hz (e.g. sine45) | chirp (eq. 5.17, open loop, V) | zigzag (Fig. 5-1, open loop, V). Default sine30")
+    s.add_argument("--reference-file", help="CSV file with one column of reference samples at 5 kHz (µm for --kind position, V for --kind voltage)")
+    s.add_argument("--kind", choices=("position", "voltage"), default="position", help="unit of --reference-file: position [µm] (closed loop) or voltage [V] (open loop)")
+    s.add_argument("--duration", type=_positive, default=0.5, help="duration of a sine reference [s] (default 0.5)")
+    s.add_argument("--config", choices=("none", "lin", "lin_sync"), default="lin_sync", help="thesis configuration: none (no compensation, no sync), lin (linearization), lin_sync (linearization + sync, default); gains from the Table 7-1 row nearest to the reference frequency in log scale")
+    s.add_argument("--sync-mode", choices=("stage2", "both"), default="stage2", help="sync reading: stage2 (Fig. 6-9, default) or both (∓D·Δy, eq. 6.13)")
+    s.add_argument("--gains", help="JSON file with gains (kp [V/µm], ki [V/µm/tick], beta_f, k_a0, k_a1, beta_f1, sync_kp [V/µm], sync_ki [V/µm/tick], compensation, sync_mode); overrides --config")
+    s.add_argument("--params", help="twin parameter file (.toml or .json); default: the calibrated twin")
+    s.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    s.add_argument("--out", help="write the run as a recording (CSV, recording format v1): t [s], u0,u1 [V], y0,y1 [µm], ve0,ve1 [V], r [µm]")
+    s.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
+    s.add_argument("--json", help="write the metrics (nm, V, counts) as JSON")
+    s.add_argument("--plot", help="write a tracking/error plot (PNG)")
+    s.set_defaults(func=cmd_simulate)
+
+    e = sub.add_parser("evaluate", help="reproduce the thesis's chapter 7 on the twin",
+                       description="Run the thesis configurations (none, lin, lin_sync) at the stair and 30/60/100 Hz with Table 7-1 gains and compare with Tables 7-2…7-13 (edge path B; errors in nm).")
+    e.add_argument("--baseline", default="thesis", help="controller to evaluate (default thesis)")
+    e.add_argument("--params", help="twin parameter file (.toml or .json)")
+    e.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="noise seeds, comma separated; metrics are averaged (default 0,1,2)")
+    e.add_argument("--duration", type=_positive, default=1.0, help="length of each sine run [s] (the first 0.1 s are not scored; default 1.0)")
+    e.add_argument("--sync-mode", choices=("stage2", "both"), default="stage2", help="sync reading (default stage2, Fig. 6-9)")
+    e.add_argument("--json", help="write results and the thesis's numbers as JSON")
+    e.add_argument("--plots", help="directory for PNG plots (tracking and error per reference; u_ctrl vs u_remain before/after linearization)")
+    e.set_defaults(func=cmd_evaluate)
+
+    b = sub.add_parser("bench", help="measure the kernel's speed against the plain-Python reference",
+                       description="Closed-loop ticks/s of the kernel and of the plain-Python reference (same process), Preisach samples/s, batched 64-stage ticks/s, peak memory of a 10 s episode [MB].")
+    b.add_argument("--json", help="write the measurements as JSON")
+    b.add_argument("--quick", action="store_true", help="short runs (smoke test), numbers less precise")
+    b.add_argument("--no-fail", action="store_true", help="exit 0 even if a speed target is missed")
+    b.set_defaults(func=cmd_bench)
+    return ap
+
+
+def main(argv=None) -> int:
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    from .control.gains import GainError
+    from .params import ParameterError
+    from .references import ReferenceError_
+
+    try:
+        return a.func(a)
+    except (CliError, ParameterError, GainError, ReferenceError_, FileExistsError) as err:
+        print(f"piezo-lab {a.cmd}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

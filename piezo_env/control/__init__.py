@@ -1,0 +1,1 @@
+"""The thesis controller (ch. 6): observer, hysteresis linearization, synchronisation, outer PI."""

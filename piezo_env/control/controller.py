@@ -1,0 +1,61 @@
+"""One tick of the full thesis controller (Fig. 6-1), shared by the episode kernel and
+the per-tick stepper (the hardware path): both call :func:`controller_tick`.
+
+Order inside the tick: feedback filter F on y0, outer PI on r − F y0 → u_ctrl (the
+master command), cross-coupled PI on Δy = y0 − y1 → per-axis commands c0, c1, then the
+hysteresis linearization of each axis adds u_cmp = F1(K_A · Prsh_diff(c)).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from ..hysteresis.preisach import preisach_reset, preisach_step
+from .compensator import compensator_step
+from .gains import BETA_F, BETA_F1, COMP_ON, KA0, KA1, KI, KP, SYNC_KI, SYNC_KP, SYNC_MODE
+from .sync import sync_step
+from .tracking import feedback_filter, pi_step
+
+# controller state vector
+CS_INTEG, CS_YF, CS_SYNC, CS_F1_0, CS_F1_1, CS_PREV0, CS_PREV1 = range(7)
+NCS = 8
+
+
+@nb.njit(cache=True)
+def controller_reset(cs, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h):
+    """Zero the controller and start both Preisach models at rest (input 0 V)."""
+    cs[:] = 0.0
+    for i in range(2):
+        preisach_reset(cstk[i], cpre[i], cmeta[i], u_lo)
+        cs[CS_PREV0 + i] = preisach_step(cstk[i], cpre[i], cmeta[i], 0.0, kind, coeffs[i], table, u_lo, u_hi, h)
+
+
+@nb.njit(cache=True)
+def controller_tick(y0, y1, r, u_ff, g, cs, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h, out):
+    """Compute this tick's DAQ commands from the measured y0, y1 [µm] and reference r [µm].
+
+    :param u_ff: feed-forward voltage added to the PI output [V] (0 in the thesis loop;
+        the whole command in open-loop runs with Kp = Ki = 0).
+    :param g: gain vector (see :mod:`piezo_env.control.gains`).
+    :param cs: controller state (float64[NCS]), updated in place.
+    :param cstk, cpre, cmeta: the two Preisach model states (axis 0, 1).
+    :param coeffs: float64[2, 10] Everett coefficients of the controller's model per axis.
+    :param out: float64[5] receives (u0, u1, u_ctrl, u_cmp0, u_cmp1) [V].
+    """
+    cs[CS_YF] = feedback_filter(cs[CS_YF], y0, g[BETA_F])
+    u_pi, cs[CS_INTEG] = pi_step(r - cs[CS_YF], cs[CS_INTEG], g[KP], g[KI])
+    u_ctrl = u_pi + u_ff
+    c0, c1, cs[CS_SYNC] = sync_step(u_ctrl, y0 - y1, cs[CS_SYNC], g[SYNC_KP], g[SYNC_KI], int(g[SYNC_MODE]))
+    p0 = preisach_step(cstk[0], cpre[0], cmeta[0], c0, kind, coeffs[0], table, u_lo, u_hi, h)
+    p1 = preisach_step(cstk[1], cpre[1], cmeta[1], c1, kind, coeffs[1], table, u_lo, u_hi, h)
+    cs[CS_F1_0] = compensator_step(p0, cs[CS_PREV0], cs[CS_F1_0], g[KA0], g[BETA_F1])
+    cs[CS_F1_1] = compensator_step(p1, cs[CS_PREV1], cs[CS_F1_1], g[KA1], g[BETA_F1])
+    cs[CS_PREV0] = p0
+    cs[CS_PREV1] = p1
+    on = g[COMP_ON]
+    out[0] = c0 + on * cs[CS_F1_0]
+    out[1] = c1 + on * cs[CS_F1_1]
+    out[2] = u_ctrl
+    out[3] = on * cs[CS_F1_0]
+    out[4] = on * cs[CS_F1_1]

@@ -1,0 +1,96 @@
+"""Controller gains: the layout of one gain vector and its validation.
+
+Every gain can change between any two ticks: the kernel reads a schedule of gain vectors
+(``seg_start[j]`` = first tick of segment j). The PI integrators accumulate ``Ki·e``
+(not ``e``), so a gain change is bumpless; for constant gains this equals the thesis's
+``Kp + Ki/(1 − z⁻¹)`` exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import numpy as np
+
+# indices into a gain vector
+KP, KI, BETA_F, KA0, KA1, BETA_F1, SYNC_KP, SYNC_KI, COMP_ON, SYNC_MODE = range(10)
+NG = 10
+
+SYNC_OFF, SYNC_STAGE2, SYNC_BOTH = 0, 1, 2
+SYNC_MODES = {"off": SYNC_OFF, "stage2": SYNC_STAGE2, "both": SYNC_BOTH}
+
+
+class GainError(ValueError):
+    """A gain set is invalid; the message names the gain."""
+
+
+@dataclass
+class Gains:
+    """One set of controller gains (thesis ch. 6-7).
+
+    :param kp: outer PI proportional gain Kp [V/µm] (eq. 6.9ff, thesis 0.9).
+    :param ki: outer PI integral gain Ki [V/µm per tick] (thesis 0.215).
+    :param beta_f: pole of the feedback filter F(z) = (1−β)/(1−βz⁻¹) (eq. 6.9, 0.8 = 177.6 Hz).
+    :param k_a0: hysteresis-difference gain K_A of axis 0 (Fig. 6-5, Table 7-1).
+    :param k_a1: hysteresis-difference gain K_A of axis 1.
+    :param beta_f1: pole of the compensator filter F1(z) (Table 7-1).
+    :param sync_kp: cross-coupled PI Dp [V/µm] (eq. 6.8).
+    :param sync_ki: cross-coupled PI Di [V/µm per tick].
+    :param compensation: hysteresis linearization on (True) or off.
+    :param sync_mode: "off", "stage2" (Fig. 6-9: D·Δy added to stage 2 only) or
+        "both" (eq. 6.13: −D·Δy on axis 0, +D·Δy on axis 1).
+    """
+
+    kp: float = 0.9
+    ki: float = 0.215
+    beta_f: float = 0.8
+    k_a0: float = 13.6
+    k_a1: float = 13.5
+    beta_f1: float = 0.963
+    sync_kp: float = 0.21
+    sync_ki: float = 0.02
+    compensation: bool = True
+    sync_mode: str = "stage2"
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("compensation", "sync_mode"):
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise GainError(f"gain {f.name} = {v!r}: expected a number")
+            if not math.isfinite(float(v)):
+                raise GainError(f"gain {f.name} = {v}: must be finite")
+        for name in ("beta_f", "beta_f1"):
+            v = getattr(self, name)
+            if not (0.0 <= v < 1.0):
+                raise GainError(f"gain {name} = {v}: a filter pole must satisfy 0 <= β < 1 (eq. 6.10)")
+        if self.sync_mode not in SYNC_MODES:
+            raise GainError(f"sync_mode = {self.sync_mode!r}: must be one of {sorted(SYNC_MODES)}")
+
+    def vector(self) -> np.ndarray:
+        """The float64[NG] vector the kernel reads."""
+        g = np.zeros(NG)
+        g[KP], g[KI], g[BETA_F] = self.kp, self.ki, self.beta_f
+        g[KA0], g[KA1], g[BETA_F1] = self.k_a0, self.k_a1, self.beta_f1
+        g[SYNC_KP], g[SYNC_KI] = self.sync_kp, self.sync_ki
+        g[COMP_ON] = 1.0 if self.compensation else 0.0
+        g[SYNC_MODE] = SYNC_MODES[self.sync_mode]
+        return g
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Gains":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise GainError(f"unknown gain(s) {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+
+def corner_hz(beta: float, ts: float) -> float:
+    """Corner frequency of (1−β)/(1−βz⁻¹): ln(1/β)/(2π Ts) Hz (ch. 6.3.2)."""
+    return math.inf if beta == 0 else math.log(1.0 / beta) / (2.0 * math.pi * ts)

@@ -1,0 +1,40 @@
+"""Index layout of the flat arrays the kernel reads and writes (no Python objects inside)."""
+
+# ---- stage parameter vector P (float64[NP]) ----
+(P_AMP_GAIN, P_VMIN, P_VMAX, P_ABW, P_SLEW_STEP, P_CP2, P_CE, P_TEM2, P_RELAX_A, P_HSCALE1,
+ P_HKIND, P_HU_LO, P_HU_HI, P_HH, P_DAQ_LSB, P_DAQ_RANGE, P_LASER_RES, P_TRAVEL, P_DELAY,
+ P_OBS_CP, P_OBS_CE, P_OBS_TEM, P_CKIND, P_CU_LO, P_CU_HI, P_CH) = range(26)
+NP = 26
+
+#: the loop refers piezo-side volts to the DAQ side by the nominal amplifier gain (docs/MODEL.md)
+REF_GAIN = 10.0
+DMAX = 8  # longest extra output delay [samples]
+
+# ---- plant state vector FS (float64[NFS]) ----
+FS_MECH = 0          # 4 paths x 3 states
+FS_VAMP = 12         # 2
+FS_RELAX = 14        # 2: relaxed hysteresis input x (DAQ-referred V)
+FS_VE = 16           # 2: V_e after the last write
+FS_UP = 18           # 2
+FS_H0 = 20           # 2: hysteresis output at rest, subtracted so that u_h(rest) = 0
+FS_FIFO = 22         # 2 * DMAX
+FS_FIFO_POS = FS_FIFO + 2 * DMAX
+NFS = FS_FIFO_POS + 1
+
+# ---- noise columns (float64[n_t, 4]): laser A, laser B [µm], AI V_e0, V_e1 [V] ----
+N_LASER0, N_LASER1, N_AI0, N_AI1 = range(4)
+NNOISE = 4
+
+# ---- recorded signals (float64[n_t, NSIG]) ----
+SIGNALS = ("r", "y0", "y1", "y0_meas", "y1_meas", "u_ctrl", "u0", "u1", "u_cmp0", "u_cmp1",
+           "v_amp0", "v_amp1", "u_h0", "u_h1", "u_p0", "u_p1", "v_e0", "v_e1",
+           "u_remain0", "u_remain1")
+NSIG = len(SIGNALS)
+SIG = {name: i for i, name in enumerate(SIGNALS)}
+
+# ---- metric accumulators (float64[NM]) ----
+(M_N, M_SA, M_SA2, M_MINA, M_MAXA, M_SB, M_SB2, M_MINB, M_MAXB,
+ M_SS, M_SS2, M_MINS, M_MAXS, M_U0SQ, M_U1SQ, M_AO_CLIP, M_AMP_HIT, M_AI_CLIP,
+ M_TRAVEL, M_STATUS, M_STOP_TICK, M_TICKS) = range(22)
+NM = 22
+STATUS_OK, STATUS_DIVERGED = 0, 1

@@ -1,0 +1,299 @@
+"""The twin's parameter set: every physical constant with its unit and thesis source.
+
+One flat table of named parameters (``section.name``), each with a default, a unit, the
+place in the thesis (or the assumption) it comes from, and a validity rule. A
+:class:`TwinParams` holds the values; it loads from and saves to TOML or JSON, and it
+rejects unknown keys and non-physical values by name.
+
+Voltages: the controller and the hysteresis model work in *DAQ-referred volts* (V at the
+amplifier input, the thesis's ``u`` of chapters 3, 5 and 6); the charge circuit works in
+piezo-side volts (amplifier output). ``docs/MODEL.md`` explains the convention.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+__all__ = ["ParamSpec", "SPECS", "TwinParams", "ParameterError"]
+
+
+class ParameterError(ValueError):
+    """A parameter file or value is invalid; the message names the parameter."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """Description of one parameter.
+
+    :param name: dotted name ``section.key``.
+    :param default: default value (float, int, str or tuple of floats).
+    :param unit: physical unit ("" if dimensionless).
+    :param source: thesis section / equation, or the stated assumption.
+    :param rule: validity rule: "positive", "nonnegative", "finite", "unit_interval"
+        (0 <= x < 1), "int_nonneg", "choice:a|b", "vector:N" (N finite floats).
+    :param doc: one-line meaning.
+    """
+
+    name: str
+    default: Any
+    unit: str
+    source: str
+    rule: str
+    doc: str
+
+
+def _g(name, k, zero, pole, a1, a2, eq):
+    sec = f"mechanics.{name}"
+    return [
+        ParamSpec(f"{sec}_gain", k, "µm/V", eq, "finite", f"{name.upper()} numerator gain (µm per DAQ-referred volt of u_p)"),
+        ParamSpec(f"{sec}_zero", zero, "", eq, "finite", f"{name.upper()} numerator factor (1 + zero·z⁻¹)"),
+        ParamSpec(f"{sec}_pole", pole, "", eq, "finite", f"{name.upper()} real-pole factor (1 + pole·z⁻¹)"),
+        ParamSpec(f"{sec}_a1", a1, "", eq, "finite", f"{name.upper()} resonance factor (1 + a1·z⁻¹ + a2·z⁻²), a1"),
+        ParamSpec(f"{sec}_a2", a2, "", eq, "finite", f"{name.upper()} resonance factor, a2"),
+    ]
+
+
+SPECS: list[ParamSpec] = [
+    # --- timing (Fig. 2-15) ---
+    ParamSpec("timing.sample_rate_hz", 5000.0, "Hz", "ch. 2.3: 5 kHz DAQ clock (the text's '20 µs' is a typo for 200 µs)", "positive", "loop rate"),
+    ParamSpec("timing.extra_delay_samples", 0, "samples", "assumption: the z⁻¹ of eqs. 5.20-5.22 is the loop's one read-compute-write delay; extra delay is an option for mismatch studies", "int_nonneg", "additional output delay beyond the one in G"),
+    # --- amplifier (PI E-663, ch. 2.3, Fig. 2-13) ---
+    ParamSpec("amplifier.gain", 10.0, "V/V", "ch. 2.3: E-663 gain 10 ± 0.1", "positive", "voltage gain"),
+    ParamSpec("amplifier.v_min", -20.0, "V", "ch. 2.3: E-663 output −20 … 120 V", "finite", "lowest output voltage"),
+    ParamSpec("amplifier.v_max", 120.0, "V", "ch. 2.3: E-663 output −20 … 120 V", "finite", "highest output voltage"),
+    ParamSpec("amplifier.r_out_ohm", 10.0, "Ω", "assumption (Fig. 2-13 is missing from the text): output resistance so that the small-signal bandwidth is 1/(2π R C_load)", "positive", "effective output resistance"),
+    ParamSpec("amplifier.bw_max_hz", 30000.0, "Hz", "assumption: unloaded small-signal bandwidth", "positive", "bandwidth cap at no load"),
+    ParamSpec("amplifier.slew_v_per_ms", 0.0, "V/ms", "option (0 disables): current-limited slew rate", "nonnegative", "output slew-rate limit"),
+    # --- charge circuit (ch. 4.2, eqs. 4.4-4.12) ---
+    ParamSpec("charge.c_p_uF", 1.8, "µF", "Table 2-1 / ch. 4.3.2: 1800 nF per PSt 150/5x5/7 stack", "positive", "capacitance of one stack"),
+    ParamSpec("charge.n_parallel", 2, "", "eq. 4.10-4.12: two stacks in parallel per actuator (T_em2 = 2 T_em, c_p2 = 2 c_p)", "int_pos", "stacks per actuator"),
+    ParamSpec("charge.c_e_uF", 84.0, "µF", "ch. 2.3, Fig. 2-14: 8 Mylar capacitors in parallel", "positive", "external charge-measuring capacitor"),
+    ParamSpec("charge.t_em", 4.95, "N/V = µC/µm", "ch. 4.3.2: root kept from eq. 4.12 (the other root 32.81 is rejected by Fig. 4-9/4-10)", "positive", "electromechanical ratio of one stack"),
+    ParamSpec("charge.gamma_n_per_um", 90.2, "N/µm", "ch. 4.3.1: ANSYS, 150 N gives 1.663 µm", "positive", "stiffness Γ between F_p and Δ_p"),
+    # --- hysteresis (ch. 3; twin's truth, in DAQ-referred volts) ---
+    ParamSpec("hysteresis.kind", "poly", "", "eq. 3.6 polynomial or tabulated Everett function", "choice:poly|table", "Everett form"),
+    ParamSpec("hysteresis.coeffs", (0.55, 0.018, -0.018, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "V/V^k", "calibrated, docs/MODEL.md: P(α,β) = (α−β)·Σ q_ij α^i β^j (eq. 3.6 with P(α,α)=0)", "vector:10", "Everett coefficients q00,q10,q01,q20,q11,q02,q30,q21,q12,q03 of the voltage loss u_h"),
+    ParamSpec("hysteresis.u_lo", -2.0, "V", "relay plane = amplifier range −20…120 V referred to the DAQ side", "finite", "lower edge of the Preisach plane (DAQ-referred)"),
+    ParamSpec("hysteresis.u_hi", 12.0, "V", "relay plane = amplifier range referred to the DAQ side", "finite", "upper edge of the Preisach plane (DAQ-referred)"),
+    ParamSpec("hysteresis.table_n", 64, "", "tabulated form: grid points per axis", "int_pos", "table size when kind = table"),
+    ParamSpec("hysteresis.relax_tau_ms", 0.35, "ms", "calibrated to Fig. 3-1/3-2: loops widen with frequency and rate (viscous Preisach input)", "nonnegative", "rate-dependence time constant"),
+    ParamSpec("hysteresis.scale_1", 1.0, "", "assumption: actuator 1's loss relative to actuator 0 (identical stacks, ch. 4.2)", "positive", "hysteresis scale of actuator 1"),
+    # --- mechanics (ch. 5.2, eqs. 5.20-5.22) ---
+    *_g("g00", 5.7512, 0.058, 0.8532, -0.5537, 0.739, "eq. 5.20"),
+    *_g("g01", 1.263, 0.6407, 0.9787, -0.7255, 0.9298, "eq. 5.21"),
+    *_g("g11", 4.6959, 0.3285, 0.8939, -0.6526, 0.7147, "eq. 5.22"),
+    ParamSpec("mechanics.travel_um", 16.0, "µm", "ch. 2.1: x/y travel 16 µm", "positive", "displacement limit per path (|y| beyond it counts as a limit hit)"),
+    ParamSpec("mechanics.g10_ratio", 1.0, "", "G10 is missing (eq. 5.23 repeats G01): G10 = g10_ratio · G01, see docs/MODEL.md", "positive", "gain of G10 relative to G01 (same dynamics)"),
+    # --- sensing (ch. 2.2-2.3) ---
+    ParamSpec("sensing.daq_bits", 16, "bit", "ch. 2.3: NI PCI-6229, 16-bit", "int_pos", "DAQ resolution (AO and AI)"),
+    ParamSpec("sensing.daq_range_v", 10.0, "V", "ch. 2.3: ±10 V (305 µV LSB)", "positive", "DAQ full scale, symmetric"),
+    ParamSpec("sensing.ai_noise_v", 3e-4, "V", "assumption: ~1 LSB rms input noise of the PCI-6229 at ±10 V", "nonnegative", "white noise on V_e readings (std)"),
+    ParamSpec("sensing.laser_resolution_nm", 0.3, "nm", "Table 2-2: 10705A / N1231A", "positive", "interferometer quantum"),
+    ParamSpec("sensing.laser_noise_nm", 2.0, "nm", "calibrated, docs/MODEL.md: air turbulence and floor vibration of a benchtop heterodyne path", "nonnegative", "white displacement noise per path (std)"),
+]
+
+_SPEC = {s.name: s for s in SPECS}
+
+
+def _check(spec: ParamSpec, value: Any) -> Any:
+    """Return ``value`` coerced to the spec's type, or raise ParameterError naming it."""
+    rule = spec.rule
+    n = spec.name
+    if rule.startswith("choice:"):
+        choices = rule.split(":", 1)[1].split("|")
+        if value not in choices:
+            raise ParameterError(f"{n} = {value!r}: must be one of {choices}")
+        return value
+    if rule.startswith("vector:"):
+        size = int(rule.split(":", 1)[1])
+        try:
+            arr = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ParameterError(f"{n}: expected a list of {size} numbers, got {value!r}") from None
+        if len(arr) != size:
+            raise ParameterError(f"{n}: expected {size} numbers, got {len(arr)}")
+        if not all(math.isfinite(v) for v in arr):
+            raise ParameterError(f"{n}: contains NaN or inf: {arr}")
+        return arr
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ParameterError(f"{n} = {value!r}: expected a number [{spec.unit}]")
+    if rule in ("int_nonneg", "int_pos"):
+        if float(value) != int(value):
+            raise ParameterError(f"{n} = {value!r}: expected an integer")
+        value = int(value)
+        if value < 0 or (rule == "int_pos" and value == 0):
+            raise ParameterError(f"{n} = {value}: must be {'positive' if rule == 'int_pos' else 'non-negative'}")
+        return value
+    value = float(value)
+    if not math.isfinite(value):
+        raise ParameterError(f"{n} = {value}: must be finite [{spec.unit}]")
+    if rule == "positive" and value <= 0:
+        raise ParameterError(f"{n} = {value}: must be positive [{spec.unit}] ({spec.doc})")
+    if rule == "nonnegative" and value < 0:
+        raise ParameterError(f"{n} = {value}: must be non-negative [{spec.unit}] ({spec.doc})")
+    if rule == "unit_interval" and not (0.0 <= value < 1.0):
+        raise ParameterError(f"{n} = {value}: must satisfy 0 <= value < 1")
+    return value
+
+
+class TwinParams:
+    """A validated set of twin parameters.
+
+    ``TwinParams()`` gives the calibrated defaults; ``TwinParams(overrides)`` or
+    ``TwinParams.load(path)`` merge user values (flat ``{"section.key": v}`` or nested
+    ``{"section": {"key": v}}``) over them. Unknown keys raise :class:`ParameterError`.
+
+    >>> p = TwinParams({"charge.c_e_uF": 90.0})
+    >>> p["charge.c_e_uF"]
+    90.0
+    """
+
+    def __init__(self, values: dict[str, Any] | None = None):
+        self._v: dict[str, Any] = {s.name: s.default for s in SPECS}
+        if values:
+            self.update(values)
+
+    # -- mapping access -------------------------------------------------
+    def __getitem__(self, name: str) -> Any:
+        if name not in self._v:
+            raise ParameterError(f"unknown parameter {name!r}; known: {sorted(self._v)}")
+        return self._v[name]
+
+    def update(self, values: dict[str, Any]) -> "TwinParams":
+        """Merge ``values`` (flat or nested) and re-validate the whole set."""
+        flat = _flatten(values)
+        unknown = [k for k in flat if k not in _SPEC]
+        if unknown:
+            hint = []
+            for k in unknown:
+                close = [s for s in _SPEC if s.split(".")[-1] == k.split(".")[-1]]
+                hint.append(f"{k!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+            raise ParameterError("unknown parameter(s): " + ", ".join(hint))
+        for k, v in flat.items():
+            self._v[k] = _check(_SPEC[k], v)
+        self._cross_check()
+        return self
+
+    def replace(self, **kw: Any) -> "TwinParams":
+        """A copy with ``section__key=value`` overrides (``__`` stands for the dot)."""
+        new = TwinParams(self.as_dict())
+        new.update({k.replace("__", "."): v for k, v in kw.items()})
+        return new
+
+    def _cross_check(self) -> None:
+        v = self._v
+        if v["amplifier.v_min"] >= v["amplifier.v_max"]:
+            raise ParameterError(f"amplifier.v_min ({v['amplifier.v_min']}) must be below amplifier.v_max ({v['amplifier.v_max']})")
+        if v["hysteresis.u_lo"] >= v["hysteresis.u_hi"]:
+            raise ParameterError("hysteresis.u_lo must be below hysteresis.u_hi")
+        for g in ("g00", "g01", "g11"):
+            a1, a2, p = v[f"mechanics.{g}_a1"], v[f"mechanics.{g}_a2"], v[f"mechanics.{g}_pole"]
+            poles = np.concatenate([np.roots([1.0, a1, a2]), [-p]])
+            if np.max(np.abs(poles)) >= 1.0:
+                raise ParameterError(f"mechanics.{g}: poles {np.round(poles, 4)} are not inside the unit circle (unstable plant)")
+
+    # -- derived quantities ---------------------------------------------
+    @property
+    def ts(self) -> float:
+        """Sample period in s."""
+        return 1.0 / self._v["timing.sample_rate_hz"]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Flat copy ``{"section.key": value}``."""
+        return dict(self._v)
+
+    def nested(self) -> dict[str, dict[str, Any]]:
+        out: dict[str, dict[str, Any]] = {}
+        for k, val in self._v.items():
+            sec, key = k.split(".", 1)
+            out.setdefault(sec, {})[key] = list(val) if isinstance(val, tuple) else val
+        return out
+
+    def digest(self) -> str:
+        """SHA-256 (first 16 hex digits) of the canonical JSON, for provenance."""
+        import hashlib
+
+        text = json.dumps(self.nested(), sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    # -- files ------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path) -> "TwinParams":
+        """Load a ``.toml`` or ``.json`` parameter file (missing keys keep defaults)."""
+        path = Path(path)
+        if not path.exists():
+            raise ParameterError(f"parameter file not found: {path}")
+        text = path.read_bytes()
+        if path.suffix == ".toml":
+            try:
+                data = tomllib.loads(text.decode())
+            except tomllib.TOMLDecodeError as e:
+                raise ParameterError(f"{path}: invalid TOML: {e}") from None
+        elif path.suffix == ".json":
+            try:
+                data = json.loads(text)
+            except json.JSONDecodeError as e:
+                raise ParameterError(f"{path}: invalid JSON: {e}") from None
+        else:
+            raise ParameterError(f"{path}: unsupported extension {path.suffix!r} (use .toml or .json)")
+        return cls(data)
+
+    def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
+        """Write all parameters, with units and sources as comments (TOML) or plain (JSON)."""
+        path = Path(path)
+        if path.exists() and not overwrite:
+            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+        if path.suffix == ".json":
+            path.write_text(json.dumps(self.nested(), indent=2) + "\n")
+            return path
+        if path.suffix != ".toml":
+            raise ParameterError(f"{path}: unsupported extension {path.suffix!r} (use .toml or .json)")
+        lines = ["# piezo-lab twin parameters. Units and thesis sources in the comments.", ""]
+        section = None
+        for s in SPECS:
+            sec, key = s.name.split(".", 1)
+            if sec != section:
+                lines += ([""] if section else []) + [f"[{sec}]"]
+                section = sec
+            val = self._v[s.name]
+            lines.append(f"# {s.doc} [{s.unit or '-'}]; {s.source}")
+            lines.append(f"{key} = {_toml_value(val)}")
+        path.write_text("\n".join(lines) + "\n")
+        return path
+
+
+def _toml_value(val: Any) -> str:
+    if isinstance(val, str):
+        return json.dumps(val)
+    if isinstance(val, tuple):
+        return "[" + ", ".join(repr(float(x)) for x in val) + "]"
+    if isinstance(val, float):
+        return repr(val)
+    return str(val)
+
+
+def _flatten(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for k, v in values.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            flat.update(_flatten(v, key + "."))
+        else:
+            flat[key] = v
+    return flat
+
+
+def describe(names: Iterable[str] | None = None) -> str:
+    """A Markdown table of the parameters (name, default, unit, source)."""
+    rows = ["| parameter | default | unit | source |", "|---|---|---|---|"]
+    for s in SPECS:
+        if names is None or s.name in names:
+            rows.append(f"| `{s.name}` | {s.default} | {s.unit} | {s.source} |")
+    return "\n".join(rows)

@@ -1,0 +1,1 @@
+"""Physical parts of the stage: amplifier, charge circuit, mechanics, sensing."""

@@ -1,0 +1,206 @@
+"""Thin Python around the kernel: pack parameters, draw seeded noise, run, unpack.
+
+>>> from piezo_env import Simulator, Gains, references
+>>> sim = Simulator()
+>>> res = sim.run(references.sine(30.0), Gains(), seed=0)
+>>> round(res.metrics["error_std_nm"]["b"], 1) > 0
+True
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .control.controller import NCS, controller_reset
+from .control.gains import NG, Gains, GainError
+from .hysteresis.everett import KIND_POLY, KIND_TABLE, tabulate
+from .hysteresis.preisach import MAXD, preisach_reset, preisach_step
+from .loop import layout as L
+from .loop.kernel import run_batch
+from .metrics import new_accumulators, summarize
+from .params import TwinParams
+from .plant.amplifier import bandwidth_hz, lag_coefficient, load_capacitance_uF
+from .plant.mechanics import plant_coefficients
+from .plant.sensing import daq_lsb
+from .references import Reference
+from .hysteresis.preisach import relax_coefficient
+
+
+@dataclass
+class GainSchedule:
+    """Gains that change during an episode: ``starts[j]`` is the first tick of ``gains[j]``."""
+
+    starts: Sequence[int]
+    gains: Sequence[Gains]
+
+    def arrays(self, n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
+        st = np.asarray(self.starts, dtype=np.int64)
+        if st.size == 0 or st[0] != 0 or np.any(np.diff(st) <= 0) or st[-1] >= max(n_ticks, 1):
+            raise GainError(f"schedule starts {list(st)}: must begin at 0, increase, and stay below {n_ticks}")
+        if len(self.gains) != st.size:
+            raise GainError(f"schedule has {st.size} starts but {len(self.gains)} gain sets")
+        return st, np.stack([g.vector() for g in self.gains])
+
+    @classmethod
+    def constant(cls, gains: Gains) -> "GainSchedule":
+        return cls([0], [gains])
+
+
+@dataclass
+class Result:
+    """One stage's run: metrics dict and (if recorded) the signals of :data:`layout.SIGNALS`."""
+
+    metrics: dict
+    signals: dict[str, np.ndarray] | None
+    reference: Reference
+    gains: GainSchedule
+    seed: int
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.reference.t
+
+
+class Simulator:
+    """The twin of the dual-actuator stage with the thesis controller.
+
+    :param params: twin parameters (defaults: the calibrated twin).
+    :param controller_coeffs: Everett coefficients float[2, 10] of the controller's Preisach
+        model per axis; default: the twin's own rate-independent hysteresis (a perfect
+        identification of the slow zigzag of Fig. 5-1).
+    """
+
+    def __init__(self, params: TwinParams | None = None, controller_coeffs: np.ndarray | None = None):
+        self.params = params if params is not None else TwinParams()
+        p = self.params
+        self.ts = p.ts
+        self.B, self.A = plant_coefficients(p)
+        q = np.asarray(p["hysteresis.coeffs"], dtype=float)
+        self.plant_coeffs = np.stack([q, q * p["hysteresis.scale_1"]])
+        self.controller_coeffs = (self.plant_coeffs.copy() if controller_coeffs is None
+                                  else np.asarray(controller_coeffs, dtype=float).reshape(2, 10))
+        if not np.all(np.isfinite(self.controller_coeffs)):
+            raise ValueError("controller_coeffs contain NaN or inf")
+        self.u_lo, self.u_hi = p["hysteresis.u_lo"], p["hysteresis.u_hi"]
+        if p["hysteresis.kind"] == "table":
+            self.hkind = KIND_TABLE
+            n = p["hysteresis.table_n"]
+            t0, self.h = tabulate(KIND_POLY, self.plant_coeffs[0], self.u_lo, self.u_hi, n)
+            if p["hysteresis.scale_1"] != 1.0:
+                raise ValueError("hysteresis.kind = 'table' supports one table for both actuators (scale_1 must be 1)")
+            self.htable = t0
+        else:
+            self.hkind = KIND_POLY
+            self.htable = np.zeros((1, 1))
+            self.h = 1.0
+        self.P = self._stage_vector()
+
+    # -- packing --------------------------------------------------------
+    def _stage_vector(self) -> np.ndarray:
+        p = self.params
+        P = np.zeros(L.NP)
+        P[L.P_AMP_GAIN] = p["amplifier.gain"]
+        P[L.P_VMIN], P[L.P_VMAX] = p["amplifier.v_min"], p["amplifier.v_max"]
+        c_load = load_capacitance_uF(p["charge.c_p_uF"], p["charge.n_parallel"], p["charge.c_e_uF"])
+        self.amp_bandwidth_hz = bandwidth_hz(p["amplifier.r_out_ohm"], c_load, p["amplifier.bw_max_hz"])
+        P[L.P_ABW] = lag_coefficient(self.amp_bandwidth_hz, self.ts)
+        P[L.P_SLEW_STEP] = p["amplifier.slew_v_per_ms"] * 1e3 * self.ts
+        P[L.P_CP2] = p["charge.c_p_uF"] * p["charge.n_parallel"]
+        P[L.P_CE] = p["charge.c_e_uF"]
+        P[L.P_TEM2] = p["charge.t_em"] * p["charge.n_parallel"]
+        P[L.P_RELAX_A] = relax_coefficient(p["hysteresis.relax_tau_ms"] * 1e-3, self.ts)
+        P[L.P_HSCALE1] = p["hysteresis.scale_1"]
+        P[L.P_HKIND] = self.hkind
+        P[L.P_HU_LO], P[L.P_HU_HI], P[L.P_HH] = self.u_lo, self.u_hi, self.h
+        P[L.P_DAQ_LSB] = daq_lsb(p["sensing.daq_bits"], p["sensing.daq_range_v"])
+        P[L.P_DAQ_RANGE] = p["sensing.daq_range_v"]
+        P[L.P_LASER_RES] = p["sensing.laser_resolution_nm"] * 1e-3
+        P[L.P_TRAVEL] = p["mechanics.travel_um"]
+        d = p["timing.extra_delay_samples"]
+        if d > L.DMAX:
+            raise ValueError(f"timing.extra_delay_samples = {d}: at most {L.DMAX}")
+        P[L.P_DELAY] = d
+        P[L.P_OBS_CP], P[L.P_OBS_CE], P[L.P_OBS_TEM] = p["charge.c_p_uF"], p["charge.c_e_uF"], p["charge.t_em"]
+        P[L.P_CKIND] = KIND_POLY
+        P[L.P_CU_LO], P[L.P_CU_HI], P[L.P_CH] = self.u_lo, self.u_hi, 1.0
+        return P
+
+    def initial_state(self, n: int):
+        """Fresh (fs, cs, stk, pre, meta, m) for n stages at rest."""
+        fs = np.zeros((n, L.NFS))
+        cs = np.zeros((n, NCS))
+        stk = np.zeros((n, 4, MAXD))
+        pre = np.zeros((n, 4, MAXD))
+        meta = np.zeros((n, 4, 2), dtype=np.int64)
+        for s in range(n):
+            for i in range(2):
+                preisach_reset(stk[s, i], pre[s, i], meta[s, i], self.u_lo)
+                fs[s, L.FS_H0 + i] = preisach_step(stk[s, i], pre[s, i], meta[s, i], 0.0, self.hkind,
+                                                   self.plant_coeffs[i], self.htable, self.u_lo, self.u_hi, self.h)
+            controller_reset(cs[s], stk[s, 2:4], pre[s, 2:4], meta[s, 2:4], KIND_POLY, self.controller_coeffs,
+                             np.zeros((1, 1)), self.u_lo, self.u_hi, 1.0)
+        return fs, cs, stk, pre, meta, new_accumulators(n)
+
+    def noise(self, n_ticks: int, seed) -> np.ndarray:
+        """Seeded noise float64[n_ticks, 4]: laser A, B [µm], V_e0, V_e1 [V]."""
+        rng = np.random.default_rng(seed)
+        out = np.empty((n_ticks, L.NNOISE))
+        out[:, :2] = rng.normal(0.0, self.params["sensing.laser_noise_nm"] * 1e-3, (n_ticks, 2))
+        out[:, 2:] = rng.normal(0.0, self.params["sensing.ai_noise_v"], (n_ticks, 2))
+        return out
+
+    # -- running --------------------------------------------------------
+    def run(self, reference: Reference, gains: Gains | GainSchedule, seed: int = 0, record: bool = True) -> Result:
+        """Run one episode of the closed loop (or open loop for a voltage reference)."""
+        return self.run_batch([reference], [gains], [seed], record=record)[0]
+
+    def run_batch(self, references: Sequence[Reference], gains: Sequence[Gains | GainSchedule],
+                  seeds: Sequence[int], record: bool = False) -> list[Result]:
+        """Run independent stages in one kernel call (all references must have the same length)."""
+        n = len(references)
+        if not (len(gains) == len(seeds) == n) or n == 0:
+            raise ValueError(f"need as many gains ({len(gains)}) and seeds ({len(seeds)}) as references ({n}), n > 0")
+        nt = references[0].n
+        if any(ref.n != nt for ref in references):
+            raise ValueError("all references of a batch must have the same number of samples")
+        for ref in references:
+            if abs(ref.sample_rate_hz - 1.0 / self.ts) > 1e-9:
+                raise ValueError(f"reference {ref.name} is sampled at {ref.sample_rate_hz} Hz, the twin at {1 / self.ts} Hz")
+        scheds = [g if isinstance(g, GainSchedule) else GainSchedule.constant(g) for g in gains]
+        starts = scheds[0].arrays(nt)[0]
+        seg_gains = np.empty((n, starts.size, NG))
+        for s, sc in enumerate(scheds):
+            st, gv = sc.arrays(nt)
+            if not np.array_equal(st, starts):
+                raise GainError("all stages of a batch must share the schedule's start ticks")
+            seg_gains[s] = gv
+        r = np.zeros((n, nt))
+        uff = np.zeros((n, nt))
+        mask = np.empty((n, nt), np.uint8)
+        for s, ref in enumerate(references):
+            mask[s] = ref.mask
+            if ref.kind == "voltage":
+                uff[s] = ref.values
+                for j in range(seg_gains.shape[1]):  # open loop: the reference is the command
+                    seg_gains[s, j, 0:2] = 0.0
+            else:
+                r[s] = ref.values
+        noise = np.stack([self.noise(nt, sd) for sd in seeds])
+        fs, cs, stk, pre, meta, m = self.initial_state(n)
+        out = np.zeros((n, nt if record else 1, L.NSIG))
+        P = np.repeat(self.P[None], n, axis=0)
+        B = np.repeat(self.B[None], n, axis=0)
+        A = np.repeat(self.A[None], n, axis=0)
+        hcoef = np.repeat(self.plant_coeffs[None], n, axis=0)
+        ccoef = np.repeat(self.controller_coeffs[None], n, axis=0)
+        run_batch(0, nt, P, B, A, self.hkind, hcoef, self.htable, ccoef, np.zeros((1, 1)), r, uff, noise,
+                  starts, seg_gains, mask, fs, cs, stk, pre, meta, m, out, record)
+        results = []
+        for s in range(n):
+            sig = {name: out[s, :, i] for i, name in enumerate(L.SIGNALS)} if record else None
+            results.append(Result(summarize(m[s]), sig, references[s], scheds[s], int(seeds[s])))
+        return results

@@ -1,0 +1,83 @@
+"""Parameter set: defaults carry units and sources; bad values and unknown keys fail by name."""
+
+import json
+import math
+
+import pytest
+
+from piezo_env.control.gains import GainError, Gains
+from piezo_env.params import SPECS, ParameterError, TwinParams
+
+
+def test_every_parameter_documents_unit_and_source():
+    for s in SPECS:
+        assert s.source.strip(), s.name
+        assert s.doc.strip(), s.name
+        assert "." in s.name
+
+
+@pytest.mark.parametrize("key,value,needle", [
+    ("charge.c_e_uF", -84.0, "charge.c_e_uF"),
+    ("charge.c_p_uF", float("nan"), "charge.c_p_uF"),
+    ("amplifier.gain", 0.0, "amplifier.gain"),
+    ("sensing.laser_noise_nm", -1.0, "sensing.laser_noise_nm"),
+    ("hysteresis.kind", "spline", "hysteresis.kind"),
+    ("hysteresis.coeffs", [1.0, 2.0], "hysteresis.coeffs"),
+    ("timing.extra_delay_samples", 1.5, "timing.extra_delay_samples"),
+    ("charge.t_em", "4.95", "charge.t_em"),
+])
+def test_bad_values_are_rejected_by_name(key, value, needle):
+    with pytest.raises(ParameterError, match=needle.replace(".", r"\.")):
+        TwinParams({key: value})
+
+
+def test_unknown_key_is_rejected_with_a_hint():
+    with pytest.raises(ParameterError, match="c_e_uf"):
+        TwinParams({"charge.c_e_uf": 84.0})
+    with pytest.raises(ParameterError, match="did you mean 'charge.c_e_uF'"):
+        TwinParams({"circuit.c_e_uF": 84.0})
+
+
+def test_unstable_plant_poles_are_rejected():
+    with pytest.raises(ParameterError, match="mechanics.g00"):
+        TwinParams({"mechanics.g00_a2": 1.2})
+
+
+def test_cross_checks():
+    with pytest.raises(ParameterError, match="v_min"):
+        TwinParams({"amplifier.v_min": 130.0})
+
+
+@pytest.mark.parametrize("suffix", [".toml", ".json"])
+def test_save_load_round_trip(tmp_path, suffix):
+    p = TwinParams({"charge.c_e_uF": 90.0, "hysteresis.relax_tau_ms": 0.2, "timing.extra_delay_samples": 1})
+    path = p.save(tmp_path / f"twin{suffix}")
+    q = TwinParams.load(path)
+    assert q.as_dict() == p.as_dict()
+    assert q.digest() == p.digest()
+    with pytest.raises(FileExistsError):
+        p.save(path)
+
+
+def test_nested_and_flat_inputs_agree_and_file_errors_are_named(tmp_path):
+    assert TwinParams({"charge": {"c_e_uF": 80.0}})["charge.c_e_uF"] == 80.0
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"charge": {"c_e_uF": -1}}))
+    with pytest.raises(ParameterError, match="charge.c_e_uF"):
+        TwinParams.load(bad)
+    with pytest.raises(ParameterError, match="not found"):
+        TwinParams.load(tmp_path / "missing.toml")
+    with pytest.raises(ParameterError, match="unsupported"):
+        TwinParams.load(bad.with_suffix(".yaml").write_text("a: 1") and bad.with_suffix(".yaml"))
+
+
+@pytest.mark.parametrize("kw,needle", [({"beta_f1": 1.0}, "beta_f1"), ({"beta_f": -0.1}, "beta_f"),
+                                       ({"kp": math.nan}, "kp"), ({"sync_mode": "master"}, "sync_mode")])
+def test_bad_gains_are_rejected_by_name(kw, needle):
+    with pytest.raises(GainError, match=needle):
+        Gains(**kw)
+
+
+def test_gain_dict_rejects_unknown_keys():
+    with pytest.raises(GainError, match="k_a"):
+        Gains.from_dict({"k_a": 3.0})
