@@ -1,0 +1,48 @@
+"""The console entry point: subcommands, recordings, JSON, and clean errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from piezo_env.cli import main
+
+
+def test_simulate_writes_a_recording_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "rec.csv"
+    assert main(["simulate", "--reference", "sine45", "--duration", "0.15", "--out", str(out), "--json", str(tmp_path / "m.json")]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "# format: piezo-lab-recording/1"
+    header = next(l for l in lines if not l.startswith("#"))
+    assert header.split(",") == ["t", "u0", "y0", "u1", "y1", "ve0", "ve1", "r"]
+    data = np.loadtxt(out, delimiter=",", skiprows=lines.index(header) + 1)
+    assert data.shape == (750, 8)
+    np.testing.assert_allclose(np.diff(data[:, 0]), 2e-4, rtol=1e-6)
+    m = json.loads((tmp_path / "m.json").read_text())
+    assert set(m["error_std_nm"]) == {"a", "b"}
+    assert main(["simulate", "--reference", "sine45", "--duration", "0.15", "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+def test_bad_parameter_file_is_a_named_error(tmp_path, capsys):
+    p = tmp_path / "twin.toml"
+    p.write_text("[charge]\nc_e_uF = -3.0\n")
+    assert main(["simulate", "--params", str(p), "--duration", "0.15"]) == 2
+    err = capsys.readouterr().err
+    assert "charge.c_e_uF" in err and "Traceback" not in err
+
+
+def test_unknown_reference_and_bad_option(capsys):
+    assert main(["simulate", "--reference", "square"]) == 2
+    assert "unknown reference" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--seeds", "a,b"])
+
+
+def test_help_names_units(capsys):
+    for cmd in ("simulate", "evaluate", "bench"):
+        with pytest.raises(SystemExit):
+            main([cmd, "--help"])
+    text = capsys.readouterr().out
+    for unit in ("µm", "[s]", "Hz", "[V]", "nm", "MB"):
+        assert unit in text, unit
