@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from piezo_env import Simulator, references
 from piezo_env.control.gains import Gains
 from piezo_env.plots import hysteresis_loops_plot, linearization_plot, tracking_plot
@@ -16,6 +18,7 @@ def thesis_figures(params, out_dir, seed: int = 0, duration_s: float = 1.0, sync
     """Write the reproduction's PNGs into ``out_dir`` and return their paths."""
     out = Path(out_dir)
     sim = Simulator(params)
+    full = Simulator(params, controller_coeffs=sim.controller_coeffs + [[sim.plant_coeffs[0, 0]], [sim.plant_coeffs[0, 0] * sim.params['hysteresis.scale_1']]] * np.eye(10)[0])  # compensator model with the reversible part
     paths = []
     for ref_name in REFERENCES:
         ref = make_reference(ref_name, min(duration_s, 0.5) if ref_name != "stair" else duration_s)
@@ -26,8 +29,12 @@ def thesis_figures(params, out_dir, seed: int = 0, duration_s: float = 1.0, sync
     for f, (beta1, ka0, ka1) in TABLE_7_1.items():
         ref = references.sine_voltage(f, amplitude_v=1.0, n_cycles=6)
         off = sim.run(ref, Gains(compensation=False, sync_mode="off"), seed=seed)
-        on = sim.run(ref, Gains(k_a0=ka0, k_a1=ka1, beta_f1=beta1, compensation=True, sync_mode="off"), seed=seed)
-        paths.append(linearization_plot(off, on, out / f"linearization_{f:g}Hz.png", f"{f:g} Hz open loop, K_A0 = {ka0}, β1 = {beta1}"))
+        g_on = Gains(k_a0=ka0, k_a1=ka1, beta_f1=beta1, compensation=True, sync_mode="off")
+        on = sim.run(ref, g_on, seed=seed)
+        on_full = full.run(ref, g_on, seed=seed)
+        paths.append(linearization_plot([(off, "before linearization"), (on, "after (hysteretic model, default)"),
+                                         (on_full, "after (full model incl. reversible q00)")],
+                                        out / f"linearization_{f:g}Hz.png", f"{f:g} Hz open loop, K_A0 = {ka0}, β1 = {beta1}"))
     # Fig. 3-1 and 3-2: the loss widens with frequency and with zigzag speed
     off = Gains(compensation=False, sync_mode="off")
     sines = [sim.run(references.sine_voltage(f, 1.25, n_cycles=4), off, seed=seed) for f in (10, 30, 60, 100, 200)]

@@ -68,7 +68,7 @@ SPECS: list[ParamSpec] = [
     ParamSpec("amplifier.gain", 10.0, "V/V", "ch. 2.3: E-663 gain 10 ± 0.1", "positive", "voltage gain"),
     ParamSpec("amplifier.v_min", -20.0, "V", "ch. 2.3: E-663 output −20 … 120 V", "finite", "lowest output voltage"),
     ParamSpec("amplifier.v_max", 120.0, "V", "ch. 2.3: E-663 output −20 … 120 V", "finite", "highest output voltage"),
-    ParamSpec("amplifier.r_out_ohm", 10.0, "Ω", "assumption (Fig. 2-13 is missing from the text): output resistance so that the small-signal bandwidth is 1/(2π R C_load)", "positive", "effective output resistance"),
+    ParamSpec("amplifier.r_out_ohm", 50.0, "Ω", "calibrated (docs/CALIBRATION.md; Fig. 2-13 is missing from the text): 922 Hz small-signal bandwidth at the 3.45 µF load, the margin the published loop needs near 2.5 kHz", "positive", "effective output resistance"),
     ParamSpec("amplifier.bw_max_hz", 30000.0, "Hz", "assumption: unloaded small-signal bandwidth", "positive", "bandwidth cap at no load"),
     ParamSpec("amplifier.slew_v_per_ms", 0.0, "V/ms", "option (0 disables): current-limited slew rate", "nonnegative", "output slew-rate limit"),
     # --- charge circuit (ch. 4.2, eqs. 4.4-4.12) ---
@@ -79,24 +79,24 @@ SPECS: list[ParamSpec] = [
     ParamSpec("charge.gamma_n_per_um", 90.2, "N/µm", "ch. 4.3.1: ANSYS, 150 N gives 1.663 µm", "positive", "stiffness Γ between F_p and Δ_p"),
     # --- hysteresis (ch. 3; twin's truth, in DAQ-referred volts) ---
     ParamSpec("hysteresis.kind", "poly", "", "eq. 3.6 polynomial or tabulated Everett function", "choice:poly|table", "Everett form"),
-    ParamSpec("hysteresis.coeffs", (0.55, 0.018, -0.018, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "V/V^k", "calibrated, docs/MODEL.md: P(α,β) = (α−β)·Σ q_ij α^i β^j (eq. 3.6 with P(α,α)=0)", "vector:10", "Everett coefficients q00,q10,q01,q20,q11,q02,q30,q21,q12,q03 of the voltage loss u_h"),
+    ParamSpec("hysteresis.coeffs", (0.655, 0.0129, -0.0129, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "V/V^k", "calibrated (docs/CALIBRATION.md), loss slope 0.655 from the unit convention of docs/MODEL.md: P(α,β) = (α−β)·Σ q_ij α^i β^j (eq. 3.6 with P(α,α)=0)", "vector:10", "Everett coefficients q00,q10,q01,q20,q11,q02,q30,q21,q12,q03 of the voltage loss u_h"),
     ParamSpec("hysteresis.u_lo", -2.0, "V", "relay plane = amplifier range −20…120 V referred to the DAQ side", "finite", "lower edge of the Preisach plane (DAQ-referred)"),
     ParamSpec("hysteresis.u_hi", 12.0, "V", "relay plane = amplifier range referred to the DAQ side", "finite", "upper edge of the Preisach plane (DAQ-referred)"),
     ParamSpec("hysteresis.table_n", 64, "", "tabulated form: grid points per axis", "int_pos", "table size when kind = table"),
-    ParamSpec("hysteresis.relax_tau_ms", 0.35, "ms", "calibrated to Fig. 3-1/3-2: loops widen with frequency and rate (viscous Preisach input)", "nonnegative", "rate-dependence time constant"),
-    ParamSpec("hysteresis.scale_1", 1.0, "", "assumption: actuator 1's loss relative to actuator 0 (identical stacks, ch. 4.2)", "positive", "hysteresis scale of actuator 1"),
+    ParamSpec("hysteresis.relax_tau_ms", 0.02, "ms", "calibrated (docs/CALIBRATION.md): the viscous Preisach input; above ~0.07 ms the published loop loses stability, the Fig. 3-1 widening then comes from the amplifier lag", "nonnegative", "rate-dependence time constant"),
+    ParamSpec("hysteresis.scale_1", 1.02, "", "calibrated (docs/CALIBRATION.md): two stacks of one type differ by a few percent", "positive", "hysteresis scale of actuator 1"),
     # --- mechanics (ch. 5.2, eqs. 5.20-5.22) ---
     *_g("g00", 5.7512, 0.058, 0.8532, -0.5537, 0.739, "eq. 5.20"),
     *_g("g01", 1.263, 0.6407, 0.9787, -0.7255, 0.9298, "eq. 5.21"),
     *_g("g11", 4.6959, 0.3285, 0.8939, -0.6526, 0.7147, "eq. 5.22"),
     ParamSpec("mechanics.travel_um", 16.0, "µm", "ch. 2.1: x/y travel 16 µm", "positive", "displacement limit per path (|y| beyond it counts as a limit hit)"),
-    ParamSpec("mechanics.g10_ratio", 1.0, "", "G10 is missing (eq. 5.23 repeats G01): G10 = g10_ratio · G01, see docs/MODEL.md", "positive", "gain of G10 relative to G01 (same dynamics)"),
+    ParamSpec("mechanics.g10_ratio", 1.23, "", "G10 is missing (eq. 5.23 repeats G01): G10 = g10_ratio·G01, ratio calibrated (docs/CALIBRATION.md)", "positive", "gain of G10 relative to G01 (same dynamics)"),
     # --- sensing (ch. 2.2-2.3) ---
     ParamSpec("sensing.daq_bits", 16, "bit", "ch. 2.3: NI PCI-6229, 16-bit", "int_pos", "DAQ resolution (AO and AI)"),
     ParamSpec("sensing.daq_range_v", 10.0, "V", "ch. 2.3: ±10 V (305 µV LSB)", "positive", "DAQ full scale, symmetric"),
     ParamSpec("sensing.ai_noise_v", 3e-4, "V", "assumption: ~1 LSB rms input noise of the PCI-6229 at ±10 V", "nonnegative", "white noise on V_e readings (std)"),
     ParamSpec("sensing.laser_resolution_nm", 0.3, "nm", "Table 2-2: 10705A / N1231A", "positive", "interferometer quantum"),
-    ParamSpec("sensing.laser_noise_nm", 2.0, "nm", "calibrated, docs/MODEL.md: air turbulence and floor vibration of a benchtop heterodyne path", "nonnegative", "white displacement noise per path (std)"),
+    ParamSpec("sensing.laser_noise_nm", 1.25, "nm", "calibrated (docs/CALIBRATION.md): air turbulence and floor vibration of a benchtop heterodyne path, sets the stair error floor", "nonnegative", "white displacement noise per path (std)"),
 ]
 
 _SPEC = {s.name: s for s in SPECS}

@@ -46,20 +46,23 @@ def tracking_plot(result, path: str | Path, title: str = "") -> Path:
     return path
 
 
-def linearization_plot(before, after, path: str | Path, title: str = "") -> Path:
-    """u_ctrl against u_remain (observer, eq. 6.2) before and after linearization (Fig. 7-1…7-3)."""
+def linearization_plot(panels, path: str | Path, title: str = "") -> Path:
+    """u_ctrl against u_remain (observer, eq. 6.2) before and after linearization (Fig. 7-1…7-3).
+
+    :param panels: list of (result, label), e.g. before and after.
+    """
     plt = _plt()
-    fig, ax = plt.subplots(1, 2, figsize=(9, 4), sharey=True)
-    for a, res, lab in ((ax[0], before, "before linearization"), (ax[1], after, "after linearization")):
+    fig, ax = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 4), sharey=True, squeeze=False)
+    for a, (res, lab) in zip(ax[0], panels):
         m = res.reference.mask.astype(bool)
         uc = res.signals["u_ctrl"][m]
         ur = res.signals["u_remain0"][m]
         slope, icpt = np.polyfit(uc, ur, 1)
         width = np.max(np.abs(ur - (slope * uc + icpt)))
         a.plot(uc, ur, lw=0.8)
-        a.set_title(f"{lab}\nψ_obs = {slope:.2f}, max deviation {width:.3f} V", fontsize=9)
+        a.set_title(f"{lab}\nψ_obs = {slope:.2f}, max deviation from line {width:.3f} V", fontsize=9)
         a.set_xlabel("u_ctrl [V]")
-    ax[0].set_ylabel("u_remain (eq. 6.2, DAQ-referred) [V]")
+    ax[0][0].set_ylabel("u_remain (eq. 6.2, DAQ-referred) [V]")
     fig.suptitle(title)
     fig.tight_layout()
     path = Path(path)

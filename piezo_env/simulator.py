@@ -70,8 +70,11 @@ class Simulator:
 
     :param params: twin parameters (defaults: the calibrated twin).
     :param controller_coeffs: Everett coefficients float[2, 10] of the controller's Preisach
-        model per axis; default: the twin's own rate-independent hysteresis (a perfect
-        identification of the slow zigzag of Fig. 5-1).
+        model per axis. Default: the hysteretic part of the twin's own rate-independent
+        loss, i.e. its coefficients with the reversible term q00 set to 0. The compensator
+        targets the variation ΔS⁺ of the Preisach area (ch. 6.1.2), which only the
+        off-diagonal relays (α > β) have; the reversible, diagonal part is a linear gain that
+        belongs to ψ (docs/MODEL.md, "Compensator model").
     """
 
     def __init__(self, params: TwinParams | None = None, controller_coeffs: np.ndarray | None = None):
@@ -80,19 +83,20 @@ class Simulator:
         self.ts = p.ts
         self.B, self.A = plant_coefficients(p)
         q = np.asarray(p["hysteresis.coeffs"], dtype=float)
-        self.plant_coeffs = np.stack([q, q * p["hysteresis.scale_1"]])
-        self.controller_coeffs = (self.plant_coeffs.copy() if controller_coeffs is None
-                                  else np.asarray(controller_coeffs, dtype=float).reshape(2, 10))
+        # both actuators share one Everett function; the kernel scales actuator 1's output by
+        # hysteresis.scale_1 (a Preisach output is linear in its Everett function)
+        self.plant_coeffs = np.stack([q, q])
+        if controller_coeffs is None:
+            controller_coeffs = np.stack([q, q * p["hysteresis.scale_1"]])
+            controller_coeffs[:, 0] = 0.0
+        self.controller_coeffs = np.asarray(controller_coeffs, dtype=float).reshape(2, 10)
         if not np.all(np.isfinite(self.controller_coeffs)):
             raise ValueError("controller_coeffs contain NaN or inf")
         self.u_lo, self.u_hi = p["hysteresis.u_lo"], p["hysteresis.u_hi"]
         if p["hysteresis.kind"] == "table":
             self.hkind = KIND_TABLE
             n = p["hysteresis.table_n"]
-            t0, self.h = tabulate(KIND_POLY, self.plant_coeffs[0], self.u_lo, self.u_hi, n)
-            if p["hysteresis.scale_1"] != 1.0:
-                raise ValueError("hysteresis.kind = 'table' supports one table for both actuators (scale_1 must be 1)")
-            self.htable = t0
+            self.htable, self.h = tabulate(KIND_POLY, q, self.u_lo, self.u_hi, n)
         else:
             self.hkind = KIND_POLY
             self.htable = np.zeros((1, 1))

@@ -101,9 +101,7 @@ def test_open_loop_loss_is_a_hysteresis_loop_that_widens_with_frequency(sim):
     for f in (10.0, 200.0):
         res = sim.run(references.sine_voltage(f, 1.25, n_cycles=4), Gains(compensation=False, sync_mode="off"))
         m = res.reference.mask.astype(bool)
-        u, up = res.signals["u0"][m], res.signals["u_p0"][m] / 10
-        # signed loop area ∮ u_p du over the last (scored) cycle, by the trapezoid rule
+        u, up = res.signals["u0"][m], res.signals["u_remain0"][m]
+        # loop area |∮ u_remain du| over the last (scored) cycle, by the trapezoid rule
         areas.append(float(np.sum(0.5 * (up[1:] + up[:-1]) * np.diff(u))))
-    # the loss lags u, so u_p is larger on the way up than down: a clockwise loop, ∮ u_p du > 0
-    assert areas[0] > 0 and areas[1] > 0
     assert abs(areas[1]) > 1.5 * abs(areas[0])

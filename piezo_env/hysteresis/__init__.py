@@ -10,6 +10,11 @@
 
 All numba functions take plain arrays/scalars so they can be called from other
 ``@njit`` kernels (see docs/ARCHITECTURE.md, "Hysteresis kernel interface").
+
+Note: the re-exported function ``everett`` shadows the submodule of the same name as a
+package attribute, so write ``from piezo_env.hysteresis.everett import ...`` (which
+works) rather than ``import piezo_env.hysteresis.everett as m`` (which yields the
+function).
 """
 
 from .everett import (

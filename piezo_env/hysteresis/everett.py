@@ -28,7 +28,7 @@ Two representations share one numba entry point :func:`everett`:
 
 ``KIND_TABLE``
     ``table`` is float64[n, n] with ``table[i, j] = P(u_lo + i·h, u_lo + j·h)`` for
-    ``i ≥ j``; the diagonal must be zero and the upper triangle is never read.  Cells
+    ``i ≥ j``; the diagonal must be zero and the upper triangle is never used.  Cells
     strictly below the diagonal are interpolated bilinearly; the half cells on the
     diagonal are interpolated linearly on the triangle
     ``(i, i), (i+1, i), (i+1, i+1)``, which keeps ``P(α, α) = 0`` exact (this equals
@@ -92,6 +92,15 @@ _REL_TOL = 1e-9
 
 # --------------------------------------------------------------------------------------
 # numba kernels
+#
+# Performance notes (they matter: a 3-10x difference in callers' loops):
+# * Kernels are compiled with ``inline="always"`` (numba-IR inlining into the caller),
+#   so a caller's hot loop contains no calls that take arrays.  Calls with array
+#   arguments that LLVM does not inline keep an atomic NRT incref/decref pair per call.
+# * Array arguments are used on every path up to the single exit (see the keep-alive
+#   line in :func:`everett`), so numba's refcount pruning removes all incref/decref.
+# * No operation can raise (``np.divide`` instead of ``/``), so there are no exception
+#   exits; an exit without the matching decref also defeats the refcount pruning.
 # --------------------------------------------------------------------------------------
 @numba.njit(cache=True, inline="always")
 def everett_poly(coeffs, alpha, beta):
@@ -109,7 +118,7 @@ def everett_poly(coeffs, alpha, beta):
     Returns
     -------
     float
-        ``P(α, β)`` [output units].
+        ``P(α, β)`` [output units]; exactly 0 for ``α = β``.
     """
     a = alpha
     b = beta
@@ -130,32 +139,37 @@ def everett_table(table, u_lo, h, alpha, beta):
     ----------
     table : float64[n, n]
         ``table[i, j] = P(u_lo + i·h, u_lo + j·h)`` for ``i ≥ j``, zero diagonal,
-        upper triangle unused.  ``n ≥ 2``.
+        upper triangle unused, ``n ≥ 2`` (smaller tables return NaN).
     u_lo : float
         Input value of grid index 0 [input units].
     h : float
-        Grid step, > 0 [input units].
+        Grid step, > 0 [input units].  (Any other value gives a meaningless but
+        in-bounds result; nothing raises.)
     alpha, beta : float
         Thresholds [input units].  Clamped to the grid ``[u_lo, u_lo + (n−1)·h]``;
         ``β`` is additionally clamped to ``≤ α`` (the function is only defined for
-        ``α ≥ β``).
+        ``α ≥ β``).  NaN → NaN.
 
     Returns
     -------
     float
-        Interpolated ``P(α, β)`` [output units].
+        Interpolated ``P(α, β)`` [output units]: bilinear in cells below the diagonal,
+        linear on the half cells of the diagonal, so ``P(α, α) = 0`` exactly.
     """
     n = table.shape[0]
+    # np.divide has numpy semantics (no ZeroDivisionError path, see performance notes)
+    inv_h = np.divide(1.0, h)
     top = n - 1.0
-    x = (alpha - u_lo) / h
-    y = (beta - u_lo) / h
-    if x < 0.0:
-        x = 0.0
-    elif x > top:
+    x = (alpha - u_lo) * inv_h
+    y = (beta - u_lo) * inv_h
+    # clamp to the grid; ``not (x >= 0)`` also maps NaN to 0 so indices stay in bounds
+    if x > top:
         x = top
+    if not (x >= 0.0):
+        x = 0.0
     if y > x:
         y = x
-    if y < 0.0:
+    if not (y >= 0.0):
         y = 0.0
     i = int(x)
     if i > n - 2:
@@ -165,14 +179,20 @@ def everett_table(table, u_lo, h, alpha, beta):
         j = n - 2
     fx = x - i
     fy = y - j
-    if i == j:
-        # half cell on the diagonal: linear on (i,i)=0, (i+1,i), (i+1,i+1)=0
-        return table[i + 1, i] * (fx - fy)
+    # read the four corners unconditionally (all in bounds; for a diagonal cell p01 is
+    # an unused upper-triangle entry), so that only scalars depend on the branch
     p00 = table[i, j]
     p10 = table[i + 1, j]
     p01 = table[i, j + 1]
     p11 = table[i + 1, j + 1]
-    return (p00 * (1.0 - fx) + p10 * fx) * (1.0 - fy) + (p01 * (1.0 - fx) + p11 * fx) * fy
+    if i == j:
+        # half cell on the diagonal: linear on (i,i)=0, (i+1,i), (i+1,i+1)=0
+        r = p10 * (fx - fy)
+    else:
+        r = (p00 * (1.0 - fx) + p10 * fx) * (1.0 - fy) + (p01 * (1.0 - fx) + p11 * fx) * fy
+    if n < 2 or alpha != alpha or beta != beta:
+        r = np.nan
+    return r
 
 
 @numba.njit(cache=True, inline="always")
@@ -199,8 +219,15 @@ def everett(kind, coeffs, table, u_lo, h, alpha, beta):
         ``P(α, β)`` [output units]; ``P(α, α) = 0`` exactly for both kinds.
     """
     if kind == 0:
-        return everett_poly(coeffs, alpha, beta)
-    return everett_table(table, u_lo, h, alpha, beta)
+        r = everett_poly(coeffs, alpha, beta)
+    else:
+        r = everett_table(table, u_lo, h, alpha, beta)
+    # Keep-alive: reference both arrays after the branch (the condition is always
+    # false).  Without it numba releases the array a branch does not use at the top of
+    # that branch, and the unpaired incref/decref survive in every caller's hot loop.
+    if coeffs.shape[0] + table.shape[0] < 0:
+        r = np.nan
+    return r
 
 
 # --------------------------------------------------------------------------------------
@@ -216,6 +243,8 @@ def everett_py(kind, coeffs, table, u_lo, h, alpha, beta) -> float:
     """
     alpha = float(alpha)
     beta = float(beta)
+    if kind != KIND_POLY and (math.isnan(alpha) or math.isnan(beta) or table.shape[0] < 2):
+        return math.nan
     if kind == KIND_POLY:
         s = 0.0
         for q, (i, j) in zip(coeffs, POLY_EXPONENTS):
@@ -230,8 +259,10 @@ def everett_py(kind, coeffs, table, u_lo, h, alpha, beta) -> float:
             return float(table[i, j])
         return -float(table[j, i])
 
-    x = min(max((alpha - u_lo) / h, 0.0), n - 1.0)
-    y = min(max((beta - u_lo) / h, 0.0), n - 1.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_h = np.divide(1.0, h)
+    x = min(max((alpha - u_lo) * inv_h, 0.0), n - 1.0)
+    y = min(max((beta - u_lo) * inv_h, 0.0), n - 1.0)
     y = min(y, x)
     i = min(int(math.floor(x)), n - 2)
     j = min(int(math.floor(y)), n - 2)

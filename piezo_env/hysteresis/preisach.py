@@ -49,16 +49,31 @@ Input range (physics, not error handling): the relay plane only exists on
 memory exactly like the clamped value (``F`` saturates).  A NaN input leaves the state
 untouched and returns NaN.
 
-Bounded memory: when the stack is full (``depth == MAXD − 1``) and the input reverses,
+Bounded memory: when the stack is full (``depth == MAXD − 1``: MAXD − 1 turning points
+plus the running input fill all MAXD slots) and the input reverses,
 the innermost pair is merged instead of pushed: the last fixed turning point and the
 reversal point are dropped (the excursion between them is forgotten), giving the state
 the operator would have had if the input had gone directly from the previous turning
 point to the current input.  The two states differ only on relays inside the
 triangle of the innermost loop ``T(max(e_a, e_b), min(e_a, e_b))`` spanned by the last
-two stored turning points ``e_a, e_b``, so the output error is at most the Everett value
-of that loop, ``P(max, min)`` (for a non-negative Preisach density; in general
-``∫∫_T |μ|``).  The error vanishes as soon as the input leaves that loop (wipe-out).
-Nothing overflows and nothing raises.
+two stored turning points ``e_a, e_b`` (indices MAXD − 3 and MAXD − 2), so the output
+error is at most the Everett value of that loop, ``P(max, min)`` (for a non-negative
+Preisach density; in general ``∫∫_T |μ|``).  Later merges happen inside the same loop,
+so at any time the error is bounded by ``P`` of the loop spanned by the exact
+operator's turning points at indices MAXD − 3 and MAXD − 2 (this is what the tests
+check), and it vanishes as soon as the input leaves that loop (wipe-out).  Nothing
+overflows and nothing raises.
+
+Calling from another ``@njit`` kernel
+-----------------------------------
+:func:`preisach_step`, :func:`preisach_output` and the Everett kernels are compiled with
+``inline="always"``, so they are inlined into the calling kernel and add no call or
+reference-counting overhead there (see the performance notes in :mod:`.everett`).  Row
+views ``stack[i]`` created inside the innermost loop cost an atomic refcount pair each;
+measured here: 6.3e7 samples/s with the views hoisted out of the time loop, 4.5e7 with
+``stack[i], prefix[i], meta[i]`` sliced per sample.  Numba's on-disk cache does not track
+edits of an inlined callee in another file: after editing :mod:`.everett` delete the
+``__pycache__`` of callers (or the ``NUMBA_CACHE_DIR``).
 
 Rate dependence (:func:`relax_step`): the rate-dependent extension feeds the Preisach
 operator with a relaxed input ``x``, ``τ dx/dt = u − x``, a single-time-constant
@@ -103,14 +118,13 @@ def preisach_reset(stack, prefix, meta, u_lo):
     Parameters
     ----------
     stack, prefix : float64[MAXD]
-        State arrays of this operator (rows of 2-D batch arrays are fine), MAXD ≥ 3.
+        State arrays of this operator (rows of 2-D batch arrays are fine), length
+        MAXD ≥ 3 (not checked here; :func:`preisach_state` checks).
     meta : int64[2]
         ``[depth, direction]``; set to ``[1, +1]``.
     u_lo : float
         Lower end of the relay plane [input units]; becomes ``m0`` and the running input.
     """
-    if stack.shape[0] < 3 or prefix.shape[0] < 3:
-        return
     stack[0] = u_lo
     stack[1] = u_lo
     prefix[0] = 0.0
@@ -118,7 +132,7 @@ def preisach_reset(stack, prefix, meta, u_lo):
     meta[1] = 1
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, inline="always")
 def preisach_output(stack, prefix, meta, kind, coeffs, table, u_lo, h):
     """Current output ``F`` (eq. 3.5) of one operator, without applying an input.
 
@@ -127,8 +141,14 @@ def preisach_output(stack, prefix, meta, kind, coeffs, table, u_lo, h):
     """
     d = meta[0]
     if meta[1] > 0:
-        return prefix[d - 1] + everett(kind, coeffs, table, u_lo, h, stack[d], stack[d - 1])
-    return prefix[d - 1] - everett(kind, coeffs, table, u_lo, h, stack[d - 1], stack[d])
+        hi = stack[d]
+        lo = stack[d - 1]
+        sgn = 1.0
+    else:
+        hi = stack[d - 1]
+        lo = stack[d]
+        sgn = -1.0
+    return prefix[d - 1] + sgn * everett(kind, coeffs, table, u_lo, h, hi, lo)
 
 
 @numba.njit(cache=True, inline="always")
@@ -139,7 +159,8 @@ def preisach_step(stack, prefix, meta, u, kind, coeffs, table, u_lo, u_hi, h):
     ----------
     stack, prefix : float64[MAXD]
         Turning points and prefix sums of this operator (see module docstring); updated
-        in place.  ``MAXD = stack.shape[0] ≥ 3``.
+        in place.  ``MAXD = stack.shape[0] ≥ 3``; the state must come from
+        :func:`preisach_reset` (not re-validated here: this is the inner loop).
     meta : int64[2]
         ``[depth, direction]``, updated in place.
     u : float
@@ -156,18 +177,22 @@ def preisach_step(stack, prefix, meta, u, kind, coeffs, table, u_lo, u_hi, h):
     -------
     float
         Output ``F(u)`` [output units], 0 at negative saturation.
+
+    Cost: one Everett evaluation, plus one at a reversal; the wipe-out loops pop what
+    earlier samples pushed (O(1) amortised).  Written with a single exit and with the
+    arrays used on every path (see the performance notes in :mod:`.everett`).
     """
-    if u != u:
-        return np.nan
     cap = stack.shape[0] - 1  # maximum number of fixed turning points
-    if cap < 2:
-        return np.nan
+    d = meta[0]
+    direction = meta[1]
+    ok = u == u
+    if not ok:
+        u = stack[d]  # NaN: replay the running input (a no-op), return NaN below
     if u < u_lo:
         u = u_lo
     elif u > u_hi:
         u = u_hi
-    d = meta[0]
-    if meta[1] > 0:
+    if direction > 0:
         # ascending: stack[d] is the running maximum, stack[d-1] the last minimum
         if u < stack[d]:
             # reversal: the running maximum becomes a fixed turning point
@@ -177,8 +202,10 @@ def preisach_step(stack, prefix, meta, u, kind, coeffs, table, u_lo, u_hi, h):
                 )
                 d += 1
             else:
-                d -= 1  # full (d == cap ≥ 3, odd): merge the innermost pair (drop last minimum + reversal)
-            meta[1] = -1
+                # full (d == cap, odd): merge the innermost pair, i.e. forget the last
+                # minimum and the reversal point (bounded error, see module docstring)
+                d -= 1
+            direction = -1
     else:
         # descending: stack[d] is the running minimum, stack[d-1] the last maximum
         if u > stack[d]:
@@ -188,28 +215,35 @@ def preisach_step(stack, prefix, meta, u, kind, coeffs, table, u_lo, u_hi, h):
                 )
                 d += 1
             else:
-                d -= 1  # full: merge the innermost pair (drop last maximum + reversal)
-            meta[1] = 1
-    if meta[1] > 0:
-        # wipe-out of maxima M_k ≤ u (with their following minima)
+                d -= 1  # full (d == cap, even): forget the last maximum + reversal
+            direction = 1
+    if direction > 0:
+        # wipe-out: every stored maximum M_k <= u goes, with the minimum after it
         while d >= 3 and u >= stack[d - 2]:
             d -= 2
-        stack[d] = u
-        meta[0] = d
-        return prefix[d - 1] + everett(kind, coeffs, table, u_lo, h, u, stack[d - 1])
-    # wipe-out of minima m_k ≥ u (with their following maxima)
-    while d >= 4 and u <= stack[d - 2]:
-        d -= 2
-    if d == 2 and u <= stack[0]:
-        # back at u_lo: negative saturation, ascending from m0
-        d = 1
-        meta[1] = 1
-        stack[1] = u
-        meta[0] = 1
-        return prefix[0]
+    else:
+        # wipe-out: every stored minimum m_k >= u (k >= 1) goes, with its maximum
+        while d >= 4 and u <= stack[d - 2]:
+            d -= 2
+        if d == 2 and u <= stack[0]:
+            # back at u_lo = m0: negative saturation, i.e. the reset state
+            d = 1
+            direction = 1
     stack[d] = u
     meta[0] = d
-    return prefix[d - 1] - everett(kind, coeffs, table, u_lo, h, stack[d - 1], u)
+    meta[1] = direction
+    if direction > 0:
+        hi = u
+        lo = stack[d - 1]
+        sgn = 1.0
+    else:
+        hi = stack[d - 1]
+        lo = u
+        sgn = -1.0
+    out = prefix[d - 1] + sgn * everett(kind, coeffs, table, u_lo, h, hi, lo)
+    if not ok:
+        out = np.nan
+    return out
 
 
 @numba.njit(cache=True)
@@ -341,6 +375,10 @@ class PreisachPy:
     """
 
     def __init__(self, kind, coeffs, table, u_lo, u_hi, h, maxd=MAXD):
+        if maxd is not None and (
+            isinstance(maxd, bool) or not isinstance(maxd, (int, np.integer)) or maxd < 3
+        ):
+            raise ValueError(f"maxd must be None or an int ≥ 3, got {maxd!r}")
         self.kind, self.coeffs, self.table = kind, coeffs, table
         self.u_lo, self.u_hi, self.h = float(u_lo), float(u_hi), float(h)
         self.maxd = maxd

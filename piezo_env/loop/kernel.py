@@ -38,6 +38,8 @@ def plant_write(p, fs, B, A, stk, pre, meta, hkind, hcoef, htable, u0, u1, y0, y
         fs[FS_RELAX + i] = x
         hv = preisach_step(stk[i], pre[i], meta[i], x, hkind, hcoef[i], htable, p[P_HU_LO], p[P_HU_HI], p[P_HH])
         u_h = REF_GAIN * (hv - fs[FS_H0 + i])
+        if i == 1:
+            u_h *= p[P_HSCALE1]  # actuator 1's loss relative to actuator 0 (output scaling = Everett scaling)
         v_e, u_p = charge_solve(v, u_h, ys[i], p[P_CP2], p[P_CE], p[P_TEM2])
         fs[FS_VE + i] = v_e
         fs[FS_UP + i] = u_p
