@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 
 from .control.controller import NCS, controller_reset
-from .control.gains import NG, Gains, GainError
+from .control.gains import NG, SYNC_MODE, SYNC_OFF, Gains, GainError
 from .hysteresis.everett import KIND_POLY, KIND_TABLE, tabulate
 from .hysteresis.preisach import MAXD, preisach_reset, preisach_step
 from .loop import layout as L
@@ -189,8 +189,9 @@ class Simulator:
             mask[s] = ref.mask
             if ref.kind == "voltage":
                 uff[s] = ref.values
-                for j in range(seg_gains.shape[1]):  # open loop: the reference is the command
-                    seg_gains[s, j, 0:2] = 0.0
+                for j in range(seg_gains.shape[1]):  # open loop: the reference is the command,
+                    seg_gains[s, j, 0:2] = 0.0       # no outer PI and no sync (the compensator stays as set)
+                    seg_gains[s, j, SYNC_MODE] = SYNC_OFF
             else:
                 r[s] = ref.values
         noise = np.stack([self.noise(nt, sd) for sd in seeds])

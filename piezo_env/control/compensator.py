@@ -13,7 +13,7 @@ from __future__ import annotations
 import numba as nb
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def compensator_step(prsh_now, prsh_prev, f1_prev, k_a, beta_f1):
     """One tick of F1(K_A · Prsh_diff): returns the new filter output u_cmp [V]."""
     return beta_f1 * f1_prev + (1.0 - beta_f1) * k_a * (prsh_now - prsh_prev)

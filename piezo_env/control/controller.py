@@ -31,7 +31,7 @@ def controller_reset(cs, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h):
         cs[CS_PREV0 + i] = preisach_step(cstk[i], cpre[i], cmeta[i], 0.0, kind, coeffs[i], table, u_lo, u_hi, h)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def controller_tick(y0, y1, r, u_ff, g, cs, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h, out):
     """Compute this tick's DAQ commands from the measured y0, y1 [µm] and reference r [µm].
 

@@ -11,9 +11,10 @@ the environment's observation.
 from __future__ import annotations
 
 import numba as nb
+import numpy as np
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def observe_u_remain(v_e, y_um, c_e_uF, t_em, c_p_uF):
     """Eq. 6.2 [piezo-side V]: (c_e V_e − T_em y)/c_p + V_e."""
-    return (c_e_uF * v_e - t_em * y_um) / c_p_uF + v_e
+    return np.divide(c_e_uF * v_e - t_em * y_um, c_p_uF) + v_e

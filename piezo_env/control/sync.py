@@ -14,7 +14,7 @@ import numba as nb
 from .gains import SYNC_BOTH, SYNC_STAGE2
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def sync_step(u_ctrl, dy, integ, dp, di, mode):
     """Returns (c0, c1, new integrator state) for Δy = y0 − y1 [µm]."""
     if mode == SYNC_STAGE2 or mode == SYNC_BOTH:

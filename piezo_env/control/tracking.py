@@ -10,13 +10,13 @@ from __future__ import annotations
 import numba as nb
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def feedback_filter(yf_prev, y, beta):
     """F(z): yf_k = β yf_{k−1} + (1 − β) y_k."""
     return beta * yf_prev + (1.0 - beta) * y
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def pi_step(e, integ, kp, ki):
     """Returns (u, new integrator) for C(z) = Kp + Ki/(1 − z⁻¹)."""
     integ = integ + ki * e

@@ -21,7 +21,7 @@ from ..plant.sensing import daq_convert, laser_read
 from .layout import *  # noqa: F403  (index constants)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def plant_write(p, fs, B, A, stk, pre, meta, hkind, hcoef, htable, u0, u1, y0, y1, res):
     """Apply this tick's DAQ outputs to the plant and advance it one sample.
 
@@ -56,7 +56,7 @@ def plant_write(p, fs, B, A, stk, pre, meta, hkind, hcoef, htable, u0, u1, y0, y
     res[6] = hits
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def plant_positions(fs):
     """True positions (y0, y1) [µm] at this tick (outputs of the strictly proper paths)."""
     y0 = siso_output(fs[FS_MECH + 0:FS_MECH + 3]) + siso_output(fs[FS_MECH + 3:FS_MECH + 6])
@@ -64,7 +64,7 @@ def plant_positions(fs):
     return y0, y1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def delay_outputs(fs, u0, u1, d):
     """Extra output delay of d samples (0 = none) through a ring buffer in the state."""
     if d <= 0:
@@ -74,7 +74,7 @@ def delay_outputs(fs, u0, u1, d):
     o1 = fs[FS_FIFO + 2 * pos + 1]
     fs[FS_FIFO + 2 * pos] = u0
     fs[FS_FIFO + 2 * pos + 1] = u1
-    fs[FS_FIFO_POS] = (pos + 1) % d
+    fs[FS_FIFO_POS] = pos + 1 if pos + 1 < d else 0
     return o0, o1
 
 

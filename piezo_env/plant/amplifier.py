@@ -29,7 +29,7 @@ def lag_coefficient(bw_hz: float, ts_s: float) -> float:
     return 1.0 - math.exp(-2.0 * math.pi * bw_hz * ts_s)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def amplifier_step(v_prev, u_daq, gain, a_bw, slew_step, v_min, v_max):
     """One 200 µs step of the amplifier.
 

@@ -13,15 +13,16 @@ has the closed-form solution below. Units: V, µF, µC, µm, ``T_em`` in µC/µm
 from __future__ import annotations
 
 import numba as nb
+import numpy as np
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def charge_solve(v_amp, u_h, y_um, c_p2_uF, c_e_uF, t_em2):
     """Solve the series circuit for (V_e, u_p) [V].
 
     ``c_e V_e = c_p2 u_p + T_em2 · 0.5 y`` and ``u_p = v_amp − u_h − V_e`` give
     ``V_e = (v_amp − u_h + T_em2 · 0.5 y / c_p2) / (1 + c_e / c_p2)``.
     """
-    v_e = (v_amp - u_h + t_em2 * 0.5 * y_um / c_p2_uF) / (1.0 + c_e_uF / c_p2_uF)
+    v_e = np.divide(v_amp - u_h + np.divide(t_em2 * 0.5 * y_um, c_p2_uF), 1.0 + np.divide(c_e_uF, c_p2_uF))
     u_p = v_amp - u_h - v_e
     return v_e, u_p

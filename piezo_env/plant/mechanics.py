@@ -55,13 +55,13 @@ def dc_gains(B: np.ndarray, A: np.ndarray) -> np.ndarray:
     return B.sum(axis=1) / A.sum(axis=1)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def siso_output(s):
     """Output of a strictly proper path (b0 = 0) before this tick's input: y = s[0]."""
     return s[0]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def siso_update(s, b, a, u, y):
     """Advance one path's transposed direct-form-II state with input u and output y."""
     s[0] = b[1] * u - a[1] * y + s[1]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numba as nb
+import numpy as np
 
 
 def daq_lsb(bits: int, range_v: float) -> float:
@@ -10,18 +11,26 @@ def daq_lsb(bits: int, range_v: float) -> float:
     return 2.0 * range_v / (2**bits)
 
 
-@nb.njit(cache=True)
+# Per-tick helpers are inlined into the kernel and avoid operations that can raise (float
+# "/" raises ZeroDivisionError in numba): both keep numba from adding reference counting
+# to every call, which measured 4x slower.
+
+@nb.njit(cache=True, inline="always")
 def quantize(x, lsb):
-    """Round to the nearest multiple of ``lsb`` (mid-tread converter)."""
-    return round(x / lsb) * lsb
+    """Round to the nearest multiple of ``lsb`` (mid-tread converter, ties to even)."""
+    return np.rint(np.divide(x, lsb)) * lsb
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def daq_convert(x, lsb, range_v):
-    """Quantise and clip to ±range_v; returns (value [V], 1.0 if clipped)."""
+    """Clip to the converter's span and quantise; returns (value [V], 1.0 if clipped).
+
+    A bipolar converter's codes run from −2^(bits−1) to 2^(bits−1) − 1, so the span is
+    −range_v … range_v − lsb (−10 … +9.99969 V for 16 bit).
+    """
     hit = 0.0
-    if x > range_v:
-        x = range_v
+    if x > range_v - lsb:
+        x = range_v - lsb
         hit = 1.0
     elif x < -range_v:
         x = -range_v
@@ -29,7 +38,7 @@ def daq_convert(x, lsb, range_v):
     return quantize(x, lsb), hit
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def laser_read(y_um, noise_um, resolution_um):
     """Interferometer reading [µm]: true position plus noise, in steps of the resolution."""
     return quantize(y_um + noise_um, resolution_um)

@@ -1,0 +1,275 @@
+"""Speed benchmark of the twin (``piezo-lab bench``), measured in one process.
+
+What is measured (best of 3 with :func:`time.perf_counter`, after warming numba up):
+
+* ``closed_loop_ticks_per_s`` — one stage, a 10 s episode (50,000 ticks at 5 kHz) of the
+  thesis controller (Table 7-1, 30 Hz row) on sine30, ``record=False``: the kernel call
+  :func:`piezo_env.loop.kernel.run_batch` on arrays packed exactly as
+  :meth:`Simulator.run_batch` packs them (checked against it during the warm-up).
+* ``simulator_run_ticks_per_s`` — the same episode through :meth:`Simulator.run`
+  (packing, noise generation and metrics included).
+* ``reference_ticks_per_s`` — the plain-Python reference
+  (:mod:`piezo_env.loop.reference`) on the first 2,000 ticks of the same episode.
+* ``speedup`` — closed-loop ÷ reference ticks/s.
+* ``preisach_samples_per_s`` — :func:`piezo_env.hysteresis.preisach.preisach_run` on 10^6
+  random-walk samples (polynomial Everett function of the twin).
+* ``batch64_ticks_per_s`` — 64 stages × 10 s through :meth:`Simulator.run_batch`,
+  ``record=False``: total stage-ticks per second.
+* ``peak_memory_mb_10s_episode`` — :mod:`tracemalloc` peak of one recorded 10 s episode
+  through :meth:`Simulator.run` (NumPy allocations; the kernel itself allocates nothing
+  per tick).
+* ``realtime_factor`` — closed-loop ticks/s ÷ the 5 kHz loop rate.
+
+Targets: ``closed_loop_ticks_per_s ≥ 2e7`` and ``speedup ≥ 200``. ``quick=True`` runs
+shorter episodes (a smoke test; numbers less precise): 1 s episodes, 500 reference ticks,
+10^5 Preisach samples, 8 stages in the batch, best of 2; the keys stay the same and
+``setup`` records the sizes used.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+TARGETS = {"closed_loop_ticks_per_s": 2e7, "speedup": 200.0}
+
+
+def _best_of(fn, repeat: int = 3) -> float:
+    """Shortest wall time [s] of ``repeat`` calls of ``fn()`` (``fn`` may prepare untimed state)."""
+    best = math.inf
+    for _ in range(repeat):
+        dt = fn()
+        best = min(best, dt)
+    return best
+
+
+def _kernel_args(sim, ref, gains, seed: int):
+    """The arrays Simulator.run_batch hands to the kernel for one stage (record=False)."""
+    from .loop import layout as L
+    from .simulator import GainSchedule
+
+    sched = gains if isinstance(gains, GainSchedule) else GainSchedule.constant(gains)
+    starts, gv = sched.arrays(ref.n)
+    nt = ref.n
+    fs, cs, stk, pre, meta, m = sim.initial_state(1)
+    return dict(
+        k0=0, k1=nt, P=sim.P[None].copy(), B=sim.B[None].copy(), A=sim.A[None].copy(), hkind=sim.hkind,
+        hcoef=sim.plant_coeffs[None].copy(), htable=sim.htable, ccoef=sim.controller_coeffs[None].copy(),
+        ctable=np.zeros((1, 1)), r=ref.values[None].astype(float), uff=np.zeros((1, nt)),
+        noise=sim.noise(nt, seed)[None], seg_start=starts, seg_gains=gv[None].copy(),
+        mask=ref.mask[None].astype(np.uint8), fs=fs, cs=cs, stk=stk, pre=pre, meta=meta, m=m,
+        out=np.zeros((1, 1, L.NSIG)), record=False)
+
+
+def _run_kernel(args) -> None:
+    from .loop.kernel import run_batch
+
+    a = args
+    run_batch(a["k0"], a["k1"], a["P"], a["B"], a["A"], a["hkind"], a["hcoef"], a["htable"], a["ccoef"], a["ctable"],
+              a["r"], a["uff"], a["noise"], a["seg_start"], a["seg_gains"], a["mask"], a["fs"], a["cs"], a["stk"],
+              a["pre"], a["meta"], a["m"], a["out"], a["record"])
+
+
+def numba_cache_stale_sources() -> list[str]:
+    """Sources of the kernel's callees that are newer than its on-disk numba cache.
+
+    Numba's cache keys a compiled function on its own file only: editing an inlined or
+    called helper in another file (hysteresis, plant, control, layout constants) leaves
+    the cached kernel running the old code until ``kernel.py`` changes or the
+    ``__pycache__`` (or ``NUMBA_CACHE_DIR``) is cleared.  Call after the kernel was loaded.
+    Returns the paths (relative to the project) newer than the cache index; [] if none
+    or if the cache cannot be located.
+    """
+    from .loop.kernel import run_batch
+
+    try:
+        index = Path(run_batch._cache._cache_file._index_path)
+    except AttributeError:
+        return []
+    if not index.exists():
+        return []
+    t_cache = index.stat().st_mtime
+    root = Path(__file__).resolve().parent
+    deps = [root / "loop" / "kernel.py", root / "loop" / "layout.py"]
+    for sub in ("control", "plant", "hysteresis"):
+        deps += sorted(p for p in (root / sub).glob("*.py") if p.name != "relay_grid.py")
+    return [str(p.relative_to(root.parent)) for p in deps if p.exists() and p.stat().st_mtime > t_cache]
+
+
+def _random_walk(n: int, u_lo: float, u_hi: float, seed: int = 0) -> np.ndarray:
+    """Random walk (step std 0.05 V) folded back into [u_lo, u_hi]."""
+    rng = np.random.default_rng(seed)
+    span = u_hi - u_lo
+    w = 0.5 * span + np.cumsum(rng.normal(0.0, 0.05, n))
+    w = np.mod(w, 2 * span)
+    return u_lo + np.where(w > span, 2 * span - w, w)
+
+
+def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False) -> dict:
+    """Measure the speed figures (see the module docstring); print a table; optionally write JSON."""
+    import numba
+
+    from . import references
+    from .control.gains import Gains
+    from .hysteresis.everett import KIND_POLY
+    from .hysteresis.preisach import preisach_run
+    from .loop.reference import reference_run
+    from .metrics import summarize
+    from .simulator import Simulator
+
+    episode_s = 1.0 if quick else 10.0
+    n_ref = 500 if quick else 2000
+    n_preisach = 100_000 if quick else 1_000_000
+    n_batch = 8 if quick else 64
+    repeat = 2 if quick else 3
+
+    sim = Simulator()
+    gains = Gains()  # thesis Table 7-1, 30 Hz row, linearization + sync
+    ref = references.sine(30.0, duration_s=episode_s)
+    fs_hz = 1.0 / sim.ts
+    nt = ref.n
+
+    # ---- warm-up (compile or load every kernel) and check of the kernel packing ----
+    t0 = time.perf_counter()
+    short = references.sine(30.0, duration_s=0.05, warmup_s=0.0)
+    sim.run(short, gains, seed=0, record=True)
+    sim.run_batch([short, short], [gains, gains], [0, 1])
+    warm = _kernel_args(sim, short, gains, 0)
+    _run_kernel(warm)
+    if summarize(warm["m"][0]) != sim.run(short, gains, seed=0, record=False).metrics:
+        raise RuntimeError("bench: the kernel arguments no longer match Simulator.run_batch; update bench._kernel_args")
+    u_walk = _random_walk(n_preisach, sim.u_lo, sim.u_hi)
+    coeffs = np.ascontiguousarray(sim.plant_coeffs[0])
+    no_table = np.zeros((1, 1))
+    preisach_run(u_walk[:100], KIND_POLY, coeffs, no_table, sim.u_lo, sim.u_hi, 1.0)
+    reference_run(sim, short, gains, seed=0, n_ticks=50)
+    warmup_s = time.perf_counter() - t0
+    stale = numba_cache_stale_sources()
+
+    # ---- closed loop, one stage, kernel call ----
+    def kernel_once():
+        args = _kernel_args(sim, ref, gains, 0)
+        t = time.perf_counter()
+        _run_kernel(args)
+        return time.perf_counter() - t
+
+    closed = nt / _best_of(kernel_once, repeat)
+
+    def sim_once():
+        t = time.perf_counter()
+        sim.run(ref, gains, seed=0, record=False)
+        return time.perf_counter() - t
+
+    sim_run = nt / _best_of(sim_once, repeat)
+
+    # ---- plain-Python reference ----
+    def ref_once():
+        t = time.perf_counter()
+        reference_run(sim, ref, gains, seed=0, n_ticks=n_ref)
+        return time.perf_counter() - t
+
+    ref_rate = n_ref / _best_of(ref_once, repeat)
+
+    # ---- Preisach operator alone ----
+    def preisach_once():
+        t = time.perf_counter()
+        preisach_run(u_walk, KIND_POLY, coeffs, no_table, sim.u_lo, sim.u_hi, 1.0)
+        return time.perf_counter() - t
+
+    preisach_rate = n_preisach / _best_of(preisach_once, repeat)
+
+    # ---- batch of stages ----
+    refs = [ref] * n_batch
+    gl = [gains] * n_batch
+    seeds = list(range(n_batch))
+
+    def batch_once():
+        t = time.perf_counter()
+        sim.run_batch(refs, gl, seeds, record=False)
+        return time.perf_counter() - t
+
+    batch_rate = n_batch * nt / _best_of(batch_once, repeat)
+
+    # ---- memory of one recorded episode ----
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    res = sim.run(ref, gains, seed=0, record=True)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    del res
+
+    speedup = closed / ref_rate
+    out = {
+        "closed_loop_ticks_per_s": closed,
+        "simulator_run_ticks_per_s": sim_run,
+        "reference_ticks_per_s": ref_rate,
+        "speedup": speedup,
+        "preisach_samples_per_s": preisach_rate,
+        "batch64_ticks_per_s": batch_rate,          # quick: 8 stages × 1 s (see setup)
+        "peak_memory_mb_10s_episode": peak / 1e6,   # quick: a 1 s episode (see setup)
+        "realtime_factor": closed / fs_hz,
+        "targets": dict(TARGETS),
+        "pass": {"closed_loop_ticks_per_s": bool(closed >= TARGETS["closed_loop_ticks_per_s"]),
+                 "speedup": bool(speedup >= TARGETS["speedup"])},
+        "setup": {
+            "quick": quick, "episode_s": episode_s, "episode_ticks": nt, "reference_ticks": n_ref,
+            "preisach_samples": n_preisach, "batch_stages": n_batch, "best_of": repeat, "warmup_s": warmup_s,
+            "reference": ref.name, "gains": gains.as_dict(), "python": sys.version.split()[0],
+            "numpy": np.__version__, "numba": numba.__version__, "machine": platform.machine(),
+            "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+        },
+    }
+    out["numba_cache_stale_sources"] = stale
+    out["all_targets_met"] = all(out["pass"].values())
+    _print_table(out, n_batch, quick)
+    if json_path is not None:
+        path = Path(json_path)
+        if path.parent and not path.parent.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=2) + "\n")
+    return out
+
+
+def _print_table(out: dict, n_batch: int, quick: bool) -> None:
+    s = out["setup"]
+    rows = [
+        ("closed loop, 1 stage (kernel)", f"{out['closed_loop_ticks_per_s']:.3e} ticks/s",
+         f"target {TARGETS['closed_loop_ticks_per_s']:.0e}: {'PASS' if out['pass']['closed_loop_ticks_per_s'] else 'FAIL'}"),
+        ("closed loop via Simulator.run", f"{out['simulator_run_ticks_per_s']:.3e} ticks/s", "packing + noise incl."),
+        ("plain-Python reference", f"{out['reference_ticks_per_s']:.3e} ticks/s", f"{s['reference_ticks']} ticks"),
+        ("speed-up kernel / reference", f"{out['speedup']:.1f} x",
+         f"target {TARGETS['speedup']:.0f}: {'PASS' if out['pass']['speedup'] else 'FAIL'}"),
+        ("Preisach operator (poly)", f"{out['preisach_samples_per_s']:.3e} samples/s", f"{s['preisach_samples']} random-walk samples"),
+        (f"batch of {n_batch} stages", f"{out['batch64_ticks_per_s']:.3e} ticks/s", "stage-ticks, Simulator.run_batch"),
+        (f"peak memory, {s['episode_s']:g} s recorded", f"{out['peak_memory_mb_10s_episode']:.1f} MB", "tracemalloc"),
+        ("real-time factor", f"{out['realtime_factor']:.0f} x", "vs the 5 kHz loop"),
+    ]
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    title = f"piezo-lab bench ({'quick' if quick else 'full'}; {s['episode_ticks']} ticks per episode, best of {s['best_of']})"
+    print(title)
+    print("-" * len(title))
+    for a, b, c in rows:
+        print(f"{a:<{w0}}  {b:>{w1}}  {c}")
+    print(f"all targets met: {out['all_targets_met']}")
+    if out["numba_cache_stale_sources"]:
+        print("WARNING: the cached kernel is older than " + ", ".join(out["numba_cache_stale_sources"])
+              + ": numba may be running stale code; delete piezo_env/**/__pycache__ (or NUMBA_CACHE_DIR) and re-run")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json")
+    ap.add_argument("--quick", action="store_true")
+    a = ap.parse_args()
+    run_bench(a.json, a.quick)
