@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench install clean
+.PHONY: demo test bench install clean clear-numba-cache
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -20,7 +20,11 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/piezo-lab evaluate --baseline thesis --json out/thesis.json --plots out/plots
 
-test: $(STAMP)
+# numba's disk cache does not notice edits to inlined helpers in other files: start clean
+clear-numba-cache:
+	find piezo_env -name '*.nbi' -delete -o -name '*.nbc' -delete
+
+test: $(STAMP) clear-numba-cache
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
