@@ -17,67 +17,11 @@ works) rather than ``import piezo_env.hysteresis.everett as m`` (which yields th
 function).
 """
 
-from .everett import (
-    KIND_POLY,
-    KIND_TABLE,
-    N_POLY,
-    POLY_EXPONENTS,
-    THESIS_EXPONENTS,
-    everett,
-    everett_poly,
-    everett_py,
-    everett_table,
-    factored_to_thesis,
-    no_coeffs,
-    no_table,
-    project_constraint,
-    tabulate,
-    thesis_eval,
-    thesis_to_factored,
-    validate_table,
-)
-from .preisach import (
-    MAXD,
-    PreisachPy,
-    preisach_output,
-    preisach_reset,
-    preisach_run,
-    preisach_run_py,
-    preisach_state,
-    preisach_step,
-    relax_coefficient,
-    relax_step,
-)
-from .relay_grid import relay_grid_run, relay_grid_weights
+from . import everett as _everett_mod
+from . import preisach as _preisach_mod
+from . import relay_grid as _relay_mod
+from .everett import *  # noqa: F401,F403  (each submodule's __all__ is the public API)
+from .preisach import *  # noqa: F401,F403
+from .relay_grid import *  # noqa: F401,F403
 
-__all__ = [
-    "KIND_POLY",
-    "KIND_TABLE",
-    "N_POLY",
-    "POLY_EXPONENTS",
-    "THESIS_EXPONENTS",
-    "everett",
-    "everett_poly",
-    "everett_table",
-    "everett_py",
-    "thesis_to_factored",
-    "factored_to_thesis",
-    "project_constraint",
-    "thesis_eval",
-    "tabulate",
-    "validate_table",
-    "no_table",
-    "no_coeffs",
-    "MAXD",
-    "preisach_state",
-    "preisach_reset",
-    "preisach_step",
-    "preisach_output",
-    "preisach_run",
-    "preisach_run_py",
-    "PreisachPy",
-    "relax_step",
-    "relax_coefficient",
-    "relay_grid_run",
-    "relay_grid_weights",
-]
+__all__ = [*_everett_mod.__all__, *_preisach_mod.__all__, *_relay_mod.__all__]
