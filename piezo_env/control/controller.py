@@ -32,6 +32,32 @@ def controller_reset(cs, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h):
 
 
 @nb.njit(cache=True, inline="always")
+def controller_core(y0, y1, r, u_ff, g, st, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h):
+    """One controller tick on scalars: the equations, shared by :func:`controller_tick`
+    (state in an array, the stepper) and the episode kernel (state in local variables,
+    which LLVM keeps in registers: a value stored into an array and loaded back adds a
+    store-forwarding latency to the loop's serial dependency chain).
+
+    :param g: gain vector, indexed with the constants of :mod:`.gains` (an array or a tuple).
+    :param st: (integ, yf, sync, f1_0, f1_1, prev0, prev1), the CS_* entries in order.
+    :returns: ((u0, u1, u_ctrl, u_cmp0, u_cmp1), new st).
+    """
+    integ, yf, sync, f1_0, f1_1, prev0, prev1 = st
+    yf = feedback_filter(yf, y0, g[BETA_F])
+    u_pi, integ = pi_step(r - yf, integ, g[KP], g[KI])
+    u_ctrl = u_pi + u_ff
+    c0, c1, sync = sync_step(u_ctrl, y0 - y1, sync, g[SYNC_KP], g[SYNC_KI], int(g[SYNC_MODE]))
+    p0 = preisach_step(cstk[0], cpre[0], cmeta[0], c0, kind, coeffs[0], table, u_lo, u_hi, h)
+    p1 = preisach_step(cstk[1], cpre[1], cmeta[1], c1, kind, coeffs[1], table, u_lo, u_hi, h)
+    f1_0 = compensator_step(p0, prev0, f1_0, g[KA0], g[BETA_F1])
+    f1_1 = compensator_step(p1, prev1, f1_1, g[KA1], g[BETA_F1])
+    on = g[COMP_ON]
+    u_cmp0 = on * f1_0
+    u_cmp1 = on * f1_1
+    return (c0 + u_cmp0, c1 + u_cmp1, u_ctrl, u_cmp0, u_cmp1), (integ, yf, sync, f1_0, f1_1, p0, p1)
+
+
+@nb.njit(cache=True, inline="always")
 def controller_tick(y0, y1, r, u_ff, g, cs, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h, out):
     """Compute this tick's DAQ commands from the measured y0, y1 [µm] and reference r [µm].
 
@@ -43,19 +69,8 @@ def controller_tick(y0, y1, r, u_ff, g, cs, cstk, cpre, cmeta, kind, coeffs, tab
     :param coeffs: float64[2, 10] Everett coefficients of the controller's model per axis.
     :param out: float64[5] receives (u0, u1, u_ctrl, u_cmp0, u_cmp1) [V].
     """
-    cs[CS_YF] = feedback_filter(cs[CS_YF], y0, g[BETA_F])
-    u_pi, cs[CS_INTEG] = pi_step(r - cs[CS_YF], cs[CS_INTEG], g[KP], g[KI])
-    u_ctrl = u_pi + u_ff
-    c0, c1, cs[CS_SYNC] = sync_step(u_ctrl, y0 - y1, cs[CS_SYNC], g[SYNC_KP], g[SYNC_KI], int(g[SYNC_MODE]))
-    p0 = preisach_step(cstk[0], cpre[0], cmeta[0], c0, kind, coeffs[0], table, u_lo, u_hi, h)
-    p1 = preisach_step(cstk[1], cpre[1], cmeta[1], c1, kind, coeffs[1], table, u_lo, u_hi, h)
-    cs[CS_F1_0] = compensator_step(p0, cs[CS_PREV0], cs[CS_F1_0], g[KA0], g[BETA_F1])
-    cs[CS_F1_1] = compensator_step(p1, cs[CS_PREV1], cs[CS_F1_1], g[KA1], g[BETA_F1])
-    cs[CS_PREV0] = p0
-    cs[CS_PREV1] = p1
-    on = g[COMP_ON]
-    out[0] = c0 + on * cs[CS_F1_0]
-    out[1] = c1 + on * cs[CS_F1_1]
-    out[2] = u_ctrl
-    out[3] = on * cs[CS_F1_0]
-    out[4] = on * cs[CS_F1_1]
+    st = (cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1])
+    o, st = controller_core(y0, y1, r, u_ff, g, st, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h)
+    cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1] = st
+    for j in range(5):
+        out[j] = o[j]

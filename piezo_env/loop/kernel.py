@@ -2,7 +2,7 @@
 
 One call advances every stage from tick ``k0`` to ``k1`` (a whole episode, or one
 decision period of an environment, with the state carried in arrays). Per tick, in the
-order of Fig. 2-15: read the laser and V_e, compute (:func:`controller_tick`), write both
+order of Fig. 2-15: read the laser and V_e, compute (:func:`~piezo_env.control.controller.controller_core`), write both
 DAQ outputs; the plant then advances to the next sample. No Python object enters the loop.
 """
 
@@ -11,57 +11,44 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..control.controller import controller_tick
+from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_PREV0, CS_PREV1, CS_SYNC, CS_YF, controller_core
 from ..control.observer import observe_u_remain
 from ..hysteresis.preisach import preisach_step, relax_step
 from ..plant.amplifier import amplifier_step
 from ..plant.charge import charge_solve
-from ..plant.mechanics import siso_output, siso_update
+from ..plant.mechanics import siso_step
 from ..plant.sensing import daq_convert, laser_read
 from .layout import *  # noqa: F403  (index constants)
 
 
 @nb.njit(cache=True, inline="always")
-def plant_write(p, fs, B, A, stk, pre, meta, hkind, hcoef, htable, u0, u1, y0, y1, res):
-    """Apply this tick's DAQ outputs to the plant and advance it one sample.
+def actuator_step(v_prev, x_prev, u, stk, pre, meta, hkind, hcoef, htable, amp_gain, a_bw, slew_step, v_min, v_max,
+                  relax_a, hu_lo, hu_hi, hh, h0):
+    """Amplifier, input relaxation and Preisach loss of one actuator for the DAQ output u.
 
-    ``res`` (float64[8]) receives v_amp0, v_amp1, u_h0, u_h1, u_p0, u_p1, amp_hits, 0.
+    :returns: (v_amp, limit hit, relaxed input x, u_h before actuator 1's output scaling).
     """
-    hits = 0.0
-    ys = (y0, y1)
-    for i in range(2):
-        u = u0 if i == 0 else u1
-        v, hit = amplifier_step(fs[FS_VAMP + i], u, p[P_AMP_GAIN], p[P_ABW], p[P_SLEW_STEP], p[P_VMIN], p[P_VMAX])
-        hits += hit
-        fs[FS_VAMP + i] = v
-        x = relax_step(fs[FS_RELAX + i], v / REF_GAIN, p[P_RELAX_A])
-        fs[FS_RELAX + i] = x
-        hv = preisach_step(stk[i], pre[i], meta[i], x, hkind, hcoef[i], htable, p[P_HU_LO], p[P_HU_HI], p[P_HH])
-        u_h = REF_GAIN * (hv - fs[FS_H0 + i])
-        if i == 1:
-            u_h *= p[P_HSCALE1]  # actuator 1's loss relative to actuator 0 (output scaling = Everett scaling)
-        v_e, u_p = charge_solve(v, u_h, ys[i], p[P_CP2], p[P_CE], p[P_TEM2])
-        fs[FS_VE + i] = v_e
-        fs[FS_UP + i] = u_p
-        res[i] = v
-        res[2 + i] = u_h
-        res[4 + i] = u_p
-    up0 = fs[FS_UP] / REF_GAIN
-    up1 = fs[FS_UP + 1] / REF_GAIN
-    # y0 = G00 ũ0 + G10 ũ1, y1 = G01 ũ0 + G11 ũ1 (eq. 5.14); each path sees its own output
-    siso_update(fs[FS_MECH + 0:FS_MECH + 3], B[0], A[0], up0, siso_output(fs[FS_MECH + 0:FS_MECH + 3]))
-    siso_update(fs[FS_MECH + 3:FS_MECH + 6], B[1], A[1], up1, siso_output(fs[FS_MECH + 3:FS_MECH + 6]))
-    siso_update(fs[FS_MECH + 6:FS_MECH + 9], B[2], A[2], up0, siso_output(fs[FS_MECH + 6:FS_MECH + 9]))
-    siso_update(fs[FS_MECH + 9:FS_MECH + 12], B[3], A[3], up1, siso_output(fs[FS_MECH + 9:FS_MECH + 12]))
-    res[6] = hits
+    v, hit = amplifier_step(v_prev, u, amp_gain, a_bw, slew_step, v_min, v_max)
+    x = relax_step(x_prev, v * INV_REF_GAIN, relax_a)
+    hv = preisach_step(stk, pre, meta, x, hkind, hcoef, htable, hu_lo, hu_hi, hh)
+    return v, hit, x, REF_GAIN * (hv - h0)
 
 
 @nb.njit(cache=True, inline="always")
-def plant_positions(fs):
-    """True positions (y0, y1) [µm] at this tick (outputs of the strictly proper paths)."""
-    y0 = siso_output(fs[FS_MECH + 0:FS_MECH + 3]) + siso_output(fs[FS_MECH + 3:FS_MECH + 6])
-    y1 = siso_output(fs[FS_MECH + 6:FS_MECH + 9]) + siso_output(fs[FS_MECH + 9:FS_MECH + 12])
-    return y0, y1
+def path_coefficients(B, A, j):
+    """(b1, b2, b3, a1, a2, a3) of plant path j, for :func:`siso_step` (b0 = 0, a0 = 1)."""
+    return (B[j, 1], B[j, 2], B[j, 3], A[j, 1], A[j, 2], A[j, 3])
+
+
+@nb.njit(cache=True, inline="always")
+def gain_tuple(seg_gains, seg):
+    """The NG = 10 gains of segment ``seg`` as a tuple (read with the constants of control.gains).
+
+    Read once per segment, not per tick: a row view ``seg_gains[seg]`` kept alive across
+    the tick leaves an atomic incref/decref pair in the loop.
+    """
+    g = seg_gains[seg]
+    return (g[0], g[1], g[2], g[3], g[4], g[5], g[6], g[7], g[8], g[9])
 
 
 @nb.njit(cache=True, inline="always")
@@ -81,67 +68,120 @@ def delay_outputs(fs, u0, u1, d):
 @nb.njit(cache=True)
 def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
               fs, cs, stk, pre, meta, m, out, record):
-    """Advance one stage from tick k0 to k1 (see :func:`run_batch` for the arguments)."""
-    ctl = np.zeros(5)
-    res = np.zeros(8)
+    """Advance one stage from tick k0 to k1 (see :func:`run_batch` for the arguments).
+
+    Why it is written this way (one stage-tick is a serial dependency chain, y → laser →
+    controller → DAQ → amplifier → Preisach → charge circuit → mechanics → next y, so its
+    latency is the speed): parameters, gains, plant and controller state and the metric
+    accumulators live in local variables for the whole call and are written back to their
+    arrays once at the end.  In arrays they cost a store and a reload (store forwarding)
+    on the chain, and every store may alias every other array, so LLVM reloads them all.
+    Only the Preisach stacks, the output FIFO and the recording stay in memory.
+    """
+    # ---- parameters ----
+    amp_gain, v_min, v_max, a_bw, slew_step = p[P_AMP_GAIN], p[P_VMIN], p[P_VMAX], p[P_ABW], p[P_SLEW_STEP]
+    c_p2, c_e, t_em2 = p[P_CP2], p[P_CE], p[P_TEM2]
+    relax_a, hscale1, hu_lo, hu_hi, hh = p[P_RELAX_A], p[P_HSCALE1], p[P_HU_LO], p[P_HU_HI], p[P_HH]
+    lsb, daq_range, laser_res, trav = p[P_DAQ_LSB], p[P_DAQ_RANGE], p[P_LASER_RES], p[P_TRAVEL]
+    obs_cp, obs_ce, obs_tem = p[P_OBS_CP], p[P_OBS_CE], p[P_OBS_TEM]
+    cu_lo, cu_hi, ch = p[P_CU_LO], p[P_CU_HI], p[P_CH]
+    ckind = int(p[P_CKIND])
+    delay = int(p[P_DELAY])
+    c00, c10, c01, c11 = path_coefficients(B, A, 0), path_coefficients(B, A, 1), path_coefficients(B, A, 2), \
+        path_coefficients(B, A, 3)
+    h00, h01 = fs[FS_H0], fs[FS_H0 + 1]
+    # ---- state ----
+    s00 = (fs[FS_MECH + 0], fs[FS_MECH + 1], fs[FS_MECH + 2])    # y0 <- u0
+    s10 = (fs[FS_MECH + 3], fs[FS_MECH + 4], fs[FS_MECH + 5])    # y0 <- u1
+    s01 = (fs[FS_MECH + 6], fs[FS_MECH + 7], fs[FS_MECH + 8])    # y1 <- u0
+    s11 = (fs[FS_MECH + 9], fs[FS_MECH + 10], fs[FS_MECH + 11])  # y1 <- u1
+    v_amp0, v_amp1, x0, x1 = fs[FS_VAMP], fs[FS_VAMP + 1], fs[FS_RELAX], fs[FS_RELAX + 1]
+    v_e0, v_e1, u_p0, u_p1 = fs[FS_VE], fs[FS_VE + 1], fs[FS_UP], fs[FS_UP + 1]
+    cst = (cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1])
+    # ---- metric accumulators (same update order as before, so the sums are bit-equal) ----
+    n_m, sa, sa2, mina, maxa = m[M_N], m[M_SA], m[M_SA2], m[M_MINA], m[M_MAXA]
+    sb, sb2, minb, maxb = m[M_SB], m[M_SB2], m[M_MINB], m[M_MAXB]
+    ss, ss2, mins, maxs = m[M_SS], m[M_SS2], m[M_MINS], m[M_MAXS]
+    u0sq, u1sq, ao_clip, amp_hit, ai_clip = m[M_U0SQ], m[M_U1SQ], m[M_AO_CLIP], m[M_AMP_HIT], m[M_AI_CLIP]
+    travel, ticks = m[M_TRAVEL], m[M_TICKS]
+    # ---- gain schedule: the segment's gains are re-read only at a segment start ----
     seg = 0
     nseg = seg_start.shape[0]
     while seg + 1 < nseg and seg_start[seg + 1] <= k0:
         seg += 1
-    ckind = int(p[P_CKIND])
-    delay = int(p[P_DELAY])
-    trav = p[P_TRAVEL]
+    g = gain_tuple(seg_gains, seg)
+    next_start = seg_start[seg + 1] if seg + 1 < nseg else k1
+    stop = k1
     for k in range(k0, k1):
-        while seg + 1 < nseg and seg_start[seg + 1] <= k:
-            seg += 1
-        g = seg_gains[seg]
+        if k >= next_start:
+            while seg + 1 < nseg and seg_start[seg + 1] <= k:
+                seg += 1
+            g = gain_tuple(seg_gains, seg)
+            next_start = seg_start[seg + 1] if seg + 1 < nseg else k1
         # ---- read (Fig. 2-15: DAQmxReadAnalogF64, N1231AGetRawPosVel) ----
-        y0, y1 = plant_positions(fs)
+        # true positions: outputs of the strictly proper paths (siso_output = s[0])
+        y0 = s00[0] + s10[0]
+        y1 = s01[0] + s11[0]
         if not (np.isfinite(y0) and np.isfinite(y1)) or abs(y0) > 1e6 or abs(y1) > 1e6:
             m[M_STATUS] = STATUS_DIVERGED
             m[M_STOP_TICK] = k
-            return k
-        y0m = laser_read(y0, noise[k, N_LASER0], p[P_LASER_RES])
-        y1m = laser_read(y1, noise[k, N_LASER1], p[P_LASER_RES])
-        ve0, h0 = daq_convert(fs[FS_VE] + noise[k, N_AI0], p[P_DAQ_LSB], p[P_DAQ_RANGE])
-        ve1, h1 = daq_convert(fs[FS_VE + 1] + noise[k, N_AI1], p[P_DAQ_LSB], p[P_DAQ_RANGE])
-        m[M_AI_CLIP] += h0 + h1
+            stop = k
+            break
+        rk = r[k]
+        y0m = laser_read(y0, noise[k, N_LASER0], laser_res)
+        y1m = laser_read(y1, noise[k, N_LASER1], laser_res)
+        ve0, h0 = daq_convert(v_e0 + noise[k, N_AI0], lsb, daq_range)
+        ve1, h1 = daq_convert(v_e1 + noise[k, N_AI1], lsb, daq_range)
+        ai_clip += h0 + h1
         # ---- compute ----
-        controller_tick(y0m, y1m, r[k], uff[k], g, cs, stk[2:4], pre[2:4], meta[2:4], ckind, ccoef, ctable,
-                        p[P_CU_LO], p[P_CU_HI], p[P_CH], ctl)
+        ctl, cst = controller_core(y0m, y1m, rk, uff[k], g, cst, stk[2:4], pre[2:4], meta[2:4], ckind, ccoef, ctable,
+                                   cu_lo, cu_hi, ch)
         # ---- write (DAQmxWriteAnalogF64), then the plant runs until the next clock ----
-        u0, c0 = daq_convert(ctl[0], p[P_DAQ_LSB], p[P_DAQ_RANGE])
-        u1, c1 = daq_convert(ctl[1], p[P_DAQ_LSB], p[P_DAQ_RANGE])
-        m[M_AO_CLIP] += c0 + c1
+        u0, c0 = daq_convert(ctl[0], lsb, daq_range)
+        u1, c1 = daq_convert(ctl[1], lsb, daq_range)
+        ao_clip += c0 + c1
         d0, d1 = delay_outputs(fs, u0, u1, delay)
-        plant_write(p, fs, B, A, stk, pre, meta, hkind, hcoef, htable, d0, d1, y0, y1, res)
-        m[M_AMP_HIT] += res[6]
-        m[M_TICKS] += 1.0
+        v_amp0, hit0, x0, u_h0 = actuator_step(v_amp0, x0, d0, stk[0], pre[0], meta[0], hkind, hcoef[0], htable,
+                                               amp_gain, a_bw, slew_step, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h00)
+        v_amp1, hit1, x1, u_h1 = actuator_step(v_amp1, x1, d1, stk[1], pre[1], meta[1], hkind, hcoef[1], htable,
+                                               amp_gain, a_bw, slew_step, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h01)
+        u_h1 *= hscale1  # actuator 1's loss relative to actuator 0 (output scaling = Everett scaling)
+        v_e0, u_p0 = charge_solve(v_amp0, u_h0, y0, c_p2, c_e, t_em2)
+        v_e1, u_p1 = charge_solve(v_amp1, u_h1, y1, c_p2, c_e, t_em2)
+        up0 = u_p0 * INV_REF_GAIN
+        up1 = u_p1 * INV_REF_GAIN
+        # y0 = G00 ũ0 + G10 ũ1, y1 = G01 ũ0 + G11 ũ1 (eq. 5.14); each path sees its own output
+        s00 = siso_step(s00, c00, up0)
+        s10 = siso_step(s10, c10, up1)
+        s01 = siso_step(s01, c01, up0)
+        s11 = siso_step(s11, c11, up1)
+        amp_hit += 0.0 + hit0 + hit1
+        ticks += 1.0
         if abs(y0) > trav or abs(y1) > trav:
-            m[M_TRAVEL] += 1.0
+            travel += 1.0
         # ---- metrics on the measured error (what the thesis could compute) ----
         if mask[k]:
-            ea = r[k] - y0m
-            eb = r[k] - y1m
+            ea = rk - y0m
+            eb = rk - y1m
             es = y0m - y1m
-            m[M_N] += 1.0
-            m[M_SA] += ea
-            m[M_SA2] += ea * ea
-            m[M_MINA] = min(m[M_MINA], ea)
-            m[M_MAXA] = max(m[M_MAXA], ea)
-            m[M_SB] += eb
-            m[M_SB2] += eb * eb
-            m[M_MINB] = min(m[M_MINB], eb)
-            m[M_MAXB] = max(m[M_MAXB], eb)
-            m[M_SS] += es
-            m[M_SS2] += es * es
-            m[M_MINS] = min(m[M_MINS], es)
-            m[M_MAXS] = max(m[M_MAXS], es)
-            m[M_U0SQ] += u0 * u0
-            m[M_U1SQ] += u1 * u1
+            n_m += 1.0
+            sa += ea
+            sa2 += ea * ea
+            mina = min(mina, ea)
+            maxa = max(maxa, ea)
+            sb += eb
+            sb2 += eb * eb
+            minb = min(minb, eb)
+            maxb = max(maxb, eb)
+            ss += es
+            ss2 += es * es
+            mins = min(mins, es)
+            maxs = max(maxs, es)
+            u0sq += u0 * u0
+            u1sq += u1 * u1
         if record:
             o = out[k]
-            o[0] = r[k]
+            o[0] = rk
             o[1] = y0
             o[2] = y1
             o[3] = y0m
@@ -151,17 +191,30 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
             o[7] = ctl[1]
             o[8] = ctl[3]
             o[9] = ctl[4]
-            o[10] = res[0]
-            o[11] = res[1]
-            o[12] = res[2]
-            o[13] = res[3]
-            o[14] = res[4]
-            o[15] = res[5]
+            o[10] = v_amp0
+            o[11] = v_amp1
+            o[12] = u_h0
+            o[13] = u_h1
+            o[14] = u_p0
+            o[15] = u_p1
             o[16] = ve0
             o[17] = ve1
-            o[18] = observe_u_remain(ve0, y0m, p[P_OBS_CE], p[P_OBS_TEM], p[P_OBS_CP]) / REF_GAIN
-            o[19] = observe_u_remain(ve1, y1m, p[P_OBS_CE], p[P_OBS_TEM], p[P_OBS_CP]) / REF_GAIN
-    return k1
+            o[18] = observe_u_remain(ve0, y0m, obs_ce, obs_tem, obs_cp) / REF_GAIN
+            o[19] = observe_u_remain(ve1, y1m, obs_ce, obs_tem, obs_cp) / REF_GAIN
+    # ---- write the state back (also after a divergence: the state at the start of that tick) ----
+    fs[FS_MECH + 0], fs[FS_MECH + 1], fs[FS_MECH + 2] = s00
+    fs[FS_MECH + 3], fs[FS_MECH + 4], fs[FS_MECH + 5] = s10
+    fs[FS_MECH + 6], fs[FS_MECH + 7], fs[FS_MECH + 8] = s01
+    fs[FS_MECH + 9], fs[FS_MECH + 10], fs[FS_MECH + 11] = s11
+    fs[FS_VAMP], fs[FS_VAMP + 1], fs[FS_RELAX], fs[FS_RELAX + 1] = v_amp0, v_amp1, x0, x1
+    fs[FS_VE], fs[FS_VE + 1], fs[FS_UP], fs[FS_UP + 1] = v_e0, v_e1, u_p0, u_p1
+    cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1] = cst
+    m[M_N], m[M_SA], m[M_SA2], m[M_MINA], m[M_MAXA] = n_m, sa, sa2, mina, maxa
+    m[M_SB], m[M_SB2], m[M_MINB], m[M_MAXB] = sb, sb2, minb, maxb
+    m[M_SS], m[M_SS2], m[M_MINS], m[M_MAXS] = ss, ss2, mins, maxs
+    m[M_U0SQ], m[M_U1SQ], m[M_AO_CLIP], m[M_AMP_HIT], m[M_AI_CLIP] = u0sq, u1sq, ao_clip, amp_hit, ai_clip
+    m[M_TRAVEL], m[M_TICKS] = travel, ticks
+    return stop
 
 
 @nb.njit(cache=True)

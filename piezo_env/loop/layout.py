@@ -8,6 +8,9 @@ NP = 26
 
 #: the loop refers piezo-side volts to the DAQ side by the nominal amplifier gain (docs/MODEL.md)
 REF_GAIN = 10.0
+#: the loop multiplies by this instead of dividing by REF_GAIN (a division on the tick's
+#: serial dependency chain is slower; the reference does the same, so they stay bit-equal)
+INV_REF_GAIN = 1.0 / REF_GAIN
 DMAX = 8  # longest extra output delay [samples]
 
 # ---- plant state vector FS (float64[NFS]) ----

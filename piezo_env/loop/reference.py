@@ -36,7 +36,7 @@ One tick k (Fig. 2-15: read, compute, write, then the plant runs to the next clo
        If either is non-finite or |y| > 1e6 µm the stage stops ("diverged"): no further
        tick is recorded (the remaining rows stay 0).  Laser and DAQ input::
 
-           y_meas = Q(y + n_laser, res)                  Q(x, q) = round(x / q) · q
+           y_meas = Q(y + n_laser, res)                  Q(x, q) = round(x · (1/q)) · q
            V_e,meas = Q(clip(V_e + n_ai, ±range), lsb)   lsb = 2·range / 2^bits
 
        ``round`` is round-half-to-even (Python's ``round``; numba's ``round`` agrees);
@@ -64,17 +64,17 @@ One tick k (Fig. 2-15: read, compute, write, then the plant runs to the next clo
 
            v_i  = v_i + a_bw (G_amp w_i − v_i), slew-limited to ±slew_step, clipped to
                   [v_min, v_max] (each limit hit counts one ``amplifier_limit``)
-           x_i  = x_i + a_relax (v_i / REF_GAIN − x_i)               input relaxation
+           x_i  = x_i + a_relax (v_i · (1/REF_GAIN) − x_i)           input relaxation
            u_h,i = REF_GAIN · (Prsh_plant,i(x_i) − H0_i) · s_i       voltage loss
 
        Both plant operators use the twin's Everett function (``hysteresis.coeffs``, or
        its table); actuator 1's loss is scaled at the output, ``s_0 = 1``,
        ``s_1 = hysteresis.scale_1`` (a Preisach output is linear in its Everett function).
-           V_e,i = (v_i − u_h,i + T_em2 · 0.5 y_i / c_p2) / (1 + c_e / c_p2)
+           V_e,i = (v_i − u_h,i + T_em2 · 0.5 y_i / c_p2) · (1 / (1 + c_e / c_p2))
            u_p,i = v_i − u_h,i − V_e,i                                charge circuit
 
        and the four SISO paths (transposed direct form II, b0 = 0), each with its own
-       output ``s[0]`` before the update and the input ``ũ = u_p / REF_GAIN``::
+       output ``s[0]`` before the update and the input ``ũ = u_p · (1/REF_GAIN)``::
 
            g00 ← ũ0, g10 ← ũ1 (sum: y0);   g01 ← ũ0, g11 ← ũ1 (sum: y1)
            s[0] = b1 ũ − a1 s[0] + s[1];  s[1] = b2 ũ − a2 s[0]_old + s[2];  s[2] = b3 ũ − a3 s[0]_old
@@ -115,6 +115,7 @@ __all__ = ["reference_run", "reference_episode", "ReferenceRun", "TurningPointPr
            "table_everett", "quantize"]
 
 REF_GAIN = 10.0          # piezo-side → DAQ-referred volts (docs/MODEL.md)
+INV_REF_GAIN = 1.0 / REF_GAIN  # the kernel multiplies by it (no division on its dependency chain)
 DIVERGE_UM = 1e6         # |y| beyond this stops the stage
 
 
@@ -122,8 +123,12 @@ DIVERGE_UM = 1e6         # |y| beyond this stops the stage
 # building blocks
 # --------------------------------------------------------------------------------------
 def quantize(x: float, q: float) -> float:
-    """Nearest multiple of ``q`` (mid-tread), ties to even: ``round(x / q) · q``."""
-    t = x / q
+    """Nearest multiple of ``q`` (mid-tread), ties to even: ``round(x · (1/q)) · q``.
+
+    With the reciprocal, as the kernel (``plant/sensing.py``) computes it: it differs from
+    ``round(x / q)`` only when ``x / q`` is within an ulp of a tie.
+    """
+    t = x * (1.0 / q)
     if not math.isfinite(t):
         return t * q
     return round(t) * q
@@ -425,13 +430,13 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
                 v, hit = v_min, 1.0
             hits += hit                                       # at most one hit per actuator and tick
             v_amp[i] = v
-            x_rel[i] = x_rel[i] + a_relax * (v / REF_GAIN - x_rel[i])
+            x_rel[i] = x_rel[i] + a_relax * (v * INV_REF_GAIN - x_rel[i])
             u_h[i] = REF_GAIN * (plant[i].step(x_rel[i]) - H0[i])
             if i == 1:
                 u_h[i] *= h_scale[1]
-            v_e[i] = (v - u_h[i] + t_em2 * 0.5 * y_true[i] / c_p2) / (1.0 + c_e / c_p2)
+            v_e[i] = (v - u_h[i] + t_em2 * 0.5 * y_true[i] / c_p2) * (1.0 / (1.0 + c_e / c_p2))
             u_p[i] = v - u_h[i] - v_e[i]
-        ut = (u_p[0] / REF_GAIN, u_p[1] / REF_GAIN)
+        ut = (u_p[0] * INV_REF_GAIN, u_p[1] * INV_REF_GAIN)
         for j, (b1, b2, b3, a1, a2, a3) in enumerate(paths):
             s = mech[j]
             u = ut[j % 2]          # paths g00, g01 see ũ0; g10, g11 see ũ1

@@ -21,8 +21,10 @@ def charge_solve(v_amp, u_h, y_um, c_p2_uF, c_e_uF, t_em2):
     """Solve the series circuit for (V_e, u_p) [V].
 
     ``c_e V_e = c_p2 u_p + T_em2 · 0.5 y`` and ``u_p = v_amp − u_h − V_e`` give
-    ``V_e = (v_amp − u_h + T_em2 · 0.5 y / c_p2) / (1 + c_e / c_p2)``.
+    ``V_e = (v_amp − u_h + T_em2 · 0.5 y / c_p2) / (1 + c_e / c_p2)``, computed with the
+    reciprocal of the constant denominator (hoisted out of the kernel's loop; a division
+    on the loop's dependency chain is slower, see :func:`~piezo_env.plant.sensing.quantize`).
     """
-    v_e = np.divide(v_amp - u_h + np.divide(t_em2 * 0.5 * y_um, c_p2_uF), 1.0 + np.divide(c_e_uF, c_p2_uF))
+    v_e = (v_amp - u_h + np.divide(t_em2 * 0.5 * y_um, c_p2_uF)) * np.divide(1.0, 1.0 + np.divide(c_e_uF, c_p2_uF))
     u_p = v_amp - u_h - v_e
     return v_e, u_p

@@ -67,3 +67,15 @@ def siso_update(s, b, a, u, y):
     s[0] = b[1] * u - a[1] * y + s[1]
     s[1] = b[2] * u - a[2] * y + s[2]
     s[2] = b[3] * u - a[3] * y
+
+
+@nb.njit(cache=True, inline="always")
+def siso_step(s, c, u):
+    """:func:`siso_update` on scalars (the kernel keeps the state in registers).
+
+    :param s: state (s0, s1, s2); its output before this tick's input is s0.
+    :param c: coefficients (b1, b2, b3, a1, a2, a3).
+    :returns: the new state tuple (same arithmetic, same order as :func:`siso_update`).
+    """
+    y = s[0]
+    return (c[0] * u - c[3] * y + s[1], c[1] * u - c[4] * y + s[2], c[2] * u - c[5] * y)

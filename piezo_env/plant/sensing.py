@@ -17,8 +17,15 @@ def daq_lsb(bits: int, range_v: float) -> float:
 
 @nb.njit(cache=True, inline="always")
 def quantize(x, lsb):
-    """Round to the nearest multiple of ``lsb`` (mid-tread converter, ties to even)."""
-    return np.rint(np.divide(x, lsb)) * lsb
+    """Round to the nearest multiple of ``lsb`` (mid-tread converter, ties to even).
+
+    Multiplies by the reciprocal instead of dividing: in the kernel ``1 / lsb`` is loop
+    invariant (hoisted by LLVM) and a division on the loop's serial dependency chain
+    costs ~10 cycles more than a multiplication.  ``x · (1/lsb)`` differs from ``x / lsb``
+    by at most an ulp, which changes the rounded code only within an ulp of a tie.
+    The plain-Python reference uses the same arithmetic.
+    """
+    return np.rint(x * np.divide(1.0, lsb)) * lsb
 
 
 @nb.njit(cache=True, inline="always")
