@@ -125,6 +125,58 @@ def cmd_evaluate(a) -> int:
     return 0
 
 
+def _load_gains(path):
+    from .control.gains import Gains
+
+    try:
+        return Gains.from_dict(json.loads(Path(path).read_text()))
+    except (OSError, json.JSONDecodeError) as e:
+        raise CliError(f"--gains {path}: {e}") from None
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, complex):
+        return [x.real, x.imag]
+    if isinstance(x, (np.floating, float)):
+        return float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    return x
+
+
+def cmd_stability(a) -> int:
+    from baselines.thesis import thesis_gains
+    from .stability import print_thesis_table, small_gain
+
+    if a.thesis_table:
+        print_thesis_table()
+        return 0
+    params = _load_params(a.params)
+    gains = _load_gains(a.gains) if a.gains else thesis_gains("sine30", "lin_sync", a.sync_mode)
+    r = small_gain(gains, params, w=a.weight, sync_mode=a.sync_mode if not a.gains else None)
+    o, sy = r["outer"], r.get("sync") or {}
+    print(f"gains: {gains.as_dict()}")
+    print(f"nominal closed loop: {'stable' if r['stable'] else 'UNSTABLE'} (largest pole |z| = {r['spectral_radius']:.4f})")
+    print(f"small-gain test (eqs. 6.13-6.14, derived from Fig. 6-12; W/ψ = {a.weight / 0.66:.2f}): "
+          f"‖M‖∞ = {r['hinf']:.3f} at {r['f_peak_hz']:.1f} Hz -> {'robustly stable' if r['robust'] else 'NOT certified'}; "
+          f"thesis: 0.847 (see docs/STABILITY.md)")
+    print(f"largest certified hysteresis residue: {100 * r['max_relative_uncertainty']:.1f} % of ψ")
+    print(f"outer loop: GM {o['gain_margin']:.2f}, PM {o['phase_margin_deg']:.1f}° at {o['f_gain_crossover_hz']:.0f} Hz")
+    if sy:
+        print(f"sync loop:  GM {sy['gain_margin']:.2f}, PM {sy['phase_margin_deg']:.1f}° at {sy['f_gain_crossover_hz']:.1f} Hz")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(_jsonable({k: v for k, v in r.items() if k != "poles"}), indent=2) + "\n")
+        print(f"JSON written to {a.json}")
+    return 0 if r["stable"] else 1
+
+
 def cmd_bench(a) -> int:
     from .bench import run_bench
 
@@ -163,6 +215,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="write results and the thesis's numbers as JSON")
     e.add_argument("--plots", help="directory for PNG plots (tracking and error per reference; u_ctrl vs u_remain before/after linearization)")
     e.set_defaults(func=cmd_evaluate)
+
+    st = sub.add_parser("stability", help="nominal stability, small-gain test and margins of a gain set",
+                        description="Linear analysis of the full dual-axis loop at 5 kHz: closed-loop poles, the small-gain test of eqs. 6.13-6.14 (derived from Fig. 6-12, docs/STABILITY.md) and gain/phase margins per loop.")
+    st.add_argument("--gains", help="JSON file with gains (kp [V/µm], ki [V/µm/tick], beta_f, k_a0, k_a1, beta_f1, sync_kp [V/µm], sync_ki [V/µm/tick], compensation, sync_mode); default: Table 7-1 at 30 Hz")
+    st.add_argument("--params", help="twin parameter file (.toml or .json)")
+    st.add_argument("--sync-mode", choices=("stage2", "both", "off"), default="stage2", help="sync reading when --gains is not given")
+    st.add_argument("--weight", type=_positive, default=0.66, help="uncertainty weight W [V/V], on the thesis's observer scale (ψ = 0.66); default 0.66")
+    st.add_argument("--thesis-table", action="store_true", help="print the full table for the thesis gains in every reading")
+    st.add_argument("--json", help="write the result as JSON")
+    st.set_defaults(func=cmd_stability)
 
     b = sub.add_parser("bench", help="measure the kernel's speed against the plain-Python reference",
                        description="Closed-loop ticks/s of the kernel and of the plain-Python reference (same process), Preisach samples/s, batched 64-stage ticks/s, peak memory of a 10 s episode [MB].")

@@ -46,3 +46,15 @@ def test_help_names_units(capsys):
     text = capsys.readouterr().out
     for unit in ("µm", "[s]", "Hz", "[V]", "nm", "MB"):
         assert unit in text, unit
+
+
+def test_stability_command(tmp_path, capsys):
+    assert main(["stability", "--json", str(tmp_path / "s.json")]) == 0
+    out = capsys.readouterr().out
+    assert "‖M‖∞" in out and "stable" in out
+    data = json.loads((tmp_path / "s.json").read_text())
+    assert data["stable"] is True and data["hinf"] > 0
+    g = tmp_path / "g.json"
+    g.write_text(json.dumps({"kp": 0.9, "ki": 0.215, "beta_f1": 1.2}))
+    assert main(["stability", "--gains", str(g)]) == 2
+    assert "beta_f1" in capsys.readouterr().err
