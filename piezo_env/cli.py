@@ -74,6 +74,8 @@ def cmd_simulate(a) -> int:
             raise CliError(f"--gains {a.gains}: {e}") from None
     else:
         gains = thesis_gains(row, a.config, a.sync_mode)
+    if a.drive_axis is not None:
+        return _open_loop_axis(a, params, ref)
     sim = Simulator(params)
     t0 = time.perf_counter()
     res = sim.run(ref, gains, seed=a.seed, record=True)
@@ -95,6 +97,71 @@ def cmd_simulate(a) -> int:
 
         print(f"  plot written to {tracking_plot(res, a.plot, f'{ref.name}, {a.config}')}")
     return 1 if m["diverged"] else 0
+
+
+def _open_loop_axis(a, params, ref):
+    """``simulate --drive-axis``: one actuator driven open loop, the other at 0 V (chirps of ch. 5.2)."""
+    from .identify.twin import single_axis
+    from .recording import Recording, write_recording
+    from .simulator import Simulator
+
+    if ref.kind != "voltage":
+        raise CliError("--drive-axis needs a voltage reference (chirp, zigzag, ramp or --kind voltage)")
+    sig = single_axis(Simulator(params), ref, int(a.drive_axis), seed=a.seed)
+    print(f"{ref.name}: {ref.n} ticks open loop, actuator {a.drive_axis} driven, the other at 0 V")
+    if a.out:
+        data = {"t": ref.t, "u0": sig["u0"], "y0": sig["y0_meas"], "u1": sig["u1"], "y1": sig["y1_meas"],
+                "ve0": sig["v_e0"], "ve1": sig["v_e1"], "r": np.zeros(ref.n)}
+        meta = {"format": "piezo-lab-recording/1", "sample_rate_hz": f"{ref.sample_rate_hz:g}", "source": "piezo-lab twin",
+                "amplifier_gain": f"{params['amplifier.gain']:g}", "c_e_uF": f"{params['charge.c_e_uF']:g}", "axes": "2",
+                "reference": ref.name, "driven_axis": str(a.drive_axis), "seed": str(a.seed), "params_digest": params.digest()}
+        print(f"  recording written to {write_recording(Recording(data, meta), a.out, overwrite=a.overwrite)}")
+    return 0
+
+
+def cmd_identify(a) -> int:
+    from .identify import identify
+    from .identify.charge import twin_equivalent_gamma
+    from .identify.common import IdentificationError
+    from .params import TwinParams
+    from .recording import RecordingError, read_recording
+
+    params = _load_params(a.params)
+
+    def rd(path):
+        if path is None:
+            return None
+        try:
+            return read_recording(path, a.mapping)
+        except (RecordingError, OSError) as e:
+            raise CliError(f"{path}: {e}") from None
+
+    chirps = {ax: rd(f) for ax, f in ((0, a.chirp0), (1, a.chirp1)) if f}
+    if not (a.ramp or a.zigzag or chirps):
+        raise CliError("give at least one of --ramp, --zigzag, --chirp0/--chirp1 (recordings in the recording format)")
+    gamma = twin_equivalent_gamma(params) if a.gamma == "twin" else (float(a.gamma) if a.gamma else None)
+    try:
+        out, det = identify(rd(a.ramp), rd(a.zigzag), chirps or None, params=params, gamma_n_per_um=gamma,
+                            return_details=True)
+    except IdentificationError as e:
+        raise CliError(str(e)) from None
+    if "t_em" in det:
+        r = det["t_em"]
+        print(f"T_em (eq. 4.12): roots {np.round(r.roots, 3)} -> {r.t_em:.4f} µC/µm ({r.rule})")
+    for ax, f in det.get("preisach", {}).items():
+        print(f"Preisach (eqs. 5.2-5.6, E(α,α)=0), axis {ax}: loop error {f.loop_error_max_pct:.2f} % of span (max), "
+              f"condition number {f.condition:.0f}, rank {f.rank}")
+    if "linear" in det:
+        for name, pm in det["linear"].paths.items():
+            val = pm.fit_val_pct if pm.fit_val_pct == pm.fit_val_pct else pm.fit_est_pct
+            print(f"{name.upper()} (N4SID order {pm.order}): fit {val:.1f} % (structured form of eqs. 5.20-5.22: "
+                  f"{pm.structured_fit_est_pct:.1f} %), DC gain {pm.dc_gain:.3f} µm/V")
+    new = TwinParams({**params.as_dict(), **out})
+    if a.out:
+        print(f"parameter set written to {new.save(a.out, overwrite=a.overwrite)}")
+    else:
+        print(json.dumps(out, indent=2))
+    return 0
 
 
 def cmd_evaluate(a) -> int:
@@ -199,6 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gains", help="JSON file with gains (kp [V/µm], ki [V/µm/tick], beta_f, k_a0, k_a1, beta_f1, sync_kp [V/µm], sync_ki [V/µm/tick], compensation, sync_mode); overrides --config")
     s.add_argument("--params", help="twin parameter file (.toml or .json); default: the calibrated twin")
     s.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    s.add_argument("--drive-axis", choices=("0", "1"), help="open loop with a voltage reference on this actuator only, the other at 0 V (the identification chirps of ch. 5.2)")
     s.add_argument("--out", help="write the run as a recording (CSV, recording format v1): t [s], u0,u1 [V], y0,y1 [µm], ve0,ve1 [V], r [µm]")
     s.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
     s.add_argument("--json", help="write the metrics (nm, V, counts) as JSON")
@@ -225,6 +293,19 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--thesis-table", action="store_true", help="print the full table for the thesis gains in every reading")
     st.add_argument("--json", help="write the result as JSON")
     st.set_defaults(func=cmd_stability)
+
+    i = sub.add_parser("identify", help="identify twin parameters from recordings (T_em, Preisach, cross-coupled plant)",
+                       description="The thesis's identification on recordings in the recording format: T_em from a slow ramp (eq. 4.12), the E(α,α)=0 polynomial Preisach model from a zigzag (eqs. 5.2-5.6), the 2x2 plant from one-axis chirps by N4SID (eqs. 5.15-5.22). Writes a parameter set the twin loads.")
+    i.add_argument("--ramp", help="slow-ramp recording (u0 [V], y0 [µm], ve0 [V])")
+    i.add_argument("--zigzag", help="zigzag recording with nested reversals (Fig. 5-1)")
+    i.add_argument("--chirp0", help="chirp recording with actuator 0 driven, actuator 1 at 0 V")
+    i.add_argument("--chirp1", help="chirp recording with actuator 1 driven, actuator 0 at 0 V")
+    i.add_argument("--mapping", help="column mapping for foreign files, e.g. 't=time,u0=voltage*0.1,y0=disp'")
+    i.add_argument("--gamma", help="stiffness Γ [N/µm] for eq. 4.12 (default 90.2, ch. 4.3.1), or 'twin' for the value the twin's G implies")
+    i.add_argument("--params", help="known constants (c_e [µF], c_p [µF], amplifier gain) as a parameter file")
+    i.add_argument("--out", help="write the identified parameter set (.toml or .json)")
+    i.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
+    i.set_defaults(func=cmd_identify)
 
     b = sub.add_parser("bench", help="measure the kernel's speed against the plain-Python reference",
                        description="Closed-loop ticks/s of the kernel and of the plain-Python reference (same process), Preisach samples/s, batched 64-stage ticks/s, peak memory of a 10 s episode [MB].")

@@ -153,6 +153,12 @@ def sine_voltage(freq_hz: float, amplitude_v: float = 2.5, n_cycles: int = 4, fs
     return Reference(f"vsine{freq_hz:g}", u, mask, "voltage", fs, float(freq_hz), {"amplitude_v": amplitude_v})
 
 
+def ramp(u_max_v: float = 5.0, rate_v_per_s: float = 5.0, fs: float = FS_DEFAULT) -> Reference:
+    """Slow ramp 0 → u_max → 0 V for the T_em experiment of ch. 4.3.2 (mass and damping negligible)."""
+    u = _ramp_path([0.0, u_max_v, 0.0], rate_v_per_s, fs)
+    return Reference("ramp", u, np.ones(u.size, np.uint8), "voltage", fs, 0.0, {"u_max_v": u_max_v, "rate_v_per_s": rate_v_per_s})
+
+
 def from_array(values, kind: str = "position", mask=None, name: str = "user", fs: float = FS_DEFAULT) -> Reference:
     """Wrap a user array (µm for ``position``, V for ``voltage``); NaN/inf and wrong shapes are rejected."""
     arr = np.asarray(values, dtype=float)
@@ -172,17 +178,19 @@ def from_array(values, kind: str = "position", mask=None, name: str = "user", fs
 
 
 def by_name(name: str, duration_s: float = 0.5) -> Reference:
-    """``stair``, ``sineF`` (F in Hz, e.g. ``sine30``), ``chirp``, ``zigzag``."""
+    """``stair``, ``sineF`` (F in Hz, e.g. ``sine30``), ``chirp``, ``zigzag``, ``ramp``."""
     if name == "stair":
         return stair()
     if name == "chirp":
         return chirp()
     if name == "zigzag":
         return zigzag()
+    if name == "ramp":
+        return ramp()
     if name.startswith("sine"):
         try:
             f = float(name[4:])
         except ValueError:
             raise ReferenceError_(f"reference {name!r}: expected sine<Hz>, e.g. sine30") from None
         return sine(f, duration_s)
-    raise ReferenceError_(f"unknown reference {name!r}; use stair, sine<Hz> (e.g. sine60), chirp or zigzag")
+    raise ReferenceError_(f"unknown reference {name!r}; use stair, sine<Hz> (e.g. sine60), chirp, zigzag or ramp")

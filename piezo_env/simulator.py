@@ -158,12 +158,18 @@ class Simulator:
         return out
 
     # -- running --------------------------------------------------------
-    def run(self, reference: Reference, gains: Gains | GainSchedule, seed: int = 0, record: bool = True) -> Result:
-        """Run one episode of the closed loop (or open loop for a voltage reference)."""
-        return self.run_batch([reference], [gains], [seed], record=record)[0]
+    def run(self, reference: Reference, gains: Gains | GainSchedule, seed: int = 0, record: bool = True,
+            u_ff=None) -> Result:
+        """Run one episode of the closed loop (or open loop for a voltage reference).
+
+        :param u_ff: optional feed-forward command [V] per tick, added to the PI output
+            (e.g. an inverse-hysteresis feed-forward, ``baselines.inverse``).
+        """
+        return self.run_batch([reference], [gains], [seed], record=record,
+                              u_ff=None if u_ff is None else [u_ff])[0]
 
     def run_batch(self, references: Sequence[Reference], gains: Sequence[Gains | GainSchedule],
-                  seeds: Sequence[int], record: bool = False) -> list[Result]:
+                  seeds: Sequence[int], record: bool = False, u_ff=None) -> list[Result]:
         """Run independent stages in one kernel call (all references must have the same length)."""
         n = len(references)
         if not (len(gains) == len(seeds) == n) or n == 0:
@@ -194,6 +200,11 @@ class Simulator:
                     seg_gains[s, j, SYNC_MODE] = SYNC_OFF
             else:
                 r[s] = ref.values
+            if u_ff is not None and u_ff[s] is not None:
+                ff = np.asarray(u_ff[s], dtype=float)
+                if ff.shape != (nt,) or not np.all(np.isfinite(ff)):
+                    raise ValueError(f"u_ff[{s}] must be {nt} finite voltages [V], got shape {ff.shape}")
+                uff[s] += ff
         noise = np.stack([self.noise(nt, sd) for sd in seeds])
         fs, cs, stk, pre, meta, m = self.initial_state(n)
         out = np.zeros((n, nt if record else 1, L.NSIG))

@@ -58,3 +58,21 @@ def test_stability_command(tmp_path, capsys):
     g.write_text(json.dumps({"kp": 0.9, "ki": 0.215, "beta_f1": 1.2}))
     assert main(["stability", "--gains", str(g)]) == 2
     assert "beta_f1" in capsys.readouterr().err
+
+
+def test_simulate_identify_simulate_round_trip(tmp_path, capsys):
+    """Twin recordings → piezo-lab identify → a parameter set the twin loads, close to the truth."""
+    from piezo_env import TwinParams
+
+    d = tmp_path
+    for ref, axis, name in (("ramp", "0", "ramp"), ("zigzag", "0", "zz"), ("chirp", "0", "c0"), ("chirp", "1", "c1")):
+        assert main(["simulate", "--reference", ref, "--drive-axis", axis, "--out", str(d / f"{name}.csv")]) == 0
+    assert main(["identify", "--ramp", str(d / "ramp.csv"), "--zigzag", str(d / "zz.csv"), "--chirp0", str(d / "c0.csv"),
+                 "--chirp1", str(d / "c1.csv"), "--gamma", "twin", "--out", str(d / "id.toml")]) == 0
+    p = TwinParams.load(d / "id.toml")
+    truth = TwinParams()
+    assert p["charge.t_em"] == pytest.approx(truth["charge.t_em"], rel=0.02)
+    assert p["mechanics.g10_ratio"] == pytest.approx(truth["mechanics.g10_ratio"], rel=0.05)
+    assert p["hysteresis.coeffs"][0] == pytest.approx(truth["hysteresis.coeffs"][0], abs=0.02)
+    assert main(["identify"]) == 2
+    assert "at least one" in capsys.readouterr().err
