@@ -18,6 +18,15 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def tracking_plot(result, path: str | Path, title: str = "") -> Path:
     """Reference and both paths (top), errors r − y in nm (bottom)."""
     plt = _plt()
@@ -38,12 +47,7 @@ def tracking_plot(result, path: str | Path, title: str = "") -> Path:
     ax[1].set_xlabel("t [s]")
     ax[1].legend(loc="upper right", fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def linearization_plot(panels, path: str | Path, title: str = "") -> Path:
@@ -64,12 +68,7 @@ def linearization_plot(panels, path: str | Path, title: str = "") -> Path:
         a.set_xlabel("u_ctrl [V]")
     ax[0][0].set_ylabel("u_remain (eq. 6.2, DAQ-referred) [V]")
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def hysteresis_loops_plot(results, path: str | Path, title: str = "", x="u0", y="u_remain0") -> Path:
@@ -83,9 +82,4 @@ def hysteresis_loops_plot(results, path: str | Path, title: str = "", x="u0", y=
     ax.set_ylabel(f"{y} [V]")
     ax.legend(fontsize=8)
     ax.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
