@@ -47,8 +47,8 @@ def test_open_loop_runner_matches_simulator(sim):
     ref = references.zigzag(2.0, 4, 50.0)
     a = sim.run(ref, OPEN, seed=1).signals
     b = open_loop(sim, ref.values, ref.values, seed=1)
-    for k in b:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    for k in b:  # the kernel folds the charge circuit into the mechanics: equal to rounding
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-12, atol=1e-12 * np.max(np.abs(b[k])), err_msg=k)
 
 
 def test_single_axis_leaves_the_other_actuator_at_rest(sim):

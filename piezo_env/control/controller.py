@@ -15,7 +15,7 @@ from ..hysteresis.preisach import preisach_reset, preisach_step
 from .compensator import compensator_step
 from .gains import BETA_F, BETA_F1, COMP_ON, KA0, KA1, KI, KP, SYNC_KI, SYNC_KP, SYNC_MODE
 from .sync import sync_step
-from .tracking import feedback_filter, pi_step
+from .tracking import feedback_filter
 
 # controller state vector
 CS_INTEG, CS_YF, CS_SYNC, CS_F1_0, CS_F1_1, CS_PREV0, CS_PREV1 = range(7)
@@ -43,9 +43,15 @@ def controller_core(y0, y1, r, u_ff, g, st, cstk, cpre, cmeta, kind, coeffs, tab
     :returns: ((u0, u1, u_ctrl, u_cmp0, u_cmp1), new st).
     """
     integ, yf, sync, f1_0, f1_1, prev0, prev1 = st
-    yf = feedback_filter(yf, y0, g[BETA_F])
-    u_pi, integ = pi_step(r - yf, integ, g[KP], g[KI])
-    u_ctrl = u_pi + u_ff
+    # The equations of feedback_filter and pi_step, re-associated so that fewer operations
+    # follow the measurement y0 on the loop's dependency chain (same values up to the last
+    # bits): e = r − (β yf + (1 − β) y0) = (r − β yf) − (1 − β) y0, and
+    # u_ctrl = Kp e + (I + Ki e) + u_ff = (Kp + Ki) e + (I + u_ff).
+    beta = g[BETA_F]
+    e = (r - beta * yf) - (1.0 - beta) * y0
+    u_ctrl = (g[KP] + g[KI]) * e + (integ + u_ff)
+    yf = feedback_filter(yf, y0, beta)
+    integ = integ + g[KI] * e
     c0, c1, sync = sync_step(u_ctrl, y0 - y1, sync, g[SYNC_KP], g[SYNC_KI], int(g[SYNC_MODE]))
     p0 = preisach_step(cstk[0], cpre[0], cmeta[0], c0, kind, coeffs[0], table, u_lo, u_hi, h)
     p1 = preisach_step(cstk[1], cpre[1], cmeta[1], c1, kind, coeffs[1], table, u_lo, u_hi, h)

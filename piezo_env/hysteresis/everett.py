@@ -58,6 +58,8 @@ __all__ = [
     "THESIS_EXPONENTS",
     "everett",
     "everett_poly",
+    "everett_poly_run",
+    "everett_run",
     "everett_table",
     "everett_py",
     "thesis_to_factored",
@@ -129,6 +131,30 @@ def everett_poly(coeffs, alpha, beta):
         + a * b * (coeffs[4] + a * coeffs[7] + b * coeffs[8])
     )
     return (a - b) * s
+
+
+@numba.njit(cache=True, inline="always")
+def everett_poly_run(coeffs, u, other, ascending):
+    """Signed Everett term of the running input ``u`` against the last turning point.
+
+    ``ascending``: ``+P(u, other)``; else ``−P(other, u)``.  Both equal
+    ``(u − other) · S`` with ``S`` of :func:`everett_poly` written as a cubic in ``u``
+    (Horner form, the coefficients from ``other``), so that in a caller's dependency
+    chain through ``u`` only 3 multiply-adds and the final product follow ``u``.  Same
+    polynomial as :func:`everett_poly`; the rounding differs in the last bits.
+    """
+    o = other
+    if ascending:
+        c0 = coeffs[0] + o * (coeffs[2] + o * (coeffs[5] + o * coeffs[9]))
+        c1 = coeffs[1] + o * (coeffs[4] + o * coeffs[8])
+        c2 = coeffs[3] + o * coeffs[7]
+        c3 = coeffs[6]
+    else:
+        c0 = coeffs[0] + o * (coeffs[1] + o * (coeffs[3] + o * coeffs[6]))
+        c1 = coeffs[2] + o * (coeffs[4] + o * coeffs[7])
+        c2 = coeffs[5] + o * coeffs[8]
+        c3 = coeffs[9]
+    return (u - o) * (c0 + u * (c1 + u * (c2 + u * c3)))
 
 
 @numba.njit(cache=True, inline="always")
@@ -226,6 +252,21 @@ def everett(kind, coeffs, table, u_lo, h, alpha, beta):
     # false).  Without it numba releases the array a branch does not use at the top of
     # that branch, and the unpaired incref/decref survive in every caller's hot loop.
     if coeffs.shape[0] + table.shape[0] < 0:
+        r = np.nan
+    return r
+
+
+@numba.njit(cache=True, inline="always")
+def everett_run(kind, coeffs, table, u_lo, h, u, other, ascending):
+    """Signed Everett term of a running input: ``+P(u, other)`` ascending, ``−P(other, u)``
+    descending (POLY: :func:`everett_poly_run`; TABLE: ``±`` :func:`everett_table`)."""
+    if kind == 0:
+        r = everett_poly_run(coeffs, u, other, ascending)
+    elif ascending:
+        r = everett_table(table, u_lo, h, u, other)
+    else:
+        r = -everett_table(table, u_lo, h, other, u)
+    if coeffs.shape[0] + table.shape[0] < 0:  # keep-alive, see :func:`everett`
         r = np.nan
     return r
 

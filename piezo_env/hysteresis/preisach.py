@@ -89,7 +89,7 @@ from numbers import Real
 import numba
 import numpy as np
 
-from .everett import everett, everett_py
+from .everett import everett, everett_py, everett_run
 
 __all__ = [
     "MAXD",
@@ -232,15 +232,9 @@ def preisach_step(stack, prefix, meta, u, kind, coeffs, table, u_lo, u_hi, h):
     stack[d] = u
     meta[0] = d
     meta[1] = direction
-    if direction > 0:
-        hi = u
-        lo = stack[d - 1]
-        sgn = 1.0
-    else:
-        hi = stack[d - 1]
-        lo = u
-        sgn = -1.0
-    out = prefix[d - 1] + sgn * everett(kind, coeffs, table, u_lo, h, hi, lo)
+    # F = prefix + P(u, e) ascending, prefix − P(e, u) descending (e = last turning point),
+    # evaluated as a polynomial in u (the caller's dependency chain runs through u)
+    out = prefix[d - 1] + everett_run(kind, coeffs, table, u_lo, h, u, stack[d - 1], direction > 0)
     if not ok:
         out = np.nan
     return out

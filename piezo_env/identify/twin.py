@@ -66,11 +66,12 @@ def _open_loop_kernel(p, B, A, hkind, hcoef, htable, cmd, noise, fs, stk, pre, m
         u1, _c1 = daq_convert(cmd[k, 1], lsb, daq_range)
         d0, d1 = delay_outputs(fs, u0, u1, delay)
         # plant
-        v_amp0, _hit0, x0, u_h0 = actuator_step(v_amp0, x0, d0, stk[0], pre[0], meta[0], hkind, hcoef[0], htable,
+        v_amp0, _hit0, x0, dh0 = actuator_step(v_amp0, x0, d0, stk[0], pre[0], meta[0], hkind, hcoef[0], htable,
                                                 amp_gain, a_bw, slew, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h00)
-        v_amp1, _hit1, x1, u_h1 = actuator_step(v_amp1, x1, d1, stk[1], pre[1], meta[1], hkind, hcoef[1], htable,
+        v_amp1, _hit1, x1, dh1 = actuator_step(v_amp1, x1, d1, stk[1], pre[1], meta[1], hkind, hcoef[1], htable,
                                                 amp_gain, a_bw, slew, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h01)
-        u_h1 *= hscale1
+        u_h0 = L.REF_GAIN * dh0
+        u_h1 = L.REF_GAIN * dh1 * hscale1
         v_e0, u_p0 = charge_solve(v_amp0, u_h0, y0, c_p2, c_e, t_em2)
         v_e1, u_p1 = charge_solve(v_amp1, u_h1, y1, c_p2, c_e, t_em2)
         up0 = u_p0 * L.INV_REF_GAIN

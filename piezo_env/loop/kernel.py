@@ -16,7 +16,7 @@ from ..control.observer import observe_u_remain
 from ..hysteresis.preisach import preisach_step, relax_step
 from ..plant.amplifier import amplifier_step
 from ..plant.charge import charge_solve
-from ..plant.mechanics import siso_step
+from ..plant.mechanics import siso_fold
 from ..plant.sensing import daq_convert, laser_read
 from .layout import *  # noqa: F403  (index constants)
 
@@ -26,12 +26,13 @@ def actuator_step(v_prev, x_prev, u, stk, pre, meta, hkind, hcoef, htable, amp_g
                   relax_a, hu_lo, hu_hi, hh, h0):
     """Amplifier, input relaxation and Preisach loss of one actuator for the DAQ output u.
 
-    :returns: (v_amp, limit hit, relaxed input x, u_h before actuator 1's output scaling).
+    :returns: (v_amp, limit hit, relaxed input x, Preisach output minus its rest value h0;
+        u_h = REF_GAIN · that, before actuator 1's output scaling).
     """
     v, hit = amplifier_step(v_prev, u, amp_gain, a_bw, slew_step, v_min, v_max)
     x = relax_step(x_prev, v * INV_REF_GAIN, relax_a)
     hv = preisach_step(stk, pre, meta, x, hkind, hcoef, htable, hu_lo, hu_hi, hh)
-    return v, hit, x, REF_GAIN * (hv - h0)
+    return v, hit, x, hv - h0
 
 
 @nb.njit(cache=True, inline="always")
@@ -65,7 +66,7 @@ def delay_outputs(fs, u0, u1, d):
     return o0, o1
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
               fs, cs, stk, pre, meta, m, out, record):
     """Advance one stage from tick k0 to k1 (see :func:`run_batch` for the arguments).
@@ -90,6 +91,14 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
     c00, c10, c01, c11 = path_coefficients(B, A, 0), path_coefficients(B, A, 1), path_coefficients(B, A, 2), \
         path_coefficients(B, A, 3)
     h00, h01 = fs[FS_H0], fs[FS_H0 + 1]
+    # ---- folded constants of the plant's first mechanical state (see the loop) ----
+    k2 = np.divide(1.0, 1.0 + np.divide(c_e, c_p2))
+    kq = INV_REF_GAIN * (1.0 - k2)
+    ky = INV_REF_GAIN * (k2 * np.divide(t_em2 * 0.5, c_p2))
+    kw00, kw10, kw01, kw11 = c00[0] * kq, c10[0] * kq, c01[0] * kq, c11[0] * kq
+    ky00, ky10, ky01, ky11 = c00[0] * ky, c10[0] * ky, c01[0] * ky, c11[0] * ky
+    kh00, kh01 = kw00 * REF_GAIN, kw01 * REF_GAIN
+    kh10, kh11 = kw10 * (REF_GAIN * hscale1), kw11 * (REF_GAIN * hscale1)
     # ---- state ----
     s00 = (fs[FS_MECH + 0], fs[FS_MECH + 1], fs[FS_MECH + 2])    # y0 <- u0
     s10 = (fs[FS_MECH + 3], fs[FS_MECH + 4], fs[FS_MECH + 5])    # y0 <- u1
@@ -112,6 +121,10 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
     g = gain_tuple(seg_gains, seg)
     next_start = seg_start[seg + 1] if seg + 1 < nseg else k1
     stop = k1
+    # views of the Preisach states, made once (not per tick)
+    stk0, pre0, meta0, hcoef0 = stk[0], pre[0], meta[0], hcoef[0]
+    stk1, pre1, meta1, hcoef1 = stk[1], pre[1], meta[1], hcoef[1]
+    cstk, cpre, cmeta = stk[2:4], pre[2:4], meta[2:4]
     for k in range(k0, k1):
         if k >= next_start:
             while seg + 1 < nseg and seg_start[seg + 1] <= k:
@@ -127,40 +140,45 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
             m[M_STOP_TICK] = k
             stop = k
             break
-        rk = r[k]
-        y0m = laser_read(y0, noise[k, N_LASER0], laser_res)
-        y1m = laser_read(y1, noise[k, N_LASER1], laser_res)
-        ve0, h0 = daq_convert(v_e0 + noise[k, N_AI0], lsb, daq_range)
-        ve1, h1 = daq_convert(v_e1 + noise[k, N_AI1], lsb, daq_range)
+        ku = np.uint64(k)  # k >= 0: an unsigned index needs no negative-index wraparound code
+        rk = r[ku]
+        y0m = laser_read(y0, noise[ku, N_LASER0], laser_res)
+        y1m = laser_read(y1, noise[ku, N_LASER1], laser_res)
+        ve0, h0 = daq_convert(v_e0 + noise[ku, N_AI0], lsb, daq_range)
+        ve1, h1 = daq_convert(v_e1 + noise[ku, N_AI1], lsb, daq_range)
         ai_clip += h0 + h1
         # ---- compute ----
-        ctl, cst = controller_core(y0m, y1m, rk, uff[k], g, cst, stk[2:4], pre[2:4], meta[2:4], ckind, ccoef, ctable,
+        ctl, cst = controller_core(y0m, y1m, rk, uff[ku], g, cst, cstk, cpre, cmeta, ckind, ccoef, ctable,
                                    cu_lo, cu_hi, ch)
         # ---- write (DAQmxWriteAnalogF64), then the plant runs until the next clock ----
         u0, c0 = daq_convert(ctl[0], lsb, daq_range)
         u1, c1 = daq_convert(ctl[1], lsb, daq_range)
         ao_clip += c0 + c1
         d0, d1 = delay_outputs(fs, u0, u1, delay)
-        v_amp0, hit0, x0, u_h0 = actuator_step(v_amp0, x0, d0, stk[0], pre[0], meta[0], hkind, hcoef[0], htable,
+        v_amp0, hit0, x0, dh0 = actuator_step(v_amp0, x0, d0, stk0, pre0, meta0, hkind, hcoef0, htable,
                                                amp_gain, a_bw, slew_step, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h00)
-        v_amp1, hit1, x1, u_h1 = actuator_step(v_amp1, x1, d1, stk[1], pre[1], meta[1], hkind, hcoef[1], htable,
+        v_amp1, hit1, x1, dh1 = actuator_step(v_amp1, x1, d1, stk1, pre1, meta1, hkind, hcoef1, htable,
                                                amp_gain, a_bw, slew_step, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h01)
-        u_h1 *= hscale1  # actuator 1's loss relative to actuator 0 (output scaling = Everett scaling)
+        u_h0 = REF_GAIN * dh0
+        u_h1 = REF_GAIN * dh1 * hscale1  # actuator 1's loss relative to actuator 0 (output scaling = Everett scaling)
         v_e0, u_p0 = charge_solve(v_amp0, u_h0, y0, c_p2, c_e, t_em2)
         v_e1, u_p1 = charge_solve(v_amp1, u_h1, y1, c_p2, c_e, t_em2)
         up0 = u_p0 * INV_REF_GAIN
         up1 = u_p1 * INV_REF_GAIN
-        # y0 = G00 ũ0 + G10 ũ1, y1 = G01 ũ0 + G11 ũ1 (eq. 5.14); each path sees its own output
-        s00 = siso_step(s00, c00, up0)
-        s10 = siso_step(s10, c10, up1)
-        s01 = siso_step(s01, c01, up0)
-        s11 = siso_step(s11, c11, up1)
+        # y0 = G00 ũ0 + G10 ũ1, y1 = G01 ũ0 + G11 ũ1 (eq. 5.14); each path sees its own output.
+        # The first state, next tick's output, is on the loop's dependency chain: with the
+        # charge circuit substituted, b1·ũ = kw·v_amp − ky·y − kh·(hv − h0), so only one
+        # multiply and one subtract follow the Preisach output (the other states use ũ).
+        s00 = siso_fold(s00, c00, up0, (kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
+        s10 = siso_fold(s10, c10, up1, (kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
+        s01 = siso_fold(s01, c01, up0, (kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
+        s11 = siso_fold(s11, c11, up1, (kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
         amp_hit += 0.0 + hit0 + hit1
         ticks += 1.0
         if abs(y0) > trav or abs(y1) > trav:
             travel += 1.0
         # ---- metrics on the measured error (what the thesis could compute) ----
-        if mask[k]:
+        if mask[ku]:
             ea = rk - y0m
             eb = rk - y1m
             es = y0m - y1m
@@ -218,6 +236,23 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
 
 
 @nb.njit(cache=True)
+def _run_stage_rec(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
+                   fs, cs, stk, pre, meta, m, out):
+    """:func:`run_stage` compiled with ``record=True``."""
+    return run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
+                     fs, cs, stk, pre, meta, m, out, True)
+
+
+@nb.njit(cache=True)
+def _run_stage_norec(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
+                     fs, cs, stk, pre, meta, m, out):
+    """:func:`run_stage` compiled with ``record=False``: without the recording block
+    (fewer live values in the loop, fewer register spills)."""
+    return run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
+                     fs, cs, stk, pre, meta, m, out, False)
+
+
+@nb.njit(cache=True)
 def run_batch(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
               fs, cs, stk, pre, meta, m, out, record):
     """Advance ``n`` independent stages from tick k0 to k1 in one call.
@@ -247,7 +282,12 @@ def run_batch(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
         if m[s, M_STATUS] != STATUS_OK:
             stop[s] = int(m[s, M_STOP_TICK])
             continue
-        stop[s] = run_stage(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s], uff[s], noise[s],
-                            seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s], pre[s], meta[s], m[s],
-                            out[s], record)
+        if record:
+            stop[s] = _run_stage_rec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s], uff[s],
+                                     noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s], pre[s], meta[s],
+                                     m[s], out[s])
+        else:
+            stop[s] = _run_stage_norec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s],
+                                       uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s], pre[s],
+                                       meta[s], m[s], out[s])
     return stop

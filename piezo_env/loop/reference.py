@@ -152,6 +152,21 @@ def poly_everett(q):
         s = q0 + a * (q10 + a * (q20 + a * q30)) + b * (q01 + b * (q02 + b * q03)) + a * b * (q11 + a * q21 + b * q12)
         return (a - b) * s
 
+    def R(u: float, o: float, ascending: bool) -> float:
+        """+P(u, o) ascending, −P(o, u) descending, as a cubic in u (everett.everett_poly_run)."""
+        if ascending:
+            c0 = q0 + o * (q01 + o * (q02 + o * q03))
+            c1 = q10 + o * (q11 + o * q12)
+            c2 = q20 + o * q21
+            c3 = q30
+        else:
+            c0 = q0 + o * (q10 + o * (q20 + o * q30))
+            c1 = q01 + o * (q11 + o * q21)
+            c2 = q02 + o * q12
+            c3 = q03
+        return (u - o) * (c0 + u * (c1 + u * (c2 + u * c3)))
+
+    P.run = R
     return P
 
 
@@ -197,6 +212,8 @@ class TurningPointPreisach:
 
     def __init__(self, P, u_lo: float, u_hi: float, maxd: int = MAXD):
         self.P = P
+        # signed term of the running input u against the last turning point o
+        self.R = getattr(P, "run", None) or (lambda u, o, asc: P(u, o) if asc else -P(o, u))
         self.u_lo = float(u_lo)
         self.u_hi = float(u_hi)
         self.cap = max(int(maxd), 3) - 1  # most fixed turning points
@@ -231,7 +248,7 @@ class TurningPointPreisach:
             while len(ext) >= 3 and u >= ext[-2]:  # wipe out maxima ≤ u
                 del ext[-2:]
                 del pre[-2:]
-            return pre[-1] + P(u, ext[-1])
+            return pre[-1] + self.R(u, ext[-1], True)
         while len(ext) >= 4 and u <= ext[-2]:  # wipe out minima ≥ u
             del ext[-2:]
             del pre[-2:]
@@ -239,7 +256,7 @@ class TurningPointPreisach:
             ext.pop()
             pre.pop()
             return pre[0]
-        return pre[-1] - P(ext[-1], u)
+        return pre[-1] + self.R(u, ext[-1], False)
 
 
 @dataclass
@@ -309,6 +326,13 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
     delay = int(p["timing.extra_delay_samples"])
     u_lo, u_hi = p["hysteresis.u_lo"], p["hysteresis.u_hi"]
     paths = [_path(p, name) for name in ("g00", "g10", "g01", "g11")]   # y0←u0, y0←u1, y1←u0, y1←u1
+    # first mechanical state: b1·ũ = b1·(v − u_h − V_e)/REF_GAIN = (b1·k_q)·(v − u_h) − (b1·k_y)·y
+    k_2 = 1.0 / (1.0 + c_e / c_p2)
+    k_q = INV_REF_GAIN * (1.0 - k_2)
+    k_y = INV_REF_GAIN * (k_2 * (t_em2 * 0.5 / c_p2))
+    h_scale1 = float(p["hysteresis.scale_1"])
+    folded = [(b[0] * k_q, b[0] * k_y, b[0] * k_q * (REF_GAIN if j % 2 == 0 else REF_GAIN * h_scale1))
+              for j, b in enumerate(paths)]   # (kw, ky, kh) per path
 
     # ---- hysteresis operators ----
     # both actuators share one Everett function; actuator 1's loss is scaled at the output
@@ -379,10 +403,12 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         acc[L.M_AI_CLIP] += hit0 + hit1
 
         # 2. compute
+        # yf = β_F yf + (1 − β_F) y0m;  e = r − yf;  I = I + Ki·e;  u_ctrl = Kp·e + I + u_ff,
+        # in the kernel's operation order (controller_core)
+        e = (r - beta_f * yf) - (1.0 - beta_f) * y0m
+        u_ctrl = (kp + ki) * e + (integ + uff_arr[k])
         yf = beta_f * yf + (1.0 - beta_f) * y0m
-        e = r - yf
         integ = integ + ki * e
-        u_ctrl = (kp * e + integ) + uff_arr[k]
         dy = y0m - y1m
         if mode == "stage2" or mode == "both":
             sync_i = sync_i + di * dy
@@ -413,6 +439,7 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         # 4. plant: amplifier, relaxation, Preisach loss, charge circuit, mechanics
         hits = 0.0
         u_h = [0.0, 0.0]
+        dh = [0.0, 0.0]
         y_true = (y0, y1)
         for i in range(2):
             v_prev = v_amp[i]
@@ -431,7 +458,8 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
             hits += hit                                       # at most one hit per actuator and tick
             v_amp[i] = v
             x_rel[i] = x_rel[i] + a_relax * (v * INV_REF_GAIN - x_rel[i])
-            u_h[i] = REF_GAIN * (plant[i].step(x_rel[i]) - H0[i])
+            dh[i] = plant[i].step(x_rel[i]) - H0[i]
+            u_h[i] = REF_GAIN * dh[i]
             if i == 1:
                 u_h[i] *= h_scale[1]
             v_e[i] = (v - u_h[i] + t_em2 * 0.5 * y_true[i] / c_p2) * (1.0 / (1.0 + c_e / c_p2))
@@ -439,9 +467,11 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         ut = (u_p[0] * INV_REF_GAIN, u_p[1] * INV_REF_GAIN)
         for j, (b1, b2, b3, a1, a2, a3) in enumerate(paths):
             s = mech[j]
-            u = ut[j % 2]          # paths g00, g01 see ũ0; g10, g11 see ũ1
+            i = j % 2              # paths g00, g01 see ũ0; g10, g11 see ũ1
+            u = ut[i]
             y = s[0]
-            s[0] = b1 * u - a1 * y + s[1]
+            kw, kyj, k_h = folded[j]  # b1·ũ with the charge circuit substituted (kernel's order)
+            s[0] = (kw * v_amp[i] + ((s[1] - a1 * y) - kyj * y_true[i])) - k_h * dh[i]
             s[1] = b2 * u - a2 * y + s[2]
             s[2] = b3 * u - a3 * y
         acc[L.M_AMP_HIT] += hits

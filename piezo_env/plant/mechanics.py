@@ -79,3 +79,11 @@ def siso_step(s, c, u):
     """
     y = s[0]
     return (c[0] * u - c[3] * y + s[1], c[1] * u - c[4] * y + s[2], c[2] * u - c[5] * y)
+
+
+@nb.njit(cache=True, inline="always")
+def siso_fold(s, c, u, s0):
+    """:func:`siso_step` with the new first state ``s0`` computed by the caller (the
+    kernel folds the charge circuit's constants into it, see ``loop/kernel.py``)."""
+    y = s[0]
+    return (s0, c[1] * u - c[4] * y + s[2], c[2] * u - c[5] * y)

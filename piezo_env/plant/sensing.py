@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numba as nb
 import numpy as np
 
@@ -15,6 +17,28 @@ def daq_lsb(bits: int, range_v: float) -> float:
 # "/" raises ZeroDivisionError in numba): both keep numba from adding reference counting
 # to every call, which measured 4x slower.
 
+_ROUND_MAGIC = 6755399441055744.0  # 1.5 · 2^52
+_ROUND_LIMIT = 2251799813685248.0  # 2^51
+
+
+@nb.njit(cache=True, inline="always")
+def round_half_even(t):
+    """``np.rint(t)`` bit for bit, in two additions instead of ``roundsd``.
+
+    For ``|t| < 2^51``, ``t + 1.5·2^52`` lies in [2^52, 2^53), where the spacing of doubles
+    is 1, so the addition itself rounds to the nearest integer, ties to even (1.5·2^52
+    is even), and subtracting the constant again is exact.  ``copysign`` restores the
+    sign of a zero result (``rint(−0.3) = −0.0``).  Larger magnitudes, ±inf and NaN take
+    ``np.rint`` (a branch that the converters' bounded inputs never take).  Measured here: rint
+    ≈ 2.8 ns of latency, the two additions ≈ 1.2 ns.
+    """
+    if abs(t) < _ROUND_LIMIT:
+        r = math.copysign((t + _ROUND_MAGIC) - _ROUND_MAGIC, t)
+    else:
+        r = np.rint(t)
+    return r
+
+
 @nb.njit(cache=True, inline="always")
 def quantize(x, lsb):
     """Round to the nearest multiple of ``lsb`` (mid-tread converter, ties to even).
@@ -25,7 +49,7 @@ def quantize(x, lsb):
     by at most an ulp, which changes the rounded code only within an ulp of a tie.
     The plain-Python reference uses the same arithmetic.
     """
-    return np.rint(x * np.divide(1.0, lsb)) * lsb
+    return round_half_even(x * np.divide(1.0, lsb)) * lsb
 
 
 @nb.njit(cache=True, inline="always")
