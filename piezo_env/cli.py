@@ -52,7 +52,6 @@ def _nearest_row(freq_hz: float) -> str:
 def cmd_simulate(a) -> int:
     from baselines.thesis import thesis_gains
     from . import references
-    from .control.gains import Gains
     from .recording import write_recording_csv
     from .simulator import Simulator
 
@@ -68,10 +67,7 @@ def cmd_simulate(a) -> int:
         ref = references.by_name(a.reference, a.duration)
         row = a.reference if a.reference == "stair" else (_nearest_row(ref.freq_hz) if ref.freq_hz else "sine30")
     if a.gains:
-        try:
-            gains = Gains.from_dict(json.loads(Path(a.gains).read_text()))
-        except (OSError, json.JSONDecodeError) as e:
-            raise CliError(f"--gains {a.gains}: {e}") from None
+        gains = _load_gains(a.gains)
     else:
         gains = thesis_gains(row, a.config, a.sync_mode)
     if a.drive_axis is not None:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from piezo_env import GainError, GainSchedule, Gains, Simulator, TwinParams, references
+from piezo_env import GainError, GainSchedule, Gains, Simulator, references
 from piezo_env.loop.stepper import ControllerStepper
 from piezo_env.references import ReferenceError_
 

@@ -9,7 +9,6 @@ hysteresis linearization of each axis adds u_cmp = F1(K_A · Prsh_diff(c)).
 from __future__ import annotations
 
 import numba as nb
-import numpy as np
 
 from ..hysteresis.preisach import preisach_reset, preisach_step
 from .compensator import compensator_step

@@ -295,7 +295,6 @@ def fit_preisach(u=None, y_um=None, v_e=None, *, u_h=None, t_em: float = 4.95, c
             f"the zigzag has {distinct.size} distinct reversal maxima ({list(np.round(distinct, 4))} V); the "
             f"10-coefficient constrained polynomial (eq. 5.1 with P(α,α)=0) needs at least {need} with rows = "
             f"{rows!r}: use references.zigzag with n_levels >= {need} (the thesis's Fig. 5-1 has ~10)")
-    a_list, b_list = [alpha], [beta]
     lo = float(min(alpha.min(), beta.min()))
     hi = float(max(alpha.max(), beta.max()))
     if rows == "thesis+envelope":
