@@ -106,12 +106,8 @@ def _open_loop_axis(a, params, ref):
     sig = single_axis(Simulator(params), ref, int(a.drive_axis), seed=a.seed)
     print(f"{ref.name}: {ref.n} ticks open loop, actuator {a.drive_axis} driven, the other at 0 V")
     if a.out:
-        data = {"t": ref.t, "u0": sig["u0"], "y0": sig["y0_meas"], "u1": sig["u1"], "y1": sig["y1_meas"],
-                "ve0": sig["v_e0"], "ve1": sig["v_e1"], "r": np.zeros(ref.n)}
-        meta = {"format": "piezo-lab-recording/1", "sample_rate_hz": f"{ref.sample_rate_hz:g}", "source": "piezo-lab twin",
-                "amplifier_gain": f"{params['amplifier.gain']:g}", "c_e_uF": f"{params['charge.c_e_uF']:g}", "axes": "2",
-                "reference": ref.name, "driven_axis": str(a.drive_axis), "seed": str(a.seed), "params_digest": params.digest()}
-        print(f"  recording written to {write_recording(Recording(data, meta), a.out, overwrite=a.overwrite)}")
+        rec = Recording.from_signals(sig, ref, a.seed, params=params, extra_meta={"driven_axis": a.drive_axis})
+        print(f"  recording written to {write_recording(rec, a.out, overwrite=a.overwrite)}")
     return 0
 
 

@@ -167,18 +167,30 @@ class Recording:
         """
         if result.signals is None:
             raise ValueError("the run was not recorded (record=False); nothing to write")
-        s = result.signals
-        fs = result.reference.sample_rate_hz
-        data = {"t": result.t, "u0": s["u0"], "y0": s["y0_meas"], "u1": s["u1"], "y1": s["y1_meas"],
-                "ve0": s["v_e0"], "ve1": s["v_e1"], "r": s["r"]}
+        return cls.from_signals(result.signals, result.reference, result.seed, params=params, source=source,
+                                notes=notes)
+
+    @classmethod
+    def from_signals(cls, signals, reference, seed: int, *, params=None, source: str = "piezo-lab twin",
+                     notes: str = "", extra_meta: dict | None = None) -> "Recording":
+        """Twin signals (the names of :data:`piezo_env.loop.layout.SIGNALS`) as a two-axis recording.
+
+        Serves :meth:`from_result` and the open-loop per-axis runs of ``identify.twin``
+        (which have no ``r``: it is written as 0).
+        """
+        s = signals
+        fs = reference.sample_rate_hz
+        data = {"t": reference.t, "u0": s["u0"], "y0": s["y0_meas"], "u1": s["u1"], "y1": s["y1_meas"],
+                "ve0": s["v_e0"], "ve1": s["v_e1"], "r": s["r"] if "r" in s else np.zeros(reference.n)}
         meta = {"format": FORMAT, "sample_rate_hz": f"{fs:g}", "source": source,
                 "amplifier_gain": f"{params['amplifier.gain'] if params else 10:g}",
                 "c_e_uF": f"{params['charge.c_e_uF'] if params else 84:g}", "axes": "2",
-                "reference": str(result.reference.name), "seed": str(result.seed)}
+                "reference": str(reference.name), "seed": str(seed)}
         if params is not None:
             meta["params_digest"] = params.digest()
         if notes:
             meta["notes"] = notes
+        meta.update({k: str(v) for k, v in (extra_meta or {}).items()})
         return cls(data, meta)
 
 
