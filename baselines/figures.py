@@ -10,7 +10,6 @@ from piezo_env import Simulator, references
 from piezo_env.control.gains import Gains
 from piezo_env.plots import hysteresis_loops_plot, linearization_plot, tracking_plot
 
-from .reproduce import make_reference
 from .thesis import REFERENCES, TABLE_7_1, thesis_gains
 
 
@@ -18,10 +17,11 @@ def thesis_figures(params, out_dir, seed: int = 0, duration_s: float = 1.0, sync
     """Write the reproduction's PNGs into ``out_dir`` and return their paths."""
     out = Path(out_dir)
     sim = Simulator(params)
-    full = Simulator(params, controller_coeffs=sim.controller_coeffs + [[sim.plant_coeffs[0, 0]], [sim.plant_coeffs[0, 0] * sim.params['hysteresis.scale_1']]] * np.eye(10)[0])  # compensator model with the reversible part
+    q = sim.plant_coeffs[0]  # compensator model with the reversible part q00 kept (the non-default)
+    full = Simulator(params, controller_coeffs=np.stack([q, q * sim.params["hysteresis.scale_1"]]))
     paths = []
     for ref_name in REFERENCES:
-        ref = make_reference(ref_name, min(duration_s, 0.5) if ref_name != "stair" else duration_s)
+        ref = references.by_name(ref_name, min(duration_s, 0.5))  # the stair ignores the duration
         for cfg in ("lin", "lin_sync"):
             res = sim.run(ref, thesis_gains(ref_name, cfg, sync_mode), seed=seed)
             paths.append(tracking_plot(res, out / f"tracking_{ref_name}_{cfg}.png", f"{ref_name}, {cfg} (Table 7-1 gains)"))

@@ -15,15 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from piezo_env import Simulator, TwinParams, references
-from piezo_env.references import Reference
 
 from .thesis import CONFIGS, REFERENCES, THESIS_RESULTS, thesis_gains
-
-
-def make_reference(name: str, duration_s: float) -> Reference:
-    if name == "stair":
-        return references.stair()
-    return references.sine(float(name[4:]), duration_s)
 
 
 def reproduce(params: TwinParams | None = None, seeds=(0, 1, 2), duration_s: float = 1.0,
@@ -35,7 +28,7 @@ def reproduce(params: TwinParams | None = None, seeds=(0, 1, 2), duration_s: flo
     sim = Simulator(params)
     results = []
     for ref_name in REFERENCES:
-        ref = make_reference(ref_name, duration_s)
+        ref = references.by_name(ref_name, duration_s)
         for cfg in CONFIGS:
             g = thesis_gains(ref_name, cfg, sync_mode)
             runs = sim.run_batch([ref] * len(seeds), [g] * len(seeds), list(seeds), record=False)

@@ -199,7 +199,7 @@ _REF_CACHE: dict = {}
 def make_reference(name: str, duration_s: float):
     key = (name, duration_s)
     if key not in _REF_CACHE:
-        _REF_CACHE[key] = references.stair() if name == "stair" else references.sine(float(name[4:]), duration_s)
+        _REF_CACHE[key] = references.by_name(name, duration_s)
     return _REF_CACHE[key]
 
 
