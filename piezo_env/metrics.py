@@ -65,7 +65,3 @@ def summarize(m: np.ndarray) -> dict:
         "stop_tick": int(m[M_STOP_TICK]) if m[M_STATUS] != STATUS_OK else None,
     }
 
-
-def std_nm(x_um: np.ndarray) -> float:
-    """Standard deviation of a µm signal, in nm (for recorded arrays)."""
-    return float(1e3 * np.std(x_um))

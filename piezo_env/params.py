@@ -17,7 +17,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -289,11 +289,3 @@ def _flatten(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
             flat[key] = v
     return flat
 
-
-def describe(names: Iterable[str] | None = None) -> str:
-    """A Markdown table of the parameters (name, default, unit, source)."""
-    rows = ["| parameter | default | unit | source |", "|---|---|---|---|"]
-    for s in SPECS:
-        if names is None or s.name in names:
-            rows.append(f"| `{s.name}` | {s.default} | {s.unit} | {s.source} |")
-    return "\n".join(rows)
