@@ -305,7 +305,26 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="short runs (smoke test), numbers less precise")
     b.add_argument("--no-fail", action="store_true", help="exit 0 even if a speed target is missed")
     b.set_defaults(func=cmd_bench)
+    for modname in EXTENSIONS:
+        _register_extension(modname, sub)
     return ap
+
+
+#: subcommands that live beside their code; each module has ``register(sub)`` that adds its
+#: parsers (importing nothing heavy: the commands import their dependencies when they run).
+EXTENSIONS = ("tuners.cli", "tuners.rl_cli", "piezo_env.hardware.cli", "piezo_env.diagnosis.cli")
+
+
+def _register_extension(modname: str, sub) -> None:
+    import importlib
+
+    try:
+        mod = importlib.import_module(modname)
+    except ModuleNotFoundError as e:
+        if e.name is not None and modname.startswith(e.name):
+            return  # that part of the lab is not installed in this checkout
+        raise
+    mod.register(sub)
 
 
 def main(argv=None) -> int:
