@@ -157,8 +157,12 @@ def cmd_identify(a) -> int:
 
 
 def cmd_evaluate(a) -> int:
+    from baselines.methods import BASELINES
+
+    if a.baseline != "all" and a.baseline not in BASELINES:
+        raise CliError(f"--baseline {a.baseline!r}: unknown; use one of {', '.join(BASELINES)} or all")
     if a.baseline != "thesis":
-        raise CliError(f"--baseline {a.baseline!r}: only 'thesis' exists so far (the other baselines come with issue 3)")
+        return _evaluate_baselines(a)
     from baselines.reproduce import format_table, reproduce, write_json
 
     params = _load_params(a.params)
@@ -180,6 +184,41 @@ def cmd_evaluate(a) -> int:
         from baselines.figures import thesis_figures
 
         for p in thesis_figures(params, a.plots, seed=a.seeds[0], duration_s=a.duration, sync_mode=a.sync_mode):
+            print(f"plot: {p}")
+    return 0
+
+
+def _evaluate_baselines(a) -> int:
+    from baselines.evaluate import (comparison_plot, evaluate_all, evaluate_baseline, format_baseline,
+                                    format_comparison, tracking_plots)
+    from baselines.reproduce import write_json
+
+    params = _load_params(a.params)
+    t0 = time.perf_counter()
+
+    def progress(entry):
+        print(f"  {entry['baseline']:22s} {entry['reference']:8s} std B {entry['error_std_nm']['b']:8.1f} nm",
+              file=sys.stderr, flush=True)
+
+    if a.baseline == "all":
+        report = evaluate_all(params, a.seeds, a.duration, progress=progress)
+        for rep in report["methods"].values():
+            print(format_baseline(rep) + "\n")
+        print(format_comparison(report))
+        names = list(report["methods"])
+    else:
+        report = evaluate_baseline(a.baseline, params, a.seeds, a.duration, progress=progress)
+        print(format_baseline(report))
+        names = [a.baseline] if a.baseline == "thesis" else ["thesis", a.baseline]
+    wall = time.perf_counter() - t0
+    print(f"\n{len(a.seeds)} seed(s), {a.duration:g} s per sine, {wall:.1f} s wall")
+    if a.json:
+        report["wall_s"] = wall
+        print(f"JSON written to {write_json(report, a.json)}")
+    if a.plots:
+        if a.baseline == "all":
+            print(f"plot: {comparison_plot(report, Path(a.plots) / 'baselines_std.png')}")
+        for p in tracking_plots(names, params, a.plots):
             print(f"plot: {p}")
     return 0
 
@@ -267,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="reproduce the thesis's chapter 7 on the twin",
                        description="Run the thesis configurations (none, lin, lin_sync) at the stair and 30/60/100 Hz with Table 7-1 gains and compare with Tables 7-2…7-13 (edge path B; errors in nm).")
-    e.add_argument("--baseline", default="thesis", help="controller to evaluate (default thesis)")
+    e.add_argument("--baseline", default="thesis", help="controller to evaluate: thesis (the full chapter-7 reproduction, default), plain_pi, simple_linearization (Wu et al.), inverse_preisach (inverse-Preisach feed-forward), master_slave, charge_feedback (Chen et al.), or all (every baseline side by side with the thesis's comparison figures 7-23/24, 7-29/30, 7-35/36); docs/BASELINES.md")
     e.add_argument("--params", help="twin parameter file (.toml or .json)")
     e.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="noise seeds, comma separated; metrics are averaged (default 0,1,2)")
     e.add_argument("--duration", type=_positive, default=1.0, help="length of each sine run [s] (the first 0.1 s are not scored; default 1.0)")

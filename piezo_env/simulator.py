@@ -68,6 +68,10 @@ class Simulator:
     """The twin of the dual-actuator stage with the thesis controller.
 
     :param params: twin parameters (defaults: the calibrated twin).
+    :param charge_feedback: ``None`` (the thesis: the controller reads the laser) or
+        ``(K0, C0, K1, C1)``: the controller reads ``K_i·V_e,i + C_i`` [µm] from the charge
+        capacitor instead (charge feedback, Chen et al.; ``baselines.charge_feedback``). The
+        metrics still score the laser, the true position.
     :param controller_coeffs: Everett coefficients float[2, 10] of the controller's Preisach
         model per axis. Default: the hysteretic part of the twin's own rate-independent
         loss, i.e. its coefficients with the reversible term q00 set to 0. The compensator
@@ -76,8 +80,16 @@ class Simulator:
         belongs to ψ (docs/MODEL.md, "Compensator model").
     """
 
-    def __init__(self, params: TwinParams | None = None, controller_coeffs: np.ndarray | None = None):
+    def __init__(self, params: TwinParams | None = None, controller_coeffs: np.ndarray | None = None,
+                 charge_feedback=None):
         self.params = params if params is not None else TwinParams()
+        if charge_feedback is not None:
+            cf = np.asarray(charge_feedback, dtype=float)
+            if cf.shape != (4,) or not np.all(np.isfinite(cf)) or cf[0] == 0.0 or cf[2] == 0.0:
+                raise ValueError("charge_feedback must be four finite numbers (K0 [µm/V], C0 [µm], K1 [µm/V], C1 [µm]) "
+                                 f"with K0, K1 != 0, got {charge_feedback!r}")
+            charge_feedback = tuple(float(x) for x in cf)
+        self.charge_feedback = charge_feedback
         p = self.params
         self.ts = p.ts
         self.B, self.A = plant_coefficients(p)
@@ -130,6 +142,9 @@ class Simulator:
         P[L.P_OBS_CP], P[L.P_OBS_CE], P[L.P_OBS_TEM] = p["charge.c_p_uF"], p["charge.c_e_uF"], p["charge.t_em"]
         P[L.P_CKIND] = KIND_POLY
         P[L.P_CU_LO], P[L.P_CU_HI], P[L.P_CH] = self.u_lo, self.u_hi, 1.0
+        if self.charge_feedback is not None:
+            P[L.P_FB_CHARGE] = 1.0
+            P[L.P_FB_K0], P[L.P_FB_C0], P[L.P_FB_K1], P[L.P_FB_C1] = self.charge_feedback
         return P
 
     def initial_state(self, n: int):

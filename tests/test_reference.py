@@ -58,7 +58,15 @@ CASES = {
     "low_gain_no_sync": (None, SINE30, Gains(kp=0.3, ki=0.05, sync_mode="off")),
     "table_hysteresis": ({"hysteresis.kind": "table"}, SINE30, THESIS),
     "open_loop_chirp": (None, references.chirp(), THESIS),
+    "master_slave": (None, SINE30, dataclasses.replace(THESIS, sync_kp=0.3, sync_ki=0.3, sync_mode="master_slave")),
 }
+
+
+def test_charge_feedback_kernel_matches_reference():
+    """The controller reads K·V_e + C instead of the laser (Chen et al.'s charge feedback)."""
+    sim = Simulator(charge_feedback=(5.8, -0.01, 6.0, 0.01))
+    _assert_agree(sim, SINE30, Gains(compensation=False, sync_mode="off"))
+    _assert_agree(sim, SINE30, THESIS, seed=3, n=600)
 
 
 @pytest.mark.parametrize("case", list(CASES))

@@ -2,7 +2,8 @@
 the per-tick stepper (the hardware path): both call :func:`controller_tick`.
 
 Order inside the tick: feedback filter F on y0, outer PI on r − F y0 → u_ctrl (the
-master command), cross-coupled PI on Δy = y0 − y1 → per-axis commands c0, c1, then the
+master command), cross-coupled PI on Δy = y0 − y1 → per-axis commands c0, c1 (or the
+master-slave law, :mod:`.sync`), then the
 hysteresis linearization of each axis adds u_cmp = F1(K_A · Prsh_diff(c)).
 """
 

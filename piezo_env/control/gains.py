@@ -17,8 +17,8 @@ import numpy as np
 KP, KI, BETA_F, KA0, KA1, BETA_F1, SYNC_KP, SYNC_KI, COMP_ON, SYNC_MODE = range(10)
 NG = 10
 
-SYNC_OFF, SYNC_STAGE2, SYNC_BOTH = 0, 1, 2
-SYNC_MODES = {"off": SYNC_OFF, "stage2": SYNC_STAGE2, "both": SYNC_BOTH}
+SYNC_OFF, SYNC_STAGE2, SYNC_BOTH, SYNC_MASTER_SLAVE = 0, 1, 2, 3
+SYNC_MODES = {"off": SYNC_OFF, "stage2": SYNC_STAGE2, "both": SYNC_BOTH, "master_slave": SYNC_MASTER_SLAVE}
 
 
 class GainError(ValueError):
@@ -38,8 +38,10 @@ class Gains:
     :param sync_kp: cross-coupled PI Dp [V/µm] (eq. 6.8).
     :param sync_ki: cross-coupled PI Di [V/µm per tick].
     :param compensation: hysteresis linearization on (True) or off.
-    :param sync_mode: "off", "stage2" (Fig. 6-9: D·Δy added to stage 2 only) or
-        "both" (eq. 6.13: −D·Δy on axis 0, +D·Δy on axis 1).
+    :param sync_mode: "off", "stage2" (Fig. 6-9: D·Δy added to stage 2 only),
+        "both" (eq. 6.13: −D·Δy on axis 0, +D·Δy on axis 1) or "master_slave" (the
+        classical alternative of ch. 1.2: axis 1 gets no master command, only D·Δy, so
+        (Dp, Di) act as the slave's own PI on y0 − y1; ``baselines.master_slave``).
     """
 
     kp: float = 0.9

@@ -87,6 +87,8 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
     obs_cp, obs_ce, obs_tem = p[P_OBS_CP], p[P_OBS_CE], p[P_OBS_TEM]
     cu_lo, cu_hi, ch = p[P_CU_LO], p[P_CU_HI], p[P_CH]
     ckind = int(p[P_CKIND])
+    fb_charge = p[P_FB_CHARGE] != 0.0
+    fb_k0, fb_c0, fb_k1, fb_c1 = p[P_FB_K0], p[P_FB_C0], p[P_FB_K1], p[P_FB_C1]
     delay = int(p[P_DELAY])
     c00, c10, c01, c11 = path_coefficients(B, A, 0), path_coefficients(B, A, 1), path_coefficients(B, A, 2), \
         path_coefficients(B, A, 3)
@@ -147,8 +149,12 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
         ve0, h0 = daq_convert(v_e0 + noise[ku, N_AI0], lsb, daq_range)
         ve1, h1 = daq_convert(v_e1 + noise[ku, N_AI1], lsb, daq_range)
         ai_clip += h0 + h1
-        # ---- compute ----
-        ctl, cst = controller_core(y0m, y1m, rk, uff[ku], g, cst, cstk, cpre, cmeta, ckind, ccoef, ctable,
+        # ---- compute (charge feedback: the controller sees K·V_e + C instead of the laser) ----
+        yc0, yc1 = y0m, y1m
+        if fb_charge:
+            yc0 = fb_k0 * ve0 + fb_c0
+            yc1 = fb_k1 * ve1 + fb_c1
+        ctl, cst = controller_core(yc0, yc1, rk, uff[ku], g, cst, cstk, cpre, cmeta, ckind, ccoef, ctable,
                                    cu_lo, cu_hi, ch)
         # ---- write (DAQmxWriteAnalogF64), then the plant runs until the next clock ----
         u0, c0 = daq_convert(ctl[0], lsb, daq_range)

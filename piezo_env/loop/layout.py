@@ -3,8 +3,11 @@
 # ---- stage parameter vector P (float64[NP]) ----
 (P_AMP_GAIN, P_VMIN, P_VMAX, P_ABW, P_SLEW_STEP, P_CP2, P_CE, P_TEM2, P_RELAX_A, P_HSCALE1,
  P_HKIND, P_HU_LO, P_HU_HI, P_HH, P_DAQ_LSB, P_DAQ_RANGE, P_LASER_RES, P_TRAVEL, P_DELAY,
- P_OBS_CP, P_OBS_CE, P_OBS_TEM, P_CKIND, P_CU_LO, P_CU_HI, P_CH) = range(26)
-NP = 26
+ P_OBS_CP, P_OBS_CE, P_OBS_TEM, P_CKIND, P_CU_LO, P_CU_HI, P_CH,
+ P_FB_CHARGE, P_FB_K0, P_FB_C0, P_FB_K1, P_FB_C1) = range(31)
+NP = 31
+#: P_FB_CHARGE = 1: the controller is fed the charge estimate y_i = K_i·V_e,i + C_i [µm]
+#: instead of the laser (charge feedback, Chen et al.; baselines/charge_feedback.py)
 
 #: the loop refers piezo-side volts to the DAQ side by the nominal amplifier gain (docs/MODEL.md)
 REF_GAIN = 10.0

@@ -52,6 +52,8 @@ One tick k (Fig. 2-15: read, compute, write, then the plant runs to the next clo
            sync off:    c0 = c1 = u_ctrl
            sync stage2: D = D + Di·Δy ;  c0 = u_ctrl,  c1 = u_ctrl + (Dp·Δy + D)
            sync both:   D = D + Di·Δy ;  c0 = u_ctrl − (Dp·Δy + D),  c1 = u_ctrl + (Dp·Δy + D)
+           master-slave: D = D + Di·Δy ; c0 = u_ctrl,  c1 = Dp·Δy + D
+           (with charge feedback, y0m and y1m here are K_i·V_e,i + C_i instead of the laser)
            p_i   = Prsh_i(c_i)                                       controller's Preisach model
            f1_i  = β1 f1_i + (1 − β1)·K_Ai·(p_i − p_i,prev) ;  p_i,prev = p_i
            u_cmp,i = on · f1_i ;  u_i = c_i + u_cmp,i                 on = 1 if compensation
@@ -325,6 +327,7 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
     travel = p["mechanics.travel_um"]
     delay = int(p["timing.extra_delay_samples"])
     u_lo, u_hi = p["hysteresis.u_lo"], p["hysteresis.u_hi"]
+    fb = sim.charge_feedback   # None (laser feedback) or (K0, C0, K1, C1): y_i = K_i·V_e,i + C_i
     paths = [_path(p, name) for name in ("g00", "g10", "g01", "g11")]   # y0←u0, y0←u1, y1←u0, y1←u1
     # first mechanical state: b1·ũ = b1·(v − u_h − V_e)/REF_GAIN = (b1·k_q)·(v − u_h) − (b1·k_y)·y
     k_2 = 1.0 / (1.0 + c_e / c_p2)
@@ -405,15 +408,19 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         # 2. compute
         # yf = β_F yf + (1 − β_F) y0m;  e = r − yf;  I = I + Ki·e;  u_ctrl = Kp·e + I + u_ff,
         # in the kernel's operation order (controller_core)
-        e = (r - beta_f * yf) - (1.0 - beta_f) * y0m
+        yc0, yc1 = (y0m, y1m) if fb is None else (fb[0] * ve0 + fb[1], fb[2] * ve1 + fb[3])
+        e = (r - beta_f * yf) - (1.0 - beta_f) * yc0
         u_ctrl = (kp + ki) * e + (integ + uff_arr[k])
-        yf = beta_f * yf + (1.0 - beta_f) * y0m
+        yf = beta_f * yf + (1.0 - beta_f) * yc0
         integ = integ + ki * e
-        dy = y0m - y1m
+        dy = yc0 - yc1
         if mode == "stage2" or mode == "both":
             sync_i = sync_i + di * dy
             d = dp * dy + sync_i
             c = (u_ctrl - d, u_ctrl + d) if mode == "both" else (u_ctrl, u_ctrl + d)
+        elif mode == "master_slave":
+            sync_i = sync_i + di * dy
+            c = (u_ctrl, dp * dy + sync_i)
         else:
             c = (u_ctrl, u_ctrl)
         u_cmd = [0.0, 0.0]
