@@ -128,9 +128,12 @@ def cmd_identify(a) -> int:
         except (RecordingError, OSError) as e:
             raise CliError(f"{path}: {e}") from None
 
+    if a.loop:
+        return _identify_loop(a)
     chirps = {ax: rd(f) for ax, f in ((0, a.chirp0), (1, a.chirp1)) if f}
     if not (a.ramp or a.zigzag or chirps):
-        raise CliError("give at least one of --ramp, --zigzag, --chirp0/--chirp1 (recordings in the recording format)")
+        raise CliError("give at least one of --ramp, --zigzag, --chirp0/--chirp1 (recordings in the recording format), "
+                       "or --loop for a displacement-only recording")
     gamma = twin_equivalent_gamma(params) if a.gamma == "twin" else (float(a.gamma) if a.gamma else None)
     try:
         out, det = identify(rd(a.ramp), rd(a.zigzag), chirps or None, params=params, gamma_n_per_um=gamma,
@@ -154,6 +157,54 @@ def cmd_identify(a) -> int:
     else:
         print(json.dumps(out, indent=2))
     return 0
+
+
+def _identify_loop(a) -> int:
+    """``identify --loop``: displacement Preisach model of a one-axis recording without charge channel."""
+    from .identify.common import IdentificationError
+    from .identify.real import fit_loop, format_fit, plot_fit, predict
+    from .recording import RecordingError, read_recording
+
+    def rd(path):
+        try:
+            return read_recording(path, a.mapping, sample_rate_hz=a.sample_rate, header=not a.no_header,
+                                  t_rtol=a.t_rtol)
+        except (RecordingError, OSError) as e:
+            raise CliError(f"{path}: {e}") from None
+
+    rec = rd(a.loop)
+    lag = "auto" if a.lag == "auto" else _nonneg_int(a.lag, "--lag")
+    try:
+        fit = fit_loop(rec.data["u0"], rec.data["y0"], rec.data["t"], train_fraction=a.train_fraction, lag=lag)
+    except IdentificationError as e:
+        raise CliError(str(e)) from None
+    print(format_fit(fit, a.loop, unit=a.y_unit))
+    out = {"recording": a.loop, "coeffs": fit.coeffs.tolist(), "rank": fit.rank, "lag_samples": fit.lag,
+           "reversal_levels": fit.reversal_levels, "span": fit.span, "rms_pct": fit.rms_pct, "max_pct": fit.max_pct,
+           "residual": fit.residual}
+    if a.validate:
+        v = rd(a.validate)
+        pr = predict(fit, v.data["u0"], v.data["y0"])
+        print(f"  prediction on {a.validate}: RMS {pr['rms_pct']:.2f} % (max {pr['max_pct']:.2f} %) of its "
+              f"{pr['span']:.3g} {a.y_unit} span (one free offset)")
+        out["validation"] = {"recording": a.validate, "rms_pct": pr["rms_pct"], "max_pct": pr["max_pct"]}
+    if a.plots:
+        print(f"plot: {plot_fit(fit, Path(a.plots) / (Path(a.loop).stem + '_loop.png'), Path(a.loop).name, unit=a.y_unit)}")
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(_jsonable(out), indent=2) + "\n")
+        print(f"JSON written to {a.json}")
+    return 0
+
+
+def _nonneg_int(text, name):
+    try:
+        v = int(text)
+    except ValueError:
+        raise CliError(f"{name} {text!r}: expected 'auto' or an integer number of samples") from None
+    if v < 0:
+        raise CliError(f"{name} {v}: must be >= 0")
+    return v
 
 
 def cmd_evaluate(a) -> int:
@@ -334,6 +385,16 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--mapping", help="column mapping for foreign files, e.g. 't=time,u0=voltage*0.1,y0=disp'")
     i.add_argument("--gamma", help="stiffness Γ [N/µm] for eq. 4.12 (default 90.2, ch. 4.3.1), or 'twin' for the value the twin's G implies")
     i.add_argument("--params", help="known constants (c_e [µF], c_p [µF], amplifier gain) as a parameter file")
+    i.add_argument("--loop", help="a one-axis recording with displacement only (u0 [V], y0 [µm], no charge channel, e.g. shared/data/real): fit the displacement Preisach model y = F(u) with E(α,α)=0, report the loop error on a held-out part and what the residual holds (drift, rate, period-locked, noise); docs/REAL_DATA.md")
+    i.add_argument("--validate", help="with --loop: a second recording to predict with the fitted model")
+    i.add_argument("--lag", default="auto", help="with --loop: samples by which y lags u, or 'auto' (chosen on the training part; default)")
+    i.add_argument("--train-fraction", type=float, default=0.7, help="with --loop: share of the samples after the first global maximum that are fitted (default 0.7)")
+    i.add_argument("--sample-rate", type=_positive, help="sampling rate [Hz] for files without a time column (generates t)")
+    i.add_argument("--no-header", action="store_true", help="text files without a header row (columns are col0, col1, …)")
+    i.add_argument("--t-rtol", type=_positive, default=1e-6, help="tolerance on the time step relative to 1/sample rate (default 1e-6, the format's; loosen for lab files with jittery stamps)")
+    i.add_argument("--y-unit", default="µm", help="with --loop: unit of y for the report (default µm; 'raw' for an unscaled sensor)")
+    i.add_argument("--plots", help="with --loop: directory for the loop / residual plot (PNG)")
+    i.add_argument("--json", help="with --loop: write the fit and residual breakdown as JSON")
     i.add_argument("--out", help="write the identified parameter set (.toml or .json)")
     i.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
     i.set_defaults(func=cmd_identify)

@@ -210,3 +210,26 @@ def test_identify_returns_accepted_overrides(sim, zigzag_run, chirps):
     B, A = plant_coefficients(twin)
     np.testing.assert_allclose(dc_gains(B, A), dc_gains(*plant_coefficients(PARAMS)), rtol=0.05)
     assert det["preisach"][0].loop_error_max_pct < 2.0
+
+
+def test_identify_then_simulate_reproduces_the_recordings(sim, zigzag_run, chirps):
+    """identify → simulate (the issue's stated NRMSE): the identified twin, run with other
+    noise seeds, reproduces the held-out chirps with NRMSE ≤ 2 % on the direct paths and
+    ≤ 6 % on the cross paths (measured 0.6/0.9 % and 3.3/3.5 %), the zigzag ≤ 3 % (0.9/1.2 %).
+    NRMSE = ‖y − ŷ‖ / ‖y − mean(y)‖."""
+    pytest.importorskip("nfoursid")
+    ramp = single_axis(sim, references.triangle(2.5, 10.0, 1), 0, seed=5)
+    est, val = chirps
+    ov = identify(ramp, zigzag_run, est, chirps_val=val, gamma_n_per_um=twin_equivalent_gamma(PARAMS))
+    twin = Simulator(TwinParams(ov))
+
+    def nrmse(y, yh):
+        return float(np.linalg.norm(y - yh) / np.linalg.norm(y - y.mean()))
+
+    for ax in (0, 1):
+        rep = single_axis(twin, references.chirp(amplitude_v=1.0), ax, seed=99)
+        assert nrmse(val[ax][f"y{ax}"], rep[f"y{ax}"]) < 0.02
+        assert nrmse(val[ax][f"y{1 - ax}"], rep[f"y{1 - ax}"]) < 0.06
+    zz = twin.run(references.zigzag(2.5, 10, 10.0), OPEN, seed=4).signals
+    for i in (0, 1):
+        assert nrmse(zigzag_run[f"y{i}_meas"], zz[f"y{i}_meas"]) < 0.03
