@@ -1,6 +1,8 @@
 """piezo_env: digital twin of the hysteretic dual-piezo stage and the thesis controller at 5 kHz.
 
-Importing this package loads NumPy and numba only (no torch, no SB3, no matplotlib).
+Importing this package loads NumPy, numba and gymnasium's registry, where it registers the
+environment ids ``piezo_env/PiezoStage-v0`` and its variants (docs/ENV.md); no torch, no
+SB3, no Optuna, no matplotlib.
 """
 
 from . import references
@@ -10,3 +12,8 @@ from .simulator import GainSchedule, Result, Simulator
 
 __all__ = ["Simulator", "TwinParams", "Gains", "GainSchedule", "Result", "references", "ParameterError", "GainError"]
 __version__ = "0.1.0"
+
+# Gymnasium ids "piezo_env/PiezoStage-v0" etc. (docs/ENV.md): imports gymnasium's registry only (~25 ms)
+from .envs import register_envs as _register_envs
+
+_register_envs()

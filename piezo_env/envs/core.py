@@ -1,0 +1,305 @@
+"""Configuration, action mapping, reference distribution, observation and reward of the
+piezo-stage envs, vectorised over n stages (shared by the single and the vector env).
+
+Everything here is NumPy on arrays of n stages; the simulation itself is
+:class:`~piezo_env.envs.episode.StageBatch`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import references as R
+from ..control.gains import BETA_F, BETA_F1, KA0, KA1, KI, KP, SYNC_KI, SYNC_KP, Gains, GainError
+from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_SYNC
+from ..loop import layout as L
+
+#: gain name -> (index in the gain vector, default range (lo, hi), unit)
+GAIN_SPECS = {
+    # the same box as the Bayesian optimisation's search space (tuners/bo.py SEARCH_SPACE)
+    "k_a0": (KA0, (2.0, 40.0), "1"),
+    "k_a1": (KA1, (2.0, 40.0), "1"),
+    "beta_f1": (BETA_F1, (0.5, 0.995), "1 (pole of F1)"),
+    "sync_kp": (SYNC_KP, (0.0, 1.2), "V/µm"),
+    "sync_ki": (SYNC_KI, (0.0, 0.12), "V/µm per tick"),
+    "kp": (KP, (0.2, 2.0), "V/µm"),
+    "ki": (KI, (0.02, 0.5), "V/µm per tick"),
+    "beta_f": (BETA_F, (0.5, 0.95), "1 (pole of F)"),
+}
+DEFAULT_ACTION_GAINS = ("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki")
+
+#: default reference distribution (each key may be overridden with ``reference_dist={...}``)
+DEFAULT_REFERENCE_DIST = {
+    "freq_hz": (10.0, 200.0),      # log-uniform [Hz]
+    "amplitude_um": (0.6, 1.8),    # uniform; sine = A + A sin(2πft − π/2) µm, stair height 2A µm
+    "stair_prob": 0.1,             # probability of a stair episode
+    "duration_s": 0.5,             # episode length [s]
+    "warmup_s": 0.02,              # unscored start of a sine [s]
+}
+
+# ---- observation layout (fixed part; the normalised gains follow) ----
+OBS_FIXED = (
+    # name, min, max, unit / meaning
+    ("freq", -1.0, 2.0, "log10(f / 10 Hz) / log10(20): 0 at 10 Hz, 1 at 200 Hz; −1 for the stair"),
+    ("is_stair", 0.0, 1.0, "1 if the reference is a stair"),
+    ("amplitude_um", 0.0, 8.0, "sine amplitude A [µm] (stair: half its height)"),
+    ("std_a", 0.0, 8.0, "log10(1 + error std of path A / nm), last period"),
+    ("std_b", 0.0, 8.0, "log10(1 + error std of path B / nm), last period"),
+    ("maxabs_a", 0.0, 8.0, "log10(1 + max |error A| / nm), last period"),
+    ("maxabs_b", 0.0, 8.0, "log10(1 + max |error B| / nm), last period"),
+    ("sync_std", 0.0, 8.0, "log10(1 + std of y0 − y1 / nm), last period"),
+    ("sync_maxabs", 0.0, 8.0, "log10(1 + max |y0 − y1| / nm), last period"),
+    ("u0_rms", 0.0, 10.0, "RMS DAQ command axis 0 [V], last period"),
+    ("u1_rms", 0.0, 10.0, "RMS DAQ command axis 1 [V], last period"),
+    ("amp_limit_frac", 0.0, 1.0, "fraction of actuator-ticks at the amplifier's range/slew limit, last period"),
+    ("amp_limit_ema", 0.0, 1.0, "the same, exponentially averaged (τ = sat_tau_s)"),
+    ("scored_frac", 0.0, 1.0, "fraction of the period's ticks that count (mask)"),
+    ("progress", 0.0, 1.0, "ticks done / ticks of the reference"),
+    ("integ_v", -10.0, 10.0, "outer PI integrator at the end of the period [V]"),
+    ("sync_integ_v", -10.0, 10.0, "sync PI integrator at the end of the period [V]"),
+    ("u_cmp0_v", -10.0, 10.0, "compensator output F1 state, axis 0 [V]"),
+    ("u_cmp1_v", -10.0, 10.0, "compensator output F1 state, axis 1 [V]"),
+    ("u_remain0_v", -20.0, 20.0, "observer eq. 6.2 / 10 at the end of the period, axis 0 [DAQ-side V] (noise-free state)"),
+    ("u_remain1_v", -20.0, 20.0, "observer eq. 6.2 / 10 at the end of the period, axis 1 [DAQ-side V] (noise-free state)"),
+)
+N_OBS_FIXED = len(OBS_FIXED)
+LOG_CAP = 8.0
+
+
+def _log_nm(x_um: np.ndarray) -> np.ndarray:
+    # fmin: NaN and inf (a diverged period) become the cap, the worst value
+    with np.errstate(invalid="ignore", over="ignore"):
+        return np.fmin(np.log10(1.0 + 1e3 * np.abs(x_um)), LOG_CAP)
+
+
+@dataclass
+class EnvConfig:
+    """Validated configuration shared by the single and the vector env (see the env docstring)."""
+
+    action_gains: tuple = DEFAULT_ACTION_GAINS
+    gain_ranges: dict = field(default_factory=dict)
+    base_gains: Gains = field(default_factory=Gains)
+    decision_period: int | str = 100
+    reference_dist: dict = field(default_factory=dict)
+    reward_weights: dict = field(default_factory=dict)
+    safety_penalty: float = 10.0
+    sat_limit: float = 0.5
+    sat_tau_s: float = 0.05
+
+    def __post_init__(self):
+        self.action_gains = tuple(self.action_gains)
+        if not self.action_gains:
+            raise ValueError("action_gains is empty: choose at least one of " + ", ".join(GAIN_SPECS))
+        bad = [g for g in self.action_gains if g not in GAIN_SPECS]
+        if bad or len(set(self.action_gains)) != len(self.action_gains):
+            raise ValueError(f"action_gains {list(self.action_gains)}: unknown or repeated {bad}; known: {list(GAIN_SPECS)}")
+        unknown = set(self.gain_ranges) - set(GAIN_SPECS)
+        if unknown:
+            raise ValueError(f"gain_ranges: unknown gain(s) {sorted(unknown)}; known: {list(GAIN_SPECS)}")
+        self.ranges = {}
+        for g in self.action_gains:
+            lo, hi = (float(v) for v in self.gain_ranges.get(g, GAIN_SPECS[g][1]))
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f"gain_ranges[{g!r}] = ({lo}, {hi}): need finite lo < hi")
+            if g.startswith("beta") and not (0.0 <= lo and hi < 1.0):
+                raise ValueError(f"gain_ranges[{g!r}] = ({lo}, {hi}): a filter pole must stay in [0, 1) (eq. 6.10)")
+            self.ranges[g] = (lo, hi)
+        if not isinstance(self.base_gains, Gains):
+            self.base_gains = Gains.from_dict(dict(self.base_gains))
+        self.idx = np.array([GAIN_SPECS[g][0] for g in self.action_gains], np.int64)
+        self.lo = np.array([self.ranges[g][0] for g in self.action_gains])
+        self.hi = np.array([self.ranges[g][1] for g in self.action_gains])
+        unknown = set(self.reference_dist) - set(DEFAULT_REFERENCE_DIST)
+        if unknown:
+            raise ValueError(f"reference_dist: unknown key(s) {sorted(unknown)}; known: {list(DEFAULT_REFERENCE_DIST)}")
+        d = {**DEFAULT_REFERENCE_DIST, **self.reference_dist}
+        f_lo, f_hi = (float(v) for v in d["freq_hz"])
+        if not (0 < f_lo <= f_hi < 2500):
+            raise ValueError(f"reference_dist freq_hz = ({f_lo}, {f_hi}): need 0 < lo <= hi < 2500 Hz (Nyquist)")
+        a_lo, a_hi = (float(v) for v in d["amplitude_um"])
+        if not (0 < a_lo <= a_hi <= 7.5):
+            raise ValueError(f"reference_dist amplitude_um = ({a_lo}, {a_hi}): need 0 < lo <= hi <= 7.5 µm (travel 16 µm)")
+        if not (0.0 <= float(d["stair_prob"]) <= 1.0):
+            raise ValueError(f"reference_dist stair_prob = {d['stair_prob']}: must be in [0, 1]")
+        if not (float(d["duration_s"]) > 0 and 0 <= float(d["warmup_s"]) < float(d["duration_s"])):
+            raise ValueError(f"reference_dist: need duration_s > 0 and 0 <= warmup_s < duration_s, got {d}")
+        self.dist = {"freq_hz": (f_lo, f_hi), "amplitude_um": (a_lo, a_hi), "stair_prob": float(d["stair_prob"]),
+                     "duration_s": float(d["duration_s"]), "warmup_s": float(d["warmup_s"])}
+        w = {"max": 1.0, "a": 0.25, "b": 0.25, "sync": 0.25, "effort": 0.001}
+        unknown = set(self.reward_weights) - set(w)
+        if unknown:
+            raise ValueError(f"reward_weights: unknown key(s) {sorted(unknown)}; known: {list(w)}")
+        w.update({k: float(v) for k, v in self.reward_weights.items()})
+        if any(not (math.isfinite(v) and v >= 0) for v in w.values()):
+            raise ValueError(f"reward_weights {w}: must be finite and >= 0")
+        self.weights = w
+        if self.decision_period != "episode":
+            if isinstance(self.decision_period, bool) or not isinstance(self.decision_period, (int, np.integer)) \
+                    or self.decision_period < 1:
+                raise ValueError(f"decision_period = {self.decision_period!r}: an integer number of ticks >= 1 "
+                                 "(1 tick = 0.2 ms) or 'episode' (the whole reference)")
+            self.decision_period = int(self.decision_period)
+
+    # -- actions <-> gains ------------------------------------------------
+    def base_vector(self) -> np.ndarray:
+        return self.base_gains.vector()
+
+    def action_to_values(self, action: np.ndarray) -> np.ndarray:
+        """Gain values [.., n_act] for actions in [-1, 1] (linear: −1 → lo, +1 → hi)."""
+        return self.lo + (np.asarray(action, np.float64) + 1.0) * 0.5 * (self.hi - self.lo)
+
+    def values_to_action(self, values: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`action_to_values` (float64; values outside the ranges map outside [-1, 1])."""
+        return 2.0 * (np.asarray(values, np.float64) - self.lo) / (self.hi - self.lo) - 1.0
+
+    def gains_to_action(self, gains: Gains) -> np.ndarray:
+        v = gains.vector()[self.idx]
+        a = self.values_to_action(v)
+        out = [g for g, x in zip(self.action_gains, a) if not (-1.0 - 1e-12 <= x <= 1.0 + 1e-12)]
+        if out:
+            raise GainError(f"gain(s) {out} of {gains} lie outside the env's ranges "
+                            f"{ {g: self.ranges[g] for g in out} }")
+        return np.clip(a, -1.0, 1.0)
+
+    def check_action(self, action, n: int | None) -> tuple[np.ndarray, np.ndarray]:
+        """Validate a (batch of) action(s): NaN/inf raise ValueError; outside [-1, 1] is clipped.
+
+        :returns: (clipped float64 actions, number of clipped components per stage).
+        """
+        a = np.asarray(action, dtype=np.float64)
+        shape = (len(self.action_gains),) if n is None else (n, len(self.action_gains))
+        if a.shape != shape:
+            try:
+                a = a.reshape(shape)
+            except ValueError:
+                raise ValueError(f"action has shape {np.shape(action)}, expected {shape} "
+                                 f"(gains {list(self.action_gains)})") from None
+        bad = ~np.isfinite(a)
+        if bad.any():
+            where = np.argwhere(bad)[0]
+            raise ValueError(f"action contains NaN/inf at {tuple(int(i) for i in where)} "
+                             f"(gain {self.action_gains[int(where[-1])]}): actions must be finite numbers in [-1, 1]")
+        clipped = np.sum((a < -1.0) | (a > 1.0), axis=-1)
+        return np.clip(a, -1.0, 1.0), clipped
+
+    # -- references ---------------------------------------------------------
+    def draw_reference(self, rng: np.random.Generator) -> tuple[R.Reference, float, float]:
+        """One episode's reference from the distribution: (reference, frequency [Hz] (0 = stair), amplitude [µm])."""
+        d = self.dist
+        stair = rng.random() < d["stair_prob"]
+        f_lo, f_hi = d["freq_hz"]
+        f = float(math.exp(rng.uniform(math.log(f_lo), math.log(f_hi)))) if f_hi > f_lo else f_lo
+        a_lo, a_hi = d["amplitude_um"]
+        amp = float(rng.uniform(a_lo, a_hi)) if a_hi > a_lo else a_lo
+        if stair:
+            return stair_reference(amp, d["duration_s"]), 0.0, amp
+        return R.sine(f, d["duration_s"], amp, amp, d["warmup_s"]), f, amp
+
+    def fixed_reference(self, options: dict) -> tuple[R.Reference, float, float]:
+        """The reference of ``reset(options=...)``: ``reference`` = a name (``by_name``) or a
+        :class:`Reference`, or ``frequency_hz`` [Hz] with optional ``amplitude_um``."""
+        d = self.dist
+        ref = options.get("reference")
+        dur = float(options.get("duration_s", d["duration_s"]))
+        if ref is None:
+            f = float(options["frequency_hz"])
+            amp = float(options.get("amplitude_um", 1.2))
+            return R.sine(f, dur, amp, amp, float(options.get("warmup_s", d["warmup_s"]))), f, amp
+        if isinstance(ref, str):
+            ref = R.by_name(ref, dur)
+        if not isinstance(ref, R.Reference):
+            raise ValueError(f"options['reference'] = {ref!r}: a name such as 'sine30' or 'stair', or a Reference")
+        if ref.name == "stair" or ref.name.startswith("stair"):
+            amp = float(ref.meta.get("step_um", 0.4) * ref.meta.get("n_steps", 6) / 2)
+            return ref, 0.0, amp
+        return ref, float(ref.freq_hz), float(ref.meta.get("amplitude_um", (ref.values.max() - ref.values.min()) / 2))
+
+    def period_ticks(self, ref_ticks: int) -> int:
+        return ref_ticks if self.decision_period == "episode" else int(self.decision_period)
+
+    # -- observation and reward -------------------------------------------
+    @property
+    def n_obs(self) -> int:
+        return N_OBS_FIXED + len(self.action_gains)
+
+    def obs_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        if getattr(self, "_obs_bounds", None) is not None:
+            return self._obs_bounds
+        lo = np.array([o[1] for o in OBS_FIXED] + [-1.0] * len(self.action_gains), np.float32)
+        hi = np.array([o[2] for o in OBS_FIXED] + [1.0] * len(self.action_gains), np.float32)
+        self._obs_bounds = (lo, hi)
+        return lo, hi
+
+    def observe(self, m, ticks, freq, amp, ema, progress, cs, fs, obs_p, action) -> np.ndarray:
+        """float32[n, n_obs] from a chunk's accumulators m[n, NM] (zeros for a fresh episode)."""
+        n = m.shape[0]
+        o = np.zeros((n, self.n_obs))
+        stair = freq <= 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            o[:, 0] = np.where(stair, -1.0, np.log10(np.maximum(freq, 1e-3) / 10.0) / math.log10(20.0))
+            o[:, 1] = stair
+            o[:, 2] = amp
+            nm = m[:, L.M_N]
+            has = nm > 0
+            safe = np.where(has, nm, 1.0)
+            for col, (s, s2) in ((3, (L.M_SA, L.M_SA2)), (4, (L.M_SB, L.M_SB2)), (7, (L.M_SS, L.M_SS2))):
+                mean = m[:, s] / safe
+                var = np.maximum(m[:, s2] / safe - mean * mean, 0.0)
+                o[:, col] = np.where(has, _log_nm(np.sqrt(var)), 0.0)
+            for col, (lo_, hi_) in ((5, (L.M_MINA, L.M_MAXA)), (6, (L.M_MINB, L.M_MAXB)), (8, (L.M_MINS, L.M_MAXS))):
+                o[:, col] = np.where(has, _log_nm(np.maximum(np.abs(m[:, lo_]), np.abs(m[:, hi_]))), 0.0)
+            o[:, 9] = np.where(has, np.sqrt(m[:, L.M_U0SQ] / safe), 0.0)
+            o[:, 10] = np.where(has, np.sqrt(m[:, L.M_U1SQ] / safe), 0.0)
+            o[:, 11] = np.where(ticks > 0, m[:, L.M_AMP_HIT] / (2.0 * np.maximum(ticks, 1)), 0.0)
+            o[:, 12] = ema
+            o[:, 13] = np.where(ticks > 0, nm / np.maximum(ticks, 1), 0.0)
+            o[:, 14] = progress
+            o[:, 15] = cs[:, CS_INTEG]
+            o[:, 16] = cs[:, CS_SYNC]
+            o[:, 17] = cs[:, CS_F1_0]
+            o[:, 18] = cs[:, CS_F1_1]
+            for i in range(2):
+                y = fs[:, L.FS_MECH + 6 * i] + fs[:, L.FS_MECH + 6 * i + 3]
+                ve = fs[:, L.FS_VE + i]
+                o[:, 19 + i] = ((obs_p[1] * ve - obs_p[2] * y) / obs_p[0] + ve) * L.INV_REF_GAIN
+        o[:, N_OBS_FIXED:] = action
+        lo, hi = self.obs_bounds()
+        o[~np.isfinite(o)] = 0.0
+        return np.clip(o, lo, hi).astype(np.float32)
+
+    def reward(self, obs: np.ndarray, has_scored: np.ndarray, terminated: np.ndarray) -> np.ndarray:
+        """−(w_max·max(e_a, e_b) + w_a·e_a + w_b·e_b + w_sync·e_sync) − w_effort·(u0_rms² + u1_rms²) − penalty
+        with e = obs[3], obs[4], obs[7] (log10(1 + std / nm))."""
+        w = self.weights
+        o = obs.astype(np.float64)
+        err = w["max"] * np.maximum(o[:, 3], o[:, 4]) + w["a"] * o[:, 3] + w["b"] * o[:, 4] + w["sync"] * o[:, 7]
+        eff = w["effort"] * (o[:, 9] ** 2 + o[:, 10] ** 2)
+        return -np.where(has_scored, err + eff, 0.0) - self.safety_penalty * terminated
+
+
+def stair_reference(amplitude_um: float, duration_s: float, fs: float = R.FS_DEFAULT) -> R.Reference:
+    """The thesis stair (6 steps up and down, 0.1 s each) with height 2·amplitude, tiled or cut to ``duration_s``."""
+    base = R.stair(step_um=2.0 * amplitude_um / 6.0)
+    n = int(round(duration_s * fs))
+    reps = -(-n // base.n)
+    vals = np.tile(base.values, reps)[:n]
+    mask = np.tile(base.mask, reps)[:n]
+    return R.Reference("stair", vals, mask, "position", fs, 0.0, dict(base.meta))
+
+
+MERGE_SUM = [L.M_N, L.M_SA, L.M_SA2, L.M_SB, L.M_SB2, L.M_SS, L.M_SS2, L.M_U0SQ, L.M_U1SQ, L.M_AO_CLIP,
+             L.M_AMP_HIT, L.M_AI_CLIP, L.M_TRAVEL, L.M_TICKS]
+MERGE_MIN = [L.M_MINA, L.M_MINB, L.M_MINS]
+MERGE_MAX = [L.M_MAXA, L.M_MAXB, L.M_MAXS]
+
+
+def merge_accumulators(total: np.ndarray, chunk: np.ndarray) -> None:
+    """Add a chunk's accumulators to an episode's (in place; status and stop tick from the chunk)."""
+    total[:, MERGE_SUM] += chunk[:, MERGE_SUM]
+    total[:, MERGE_MIN] = np.minimum(total[:, MERGE_MIN], chunk[:, MERGE_MIN])
+    total[:, MERGE_MAX] = np.maximum(total[:, MERGE_MAX], chunk[:, MERGE_MAX])
+    total[:, L.M_STATUS] = chunk[:, L.M_STATUS]
+    total[:, L.M_STOP_TICK] = chunk[:, L.M_STOP_TICK]

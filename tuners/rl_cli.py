@@ -1,0 +1,135 @@
+"""``piezo-lab train``: reinforcement learning of the gains (registered by piezo_env/cli.py).
+
+Light at import: torch and Stable-Baselines3 are imported inside the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+ENV_ALIASES = {"bandit": "piezo_env/PiezoStageBandit-v0", "v0": "piezo_env/PiezoStage-v0"}
+
+
+def _freqs(text: str) -> list[float]:
+    try:
+        out = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected frequencies in Hz separated by commas, e.g. 30,60,100") from None
+    if not out or any(not (math.isfinite(f) and 0 < f < 2500) for f in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: frequencies must be in (0, 2500) Hz")
+    if any(b <= a for a, b in zip(out, out[1:])):
+        raise argparse.ArgumentTypeError(f"{text!r}: breakpoints must increase strictly")
+    return out
+
+
+def _pos_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 1")
+    return v
+
+
+def cmd_train(a) -> int:
+    from piezo_env.cli import CliError
+
+    from .rl import RLError, evaluate_gains, export_table, model_predictor, save_weights, train
+
+    env_id = ENV_ALIASES[a.env]
+    env_kwargs = {}
+    if a.params:
+        env_kwargs["params"] = a.params
+    params = None
+    if a.params:
+        from piezo_env.params import TwinParams
+
+        params = TwinParams.load(a.params)
+
+    def progress(d):
+        print(f"  {d['timesteps']:>8d} steps  mean episode reward {d['mean_episode_reward']:8.3f}  "
+              f"{d['wall_s']:7.1f} s", file=sys.stderr, flush=True)
+
+    print(f"training {a.algo.upper()} on {env_id}: {a.timesteps} steps, seed {a.seed}, {a.n_envs} env(s)",
+          file=sys.stderr, flush=True)
+    try:
+        res = train(a.algo, a.timesteps, a.seed, a.n_envs, a.vec, env_id, env_kwargs,
+                    progress=None if a.quiet else progress, progress_every=a.progress_every)
+    except RLError as e:
+        raise CliError(str(e)) from None
+    print(f"trained in {res.wall_s:.1f} s ({res.steps_per_s:.0f} steps/s, {res.vec} vec env)", file=sys.stderr)
+    prov = {"tuner": f"rl-{a.algo}", "seed": a.seed, "study": None, "timesteps": a.timesteps, "env": env_id,
+            "n_envs": a.n_envs, "wall_s": round(res.wall_s, 2)}
+    t0 = time.perf_counter()
+    try:
+        table = export_table(model_predictor(res.model), a.breakpoints, env_id, env_kwargs, prov, params)
+    except RLError as e:
+        raise CliError(str(e)) from None
+    path = table.save(a.out)
+    print(f"gain table ({len(table)} rows) written to {path} in {time.perf_counter() - t0:.1f} s")
+    if table.provenance.get("dropped_unstable_hz"):
+        print(f"  left out (nominally unstable): {table.provenance['dropped_unstable_hz']} Hz")
+    if a.weights:
+        print(f"policy state_dict written to {save_weights(res.model, a.weights)} (plain tensors; "
+              "an SB3 model zip would be pickle: load only your own)")
+    if not a.no_eval:
+        from baselines.policy import thesis_gains_at
+
+        rl = evaluate_gains(table.gains_at, a.breakpoints, duration_s=1.0, params=params)
+        th = evaluate_gains(thesis_gains_at, a.breakpoints, duration_s=1.0, params=params)
+        print(f"\n{'f [Hz]':>7s} {'RL std A':>9s} {'RL std B':>9s} {'thesis A':>9s} {'thesis B':>9s}  [nm, seeds 0,1,2, 1 s]")
+        for f in a.breakpoints:
+            r, t = rl[f]["error_std_nm"], th[f]["error_std_nm"]
+            print(f"{f:7g} {r['a']:9.2f} {r['b']:9.2f} {t['a']:9.2f} {t['b']:9.2f}{'  DIVERGED' if rl[f]['diverged'] else ''}")
+        if a.json:
+            from pathlib import Path
+
+            p = Path(a.json)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_text(json.dumps({"rl": rl, "thesis": th, "train": {"wall_s": res.wall_s, "history": res.history,
+                                                                       "provenance": prov}}, indent=2) + "\n")
+            print(f"evaluation written to {p}")
+    return 0
+
+
+def register(sub) -> None:
+    from .rl import DEFAULT_BREAKPOINTS
+
+    t = sub.add_parser(
+        "train", help="reinforcement learning (SB3 SAC/PPO) of the gains -> gain table + state_dict",
+        description="Trains an agent on the piezo-stage env over randomised references (sines with f "
+                    "log-uniform in 10-200 Hz, amplitude 0.6-1.8 µm, 10 % stairs), then runs its "
+                    "deterministic policy at each breakpoint frequency (1.2 µm sine) and writes the gains "
+                    "as a piezo-lab-gaintable/1 JSON (rows the small-gain test finds nominally unstable are "
+                    "left out), and evaluates the table beside the thesis's (error std per laser path, "
+                    "nm). See docs/ENV.md. The weights are saved as a plain torch state_dict; an SB3 model "
+                    "zip is pickle, so load only your own.")
+    t.add_argument("--algo", choices=("sac", "ppo"), default="sac", help="SB3 algorithm (default sac)")
+    t.add_argument("--timesteps", type=_pos_int, default=5000,
+                   help="env steps in total (default 5000; one bandit step = one 0.5 s reference = 2500 ticks)")
+    t.add_argument("--seed", type=int, default=0, help="seed of SB3/torch and of the envs (default 0)")
+    t.add_argument("--n-envs", type=_pos_int, default=1, help="parallel env copies (default 1)")
+    t.add_argument("--vec", choices=("auto", "dummy", "subproc", "native"), default="auto",
+                   help="vector env: dummy (SB3 DummyVecEnv, one process), subproc (SB3 SubprocVecEnv, one "
+                        "process per env), native (the env's batched vector env: all envs in one kernel call); "
+                        "auto = native for --n-envs > 1, else dummy (measured fastest on 2 cores, docs/ENV.md)")
+    t.add_argument("--env", choices=sorted(ENV_ALIASES), default="bandit",
+                   help="bandit: gains once per 0.5 s reference (default); v0: gains every 20 ms, "
+                        "25 steps per episode (the table takes the median gains of an episode's second half)")
+    t.add_argument("--breakpoints", type=_freqs, default=list(DEFAULT_BREAKPOINTS),
+                   help="breakpoint frequencies of the exported table [Hz] (default "
+                        + ",".join(f"{f:g}" for f in DEFAULT_BREAKPOINTS) + ")")
+    t.add_argument("--params", help="twin parameter file (.toml/.json; default: the embedded twin)")
+    t.add_argument("--out", default="out/rl_table.json", help="gain table JSON to write (default out/rl_table.json)")
+    t.add_argument("--weights", help="write the policy's state_dict here (torch.save, e.g. policy.pt)")
+    t.add_argument("--json", help="write the evaluation and the training history as JSON")
+    t.add_argument("--no-eval", action="store_true", help="skip the evaluation against the thesis table")
+    t.add_argument("--progress-every", type=_pos_int, default=500,
+                   help="print progress every this many steps (default 500)")
+    t.add_argument("--quiet", action="store_true", help="no progress lines")
+    t.set_defaults(func=cmd_train)
