@@ -17,8 +17,14 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 install: $(STAMP)
 
+# the lab's main job: reproduce the thesis, a short Bayesian tune (a few minutes; SQLite in
+# out/tune.db, a rerun resumes), export the table (C header, CSV, K_A(f) fit), compare tables
 demo: $(STAMP)
 	$(BIN)/piezo-lab evaluate --baseline thesis --json out/thesis.json --plots out/plots
+	$(BIN)/piezo-lab tune --preset demo --out out/table.json
+	$(BIN)/piezo-lab export out/table.json --format c-header --out out/gains.h
+	$(BIN)/piezo-lab export out/table.json --format csv --out out/gains.csv --fit-ka
+	$(BIN)/piezo-lab compare thesis out/table.json tuners/data/bo_table.json --json out/compare.json --plots out/plots
 
 # numba's disk cache does not notice edits to inlined helpers in other files: start clean
 clear-numba-cache:

@@ -1,0 +1,316 @@
+"""Bayesian optimisation: risk measure, chunked batch, constraint never best, pruning, workers, resume.
+
+The PostgreSQL test needs PIEZO_LAB_PG_URL (``eval "$(.ci/postgres.sh start)"``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import uuid
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+
+optuna = pytest.importorskip("optuna")
+
+from optuna.trial import TrialState  # noqa: E402
+
+from piezo_env import Simulator, references  # noqa: E402
+from baselines.thesis import thesis_gains  # noqa: E402
+from tuners import bo  # noqa: E402
+from tuners.gaintable import GainTable  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _cfg(tmp_path, **kw):
+    base = dict(frequencies_hz=[60.0], n_trials=12, seeds=[100, 101], duration_s=0.2, storage=f"sqlite:///{tmp_path}/t.db",
+                heartbeat_s=1, study_prefix=f"t{uuid.uuid4().hex[:6]}")
+    base.update(kw)
+    return bo.TuneConfig(**base).validate()
+
+
+# ---------------------------------------------------------------- risk measure
+def test_cvar_closed_forms():
+    x = [3.0, 1.0, 4.0, 2.0]
+    assert bo.cvar(x, 0.25) == 4.0                    # worst of 4
+    assert bo.cvar(x, 1.0) == 2.5                     # mean
+    assert bo.cvar(x, 0.5) == 3.5                     # mean of the worst two
+    assert bo.cvar(x, 0.375) == pytest.approx((4 + 0.5 * 3) / 1.5)   # fractional tail weight
+    assert bo.cvar(x, 0.1) == 4.0
+    assert bo.cvar([1.0, float("nan")], 0.5) == float("inf")
+
+
+def test_episode_cost():
+    m = {"diverged": False, "error_std_nm": {"a": 3.0, "b": 5.0}, "sync_std_nm": 4.0}
+    assert bo.episode_cost(m, 0.25) == 5.0 + 1.0
+    assert bo.episode_cost(m, 0.5, "mean") == 4.0 + 2.0
+    assert bo.episode_cost({**m, "diverged": True}, 0.25) == bo.FAILED_COST_NM
+    base = {"error_std_nm": {"a": 6.0, "b": 5.0}, "sync_std_nm": 8.0}
+    assert bo.episode_cost(m, 0.5, "rel", base) == pytest.approx(max(3 / 6, 5 / 5) + 0.5 * 4 / 8)
+
+
+# ---------------------------------------------------------------- chunked batch = Simulator.run_batch
+def test_chunked_batch_equals_run_batch():
+    sim = Simulator()
+    ref = references.sine(45.0, 0.2)
+    gains = [thesis_gains("sine30"), thesis_gains("sine60")]
+    want = [r.metrics for r in sim.run_batch([ref, ref], gains, [3, 4])]
+    cb = bo.ChunkedBatch(sim, ref, gains, [3, 4])
+    cb.advance(1)
+    cb.advance(517)
+    half = cb.advance(700)
+    got = cb.advance(ref.n)
+    for w, g in zip(want, got):
+        for p in "ab":
+            assert g["error_std_nm"][p] == w["error_std_nm"][p]
+        assert g["sync_std_nm"] == w["sync_std_nm"]
+    assert half[0]["scored_ticks"] < got[0]["scored_ticks"]
+
+
+# ---------------------------------------------------------------- constraint never best
+def _inverted(monkeypatch):
+    """Objective whose value favours a high sync Dp: the best values are the (nominally) unstable sets."""
+    def fake_eval(self, gains, trial=None):
+        v = 10.0 - 5.0 * gains.sync_kp
+        if trial is not None:
+            trial.report(v, 0)
+        return v, {"std_a_nm": v, "std_b_nm": v, "sync_std_nm": 0.0, "diverged": False, "costs_nm": [v]}
+
+    monkeypatch.setattr(bo.Objective, "evaluate", fake_eval)
+
+
+@pytest.mark.parametrize("sampler", ["tpe", "cmaes"])
+def test_infeasible_never_best(tmp_path, monkeypatch, sampler):
+    _inverted(monkeypatch)
+    cfg = _cfg(tmp_path, sampler=sampler, n_trials=25, prune=False, min_margin=0.2, enqueue_thesis=False)
+    study = bo.open_study(cfg, 60.0)
+    bo.optimize_until(study, bo.Objective(cfg, 60.0), cfg.n_trials)
+    done = study.get_trials(states=(TrialState.COMPLETE,))
+    infeasible = [t for t in done if not bo.is_feasible(t)]
+    assert infeasible, "the test needs infeasible trials"
+    # by the raw objective the best trial is infeasible: the selection must not follow it
+    raw_best = min(done, key=lambda t: t.user_attrs["objective_nm"])
+    assert not bo.is_feasible(raw_best)
+    best = bo.best_feasible(study)
+    assert bo.is_feasible(best) and best.user_attrs["margin"] >= 0.2
+    assert best.user_attrs["objective_nm"] == min(t.user_attrs["objective_nm"] for t in done if bo.is_feasible(t))
+    # the recorded constraint agrees with an independent small_gain call
+    from piezo_env.stability import small_gain
+
+    g = bo.gains_from_params(best.params, "stage2")
+    assert small_gain(g, with_margins=False)["max_relative_uncertainty"] >= 0.2
+    # and the table built from the study carries that margin
+    table = bo.build_table(cfg)
+    assert table.margins[0] >= 0.2 and table.gains[0].sync_kp == pytest.approx(best.params["sync_kp"])
+    if sampler == "cmaes":   # no constraints API: infeasible trials got a penalty on top
+        t = infeasible[0]
+        assert t.value > t.user_attrs["objective_nm"] + bo.PENALTY_NM - 1e-9
+    else:                    # constraints API: the constraint is recorded where the sampler reads it
+        assert all(t.constraints for t in done)
+
+
+def test_no_feasible_trial_is_an_error(tmp_path, monkeypatch):
+    _inverted(monkeypatch)
+    cfg = _cfg(tmp_path, n_trials=4, prune=False, min_margin=0.99, enqueue_thesis=False)
+    study = bo.open_study(cfg, 60.0)
+    bo.optimize_until(study, bo.Objective(cfg, 60.0), cfg.n_trials)
+    with pytest.raises(bo.TuneError, match="none of the 4 complete trials satisfies"):
+        bo.best_feasible(study)
+
+
+# ---------------------------------------------------------------- the real objective, pruning, reproducibility
+def test_real_tune_prunes_reproduces_and_builds_table(tmp_path):
+    cfg = _cfg(tmp_path, frequencies_hz=[30.0, 100.0], n_trials=14, seed=5)
+    table, wall = bo.tune(cfg, progress_bar=False)
+    st = optuna.load_study(study_name=cfg.study_name(30.0), storage=bo.make_storage(cfg.storage, None))
+    trials = st.get_trials()
+    assert bo.n_finished(st) == 14
+    assert trials[0].user_attrs.get("start", "").startswith("thesis")           # trial 0 = thesis gains
+    assert trials[0].params["k_a0"] == pytest.approx(13.6)
+    assert any(t.state == TrialState.PRUNED for t in trials)
+    for t in trials:
+        if t.state == TrialState.COMPLETE:
+            assert set(t.intermediate_values) == {0, 1}                         # half episode, full episode
+    assert len(table) == 2 and all(m >= cfg.min_margin for m in table.margins)
+    assert table.provenance["tuner"] == "optuna-tpe" and table.provenance["seed"] == 5
+    p = table.save(tmp_path / "table.json")
+    assert GainTable.load(p) == table
+    # the same settings and seed in a fresh storage give the same trials
+    cfg2 = bo.TuneConfig(**{**asdict(cfg), "storage": f"sqlite:///{tmp_path}/t2.db"}).validate()
+    table2, _ = bo.tune(cfg2, progress_bar=False)
+    st2 = optuna.load_study(study_name=cfg2.study_name(30.0), storage=bo.make_storage(cfg2.storage, None))
+    assert [t.params for t in st2.get_trials()] == [t.params for t in trials]
+    assert table2.gains == table.gains
+
+
+def test_rerun_resumes_only_missing_trials(tmp_path):
+    cfg = _cfg(tmp_path, n_trials=5)
+    assert bo.run_worker(cfg)[60.0] == 5
+    assert bo.run_worker(cfg)[60.0] == 0                       # nothing missing
+    cfg.n_trials = 8
+    assert bo.run_worker(cfg)[60.0] == 3
+    st = optuna.load_study(study_name=cfg.study_name(60.0), storage=bo.make_storage(cfg.storage, None))
+    assert bo.n_finished(st) == 8
+
+
+def test_bad_settings():
+    with pytest.raises(bo.TuneError, match="sampler"):
+        bo.TuneConfig(sampler="random").validate()
+    with pytest.raises(bo.TuneError, match="2500"):
+        bo.TuneConfig(frequencies_hz=[3000.0]).validate()
+    with pytest.raises(bo.TuneError, match="min-margin"):
+        bo.TuneConfig(min_margin=1.5).validate()
+    with pytest.raises(bo.TuneError, match="storage"):
+        bo.make_storage("nosuchdb://x")
+    with pytest.raises(bo.TuneError, match="stair-hz"):
+        bo.TuneConfig(frequencies_hz=[30.0], stair_hz=50.0).validate()
+
+
+def test_stair_row(tmp_path):
+    cfg = _cfg(tmp_path, frequencies_hz=[30.0], stair_hz=1.0, paths="rel")
+    assert cfg.breakpoints() == [1.0, 30.0]
+    obj = bo.Objective(cfg, 1.0)
+    assert obj.ref.name == "stair"
+    # the thesis on its own seeds scores exactly 1 + w_sync (ratios to itself)
+    risk, _ = obj.evaluate(bo.thesis_gains_at(cfg, 0.0))
+    assert risk == pytest.approx(1.0 + cfg.w_sync, abs=1e-12)
+    assert bo.thesis_start(cfg, 1.0)["k_a0"] == 13.6          # the stair's thesis row is the 30 Hz row
+
+
+# ---------------------------------------------------------------- several workers on one study
+def _two_workers(cfg) -> list[dict]:
+    bo.make_storage(cfg.storage, None)     # as bo.tune does: the tables exist before the workers start
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    payload = json.dumps(asdict(cfg))
+    procs = [subprocess.Popen([sys.executable, "-m", "tuners.bo", "worker", payload, str(w)], cwd=ROOT, env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for w in range(2)]
+    outs = []
+    for p in procs:
+        out, err = p.communicate(timeout=300)
+        assert p.returncode == 0, err[-2000:]
+        outs.append(json.loads([ln for ln in out.splitlines() if ln.startswith("{")][-1]))
+    return outs
+
+
+def _check_shared(cfg, outs):
+    st = optuna.load_study(study_name=cfg.study_name(60.0), storage=bo.make_storage(cfg.storage, None))
+    trials = st.get_trials()
+    ran = [o["ran"]["60"] for o in outs]
+    assert sum(ran) == len(trials)                            # every trial either worker ran is in the study
+    assert not [t for t in trials if t.state in (TrialState.FAIL, TrialState.RUNNING)]
+    assert bo.n_finished(st) >= cfg.n_trials                  # at most one extra per other worker in flight
+    assert bo.n_finished(st) <= cfg.n_trials + 1
+    workers = {t.user_attrs["info"]["worker"] for t in trials}
+    assert workers == {0, 1}                                  # both contributed
+    assert len({t.number for t in trials}) == len(trials)
+
+
+def test_two_workers_sqlite(tmp_path):
+    cfg = _cfg(tmp_path, n_trials=16)
+    _check_shared(cfg, _two_workers(cfg))
+
+
+@pytest.mark.skipif(not os.environ.get("PIEZO_LAB_PG_URL"),
+                    reason="PIEZO_LAB_PG_URL not set: start a server with eval \"$(.ci/postgres.sh start)\"")
+def test_two_workers_postgres(tmp_path):
+    cfg = _cfg(tmp_path, n_trials=16, storage=os.environ["PIEZO_LAB_PG_URL"])
+    _check_shared(cfg, _two_workers(cfg))
+    table = bo.build_table(cfg)
+    assert table.margins[0] >= cfg.min_margin
+
+
+# ---------------------------------------------------------------- a killed worker, restarted, resumes
+SLOW_WORKER = textwrap.dedent("""
+    import sys, time
+    from tuners import bo
+    url, name, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    import optuna
+    storage = bo.make_storage(url, heartbeat_s=1)
+    study = optuna.create_study(storage=storage, study_name=name, load_if_exists=True,
+                                sampler=optuna.samplers.RandomSampler(seed=1))
+    def obj(trial):
+        x = trial.suggest_float("x", 0, 1)
+        time.sleep(0.4)
+        return x
+    print(bo.optimize_until(study, obj, n), flush=True)
+""")
+
+
+def test_killed_worker_resumes(tmp_path):
+    url = f"sqlite:///{tmp_path}/kill.db"
+    script = tmp_path / "slow.py"
+    script.write_text(SLOW_WORKER)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.Popen([sys.executable, str(script), url, "s", "6"], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    storage = bo.make_storage(url, None)
+    deadline = time.time() + 120
+    running = None
+    while time.time() < deadline:
+        time.sleep(0.1)
+        try:
+            st = optuna.load_study(study_name="s", storage=storage)
+        except KeyError:
+            continue
+        ts = st.get_trials(deepcopy=False)
+        done = [t for t in ts if t.state == TrialState.COMPLETE]
+        run = [t for t in ts if t.state == TrialState.RUNNING]
+        if len(done) >= 2 and run:
+            running = run[0]
+            break
+    assert running is not None, "worker did not reach a running trial"
+    os.kill(p.pid, signal.SIGKILL)                             # killed mid-trial
+    p.communicate()
+    st = optuna.load_study(study_name="s", storage=storage)
+    assert st.get_trials()[running.number].state == TrialState.RUNNING   # stale, nobody finishes it
+    time.sleep(2.5)                                            # beyond the grace period (2 heartbeats)
+    r = subprocess.run([sys.executable, str(script), url, "s", "6"], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    st = optuna.load_study(study_name="s", storage=storage)
+    ts = st.get_trials()
+    assert ts[running.number].state == TrialState.FAIL         # the killed trial was failed by the heartbeat
+    assert sum(t.state == TrialState.COMPLETE for t in ts) == 6
+    retried = [t for t in ts if optuna.storages.RetryHeartbeatStaleTrialCallback.retried_trial_number(t)
+               == running.number]
+    assert retried and retried[0].state == TrialState.COMPLETE
+    assert retried[0].params == running.params                 # re-queued with the same gains
+
+
+# ---------------------------------------------------------------- compare
+def test_compare_thesis_matches_reproduce_and_targets():
+    from baselines.reproduce import reproduce
+    from tuners import compare
+
+    rep = reproduce(seeds=(0, 1, 2), duration_s=1.0)
+    want = {r["reference"]: r for r in rep["results"] if r["config"] == "lin_sync"}
+    th = GainTable.from_thesis()
+    report = compare.evaluate({"thesis": th, "copy": GainTable.from_thesis()}, between_hz=[45.0])
+    got = {r["reference"]: r for r in report["results"] if r["table"] == "thesis"}
+    assert set(got) == {"stair", "sine30", "sine60", "sine100", "sine45"}
+    for ref in ("stair", "sine30", "sine60", "sine100"):        # same gains, seeds, references -> same numbers
+        for p in "ab":
+            assert got[ref][f"std_{p}_nm"] == pytest.approx(want[ref]["error_std_nm"][p], rel=1e-12)
+    t = report["targets"]["copy"]
+    assert all(c["ratio_a"] == 1.0 and c["ratio_b"] == 1.0 for c in t["per_reference"].values())
+    assert t["per_reference"]["stair"]["met"] and not t["per_reference"]["sine30"]["met"] and not t["all_met"]
+    assert "sine45" in compare.format_table(report)
+
+
+def test_compare_plots(tmp_path):
+    pytest.importorskip("matplotlib")
+    from tuners import compare
+
+    tables = {"thesis": GainTable.from_thesis()}
+    report = compare.evaluate(tables, between_hz=[45.0], seeds=[0], duration_s=0.3)
+    paths = compare.plot(report, tables, tmp_path)
+    assert [p.name for p in paths] == ["error_std_vs_frequency.png", "ka_vs_frequency.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)

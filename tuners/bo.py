@@ -1,0 +1,769 @@
+"""Bayesian optimisation of the gains per reference frequency (Optuna), with a robust-stability constraint.
+
+One Optuna study per breakpoint frequency f [Hz]. A trial:
+
+1. samples the gains of :data:`SEARCH_SPACE` (K_A0, K_A1, β1, Dp, Di; optionally Kp, Ki);
+2. computes the robust margin m = 1/‖T_I‖∞ with ``piezo_env.stability.small_gain`` (3 ms)
+   and the constraint ``c = min_margin − m`` (feasible iff c ≤ 0), stored in
+   ``trial.user_attrs`` *before* anything can fail or be pruned;
+3. simulates the sine reference at f for all seeds in ONE batch, in two chunks of the
+   episode: after the first chunk the partial risk is reported to the pruner
+   (MedianPruner), after the second the final one;
+4. returns the risk: CVaR_α over the seeds (α = 0.25: the mean of the worst quarter) of
+   ``J = max(std_A, std_B) + w_sync·sync_std`` [nm] (``paths="mean"``: their mean).
+
+Samplers: ``tpe`` and ``gp`` get the constraint through ``constraints_func`` (Optuna's
+constraints API, which reads ``user_attrs["constraint"]``); ``cmaes`` has no constraints
+API, so it gets ``J + penalty·(1 + c/min_margin)`` for an infeasible trial and the
+constraint is still recorded. In every case :func:`best_feasible` picks the best row
+itself, among COMPLETE trials whose recorded constraint holds: an infeasible trial is never
+reported as best, whatever its value.
+
+Storage: any Optuna RDB URL (default ``sqlite:///out/tune.db``; ``postgresql://…`` with
+psycopg2), with a heartbeat so that a killed worker's RUNNING trial is marked FAIL after
+the grace period and re-queued (``RetryHeartbeatStaleTrialCallback``); a restarted worker
+picks it up. Several workers (processes, possibly on other machines) share one study by
+name (``load_if_exists=True``); each stops when the study has ``n_trials`` finished
+(COMPLETE or PRUNED) trials.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+#: name -> (low, high, log scale, unit, description). The defaults of the tuned search.
+SEARCH_SPACE = {
+    "k_a0": (2.0, 100.0, True, "1", "K_A of axis 0 (thesis 6.1-13.6)"),
+    "k_a1": (2.0, 100.0, True, "1", "K_A of axis 1 (thesis 5.8-13.5)"),
+    "beta_f1": (0.5, 0.995, False, "1", "pole of F1 (thesis 0.8-0.963)"),
+    "sync_kp": (0.0, 1.2, False, "V/µm", "sync Dp (thesis 0.21; nominally unstable from ≈ 0.9)"),
+    "sync_ki": (0.0, 0.4, False, "V/µm per tick", "sync Di (thesis 0.02)"),
+}
+#: added with ``tune_outer=True``
+#: (narrow: on the twin the error has a sharp valley in Ki around the thesis's 0.215, e.g. at
+#: 30 Hz the edge error doubles from Ki = 0.215 to 0.19 or 0.24; docs/TUNING.md)
+OUTER_SPACE = {
+    "kp": (0.4, 1.5, False, "V/µm", "outer Kp (thesis 0.9)"),
+    "ki": (0.15, 0.35, False, "V/µm per tick", "outer Ki (thesis 0.215)"),
+    "beta_f": (0.6, 0.9, False, "1", "pole of the feedback filter F(z) (thesis 0.8)"),
+}
+SAMPLERS = ("tpe", "gp", "cmaes")
+DEFAULT_STORAGE = "sqlite:///out/tune.db"
+FAILED_COST_NM = 1e4           # cost of a diverged run [nm]
+PENALTY_NM = 1e3               # penalty scale for samplers without a constraints API [nm]
+
+
+class TuneError(ValueError):
+    """A bad tuning setting or an impossible result; the message names the problem."""
+
+
+@dataclass
+class TuneConfig:
+    """Settings of one tune (every field is part of the study name's hash except the run controls).
+
+    :param frequencies_hz: breakpoints [Hz].
+    :param n_trials: finished trials (COMPLETE + PRUNED) per frequency.
+    :param sampler: tpe, gp or cmaes.
+    :param seed: sampler seed (worker w of frequency f uses a seed derived from it).
+    :param seeds: noise seeds of the repetitions (one batch per trial).
+    :param duration_s: simulated episode [s] (first ``warmup_s`` not scored).
+    :param alpha: CVaR level (fraction of worst seeds averaged); 1.0 = mean.
+    :param w_sync: weight of the sync error std in J.
+    :param min_margin: constraint: certified relative residue 1/‖T_I‖∞ ≥ this (thesis gains 0.236).
+    :param tune_outer: also tune Kp, Ki and β_f (:data:`OUTER_SPACE`).
+    :param sync_mode: sync law of the table.
+    :param storage: Optuna storage URL.
+    :param prune: use the MedianPruner on the half-episode value.
+    :param enqueue_thesis: trial 0 of a new study is the thesis table's gains at f, so the
+        tuned row is never worse than the thesis on the tuning objective (if those are feasible).
+    :param stair_hz: if set (> 0, below the lowest frequency), an extra breakpoint at this
+        frequency [Hz] whose study tunes on the stair (``references.stair()``, 1.3 s) instead of
+        a sine: ``gains_at(0)`` (the stair, any step-like reference) then gets stair-tuned gains,
+        while the sine rows are free to trade stair behaviour for tracking (the thesis runs its
+        stair with its 30 Hz row; a 30 Hz row tuned on the sine alone was 3.2x worse on the stair).
+    :param warm_start: frequencies run in ascending order; when the best feasible gains of the
+        previous (lower) sine breakpoint score better at f than the thesis's, a new study also
+        gets them as trial 1 and CMA-ES starts there, else it starts at the thesis.
+    """
+
+    frequencies_hz: list = field(default_factory=lambda: [30.0, 60.0, 100.0])
+    n_trials: int = 30
+    sampler: str = "tpe"
+    seed: int = 0
+    seeds: list = field(default_factory=lambda: [100, 101, 102, 103])
+    duration_s: float = 0.5
+    warmup_s: float = 0.1
+    alpha: float = 0.25
+    w_sync: float = 0.25
+    paths: str = "max"
+    min_margin: float = 0.2
+    tune_outer: bool = False
+    sync_mode: str = "stage2"
+    storage: str = DEFAULT_STORAGE
+    prune: bool = True
+    enqueue_thesis: bool = True
+    warm_start: bool = True
+    stair_hz: float | None = None
+    heartbeat_s: int = 10
+    params_path: str | None = None
+    study_prefix: str = "piezo"
+
+    def validate(self) -> "TuneConfig":
+        fr = [float(f) for f in self.frequencies_hz]
+        if not fr:
+            raise TuneError("--frequencies: at least one frequency [Hz]")
+        for f in fr:
+            if not (math.isfinite(f) and 0 < f < 2500):
+                raise TuneError(f"--frequencies: {f} Hz must be in (0, 2500) Hz")
+        if any(b <= a for a, b in zip(sorted(fr), sorted(fr)[1:])):
+            raise TuneError(f"--frequencies {fr}: each frequency once")
+        self.frequencies_hz = sorted(fr)
+        if self.stair_hz is not None:
+            if not (math.isfinite(self.stair_hz) and 0 < self.stair_hz < min(fr)):
+                raise TuneError(f"--stair-hz {self.stair_hz}: must be > 0 and below the lowest frequency "
+                                f"{min(fr):g} Hz (0/none to disable)")
+            self.stair_hz = float(self.stair_hz)
+        if self.sampler not in SAMPLERS:
+            raise TuneError(f"--sampler {self.sampler!r}: use one of {SAMPLERS}")
+        if not (isinstance(self.n_trials, int) and self.n_trials >= 1):
+            raise TuneError(f"--trials {self.n_trials}: at least 1")
+        if not self.seeds:
+            raise TuneError("--seeds: at least one noise seed")
+        if not (0 < self.alpha <= 1):
+            raise TuneError(f"--alpha {self.alpha}: must be in (0, 1]")
+        if not (self.w_sync >= 0 and math.isfinite(self.w_sync)):
+            raise TuneError(f"--w-sync {self.w_sync}: must be >= 0")
+        if self.paths not in ("max", "mean", "rel"):
+            raise TuneError(f"--paths {self.paths!r}: max, mean or rel")
+        if not (0 <= self.min_margin < 1):
+            raise TuneError(f"--min-margin {self.min_margin}: must be in [0, 1)")
+        if not (self.duration_s > self.warmup_s + 0.02):
+            raise TuneError(f"--duration {self.duration_s} s: must exceed the warm-up {self.warmup_s} s by > 20 ms")
+        if self.sync_mode not in ("off", "stage2", "both"):
+            raise TuneError(f"sync mode {self.sync_mode!r}: off, stage2 or both")
+        return self
+
+    def space(self) -> dict:
+        sp = dict(SEARCH_SPACE)
+        if self.sync_mode == "off":
+            sp.pop("sync_kp")
+            sp.pop("sync_ki")
+        if self.tune_outer:
+            sp.update(OUTER_SPACE)
+        return sp
+
+    def settings_hash(self) -> str:
+        """Hash of everything that defines the objective and the search (not storage/run controls)."""
+        d = asdict(self)
+        for k in ("n_trials", "storage", "heartbeat_s", "frequencies_hz", "study_prefix"):
+            d.pop(k)
+        d["space"] = {k: v[:3] for k, v in self.space().items()}
+        d["params_digest"] = _params(self.params_path).digest()
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
+
+    def breakpoints(self) -> list[float]:
+        """The table's breakpoints: the stair row (if any), then the sine frequencies [Hz]."""
+        return ([self.stair_hz] if self.stair_hz else []) + list(self.frequencies_hz)
+
+    def is_stair(self, freq_hz: float) -> bool:
+        return bool(self.stair_hz) and float(freq_hz) == self.stair_hz
+
+    def study_name(self, freq_hz: float) -> str:
+        return f"{self.study_prefix}-{freq_hz:g}Hz-{self.settings_hash()}"
+
+
+def _params(path):
+    from piezo_env.params import TwinParams
+
+    return TwinParams.load(path) if path else TwinParams()
+
+
+# --------------------------------------------------------------------------- risk
+def cvar(values: Sequence[float], alpha: float) -> float:
+    """Upper-tail CVaR_α of costs: the mean of the worst α fraction (fractional weight at the edge).
+
+    α = 1 is the mean, α ≤ 1/n is the maximum. NaN costs count as +inf.
+    """
+    x = np.sort(np.nan_to_num(np.asarray(values, float), nan=np.inf))[::-1]
+    n = x.size
+    if n == 0:
+        raise TuneError("cvar of no values")
+    k = alpha * n                      # number of worst samples, possibly fractional
+    if k <= 1.0:
+        return float(x[0])
+    full = int(math.floor(k + 1e-12))
+    frac = k - full
+    tot = float(np.sum(x[:full])) + (frac * float(x[full]) if full < n and frac > 1e-12 else 0.0)
+    return tot / k
+
+
+def episode_cost(metrics: dict, w_sync: float, paths: str = "max", base: dict | None = None) -> float:
+    """Cost of one run.
+
+    * ``max`` (default): J = max(std_A, std_B) + w_sync·sync_std [nm];
+    * ``mean``: J = (std_A + std_B)/2 + w_sync·sync_std [nm];
+    * ``rel``: J = max(std_A/std_A⁰, std_B/std_B⁰) + w_sync·sync_std/sync_std⁰ [1], relative to
+      ``base`` = the thesis gains' metrics on the same seed (common random numbers): the
+      issue's target "≥ 30 % lower on both paths" is J ≤ 0.7 (+ the sync term).
+
+    A diverged or NaN run costs FAILED_COST_NM.
+    """
+    if metrics["diverged"]:
+        return FAILED_COST_NM
+    a, b, s = metrics["error_std_nm"]["a"], metrics["error_std_nm"]["b"], metrics["sync_std_nm"]
+    if paths == "rel":
+        if base is None:
+            raise TuneError("paths='rel' needs the baseline metrics")
+        j = max(a / base["error_std_nm"]["a"], b / base["error_std_nm"]["b"]) + w_sync * s / base["sync_std_nm"]
+    else:
+        j = (max(a, b) if paths == "max" else 0.5 * (a + b)) + w_sync * s
+    return float(j) if math.isfinite(j) else FAILED_COST_NM
+
+
+# --------------------------------------------------------------------------- chunked batch
+class ChunkedBatch:
+    """Several stages of one Simulator advanced chunk by chunk (same packing as ``Simulator.run_batch``).
+
+    Position references only, one constant gain set per stage. ``advance(k1)`` runs to tick
+    k1 and returns the metrics so far (accumulated over the scored ticks up to k1).
+    """
+
+    def __init__(self, sim, reference, gains_list, seeds):
+        from piezo_env.control.gains import NG
+        from piezo_env.loop import layout as L
+
+        if reference.kind != "position":
+            raise TuneError("ChunkedBatch runs closed-loop position references only")
+        n = len(gains_list)
+        if n != len(seeds) or n == 0:
+            raise TuneError("need one seed per gain set")
+        self.sim, self.n, self.nt, self.k = sim, n, reference.n, 0
+        self.r = np.repeat(reference.values[None].astype(float), n, axis=0)
+        self.uff = np.zeros((n, self.nt))
+        self.mask = np.repeat(reference.mask[None].astype(np.uint8), n, axis=0)
+        self.starts = np.zeros(1, np.int64)
+        self.seg = np.empty((n, 1, NG))
+        for s, g in enumerate(gains_list):
+            self.seg[s, 0] = g.vector()
+        self.noise = np.stack([sim.noise(self.nt, sd) for sd in seeds])
+        self.state = sim.initial_state(n)
+        self.out = np.zeros((n, 1, L.NSIG))
+        self.P = np.repeat(sim.P[None], n, axis=0)
+        self.B = np.repeat(sim.B[None], n, axis=0)
+        self.A = np.repeat(sim.A[None], n, axis=0)
+        self.hcoef = np.repeat(sim.plant_coeffs[None], n, axis=0)
+        self.ccoef = np.repeat(sim.controller_coeffs[None], n, axis=0)
+
+    def advance(self, k1: int) -> list[dict]:
+        from piezo_env.loop.kernel import run_batch
+        from piezo_env.metrics import summarize
+
+        k1 = min(int(k1), self.nt)
+        if k1 > self.k:
+            fs, cs, stk, pre, meta, m = self.state
+            s = self.sim
+            run_batch(self.k, k1, self.P, self.B, self.A, s.hkind, self.hcoef, s.htable, self.ccoef,
+                      np.zeros((1, 1)), self.r, self.uff, self.noise, self.starts, self.seg, self.mask,
+                      fs, cs, stk, pre, meta, m, self.out, False)
+            self.k = k1
+        return [summarize(self.state[5][i]) for i in range(self.n)]
+
+
+# --------------------------------------------------------------------------- objective
+def base_gains(sync_mode: str = "stage2"):
+    """The fixed part of a tuned row: the thesis's outer PI, F(z), sync PI, compensation on."""
+    from baselines.thesis import thesis_gains
+
+    return thesis_gains("sine30", "lin_sync", "stage2" if sync_mode == "off" else sync_mode).as_dict() | {
+        "sync_mode": sync_mode}
+
+
+def gains_from_params(trial_params: dict, sync_mode: str):
+    from piezo_env.control.gains import Gains
+
+    return Gains(**(base_gains(sync_mode) | {k: float(v) for k, v in trial_params.items()}))
+
+
+def constraints_func(trial) -> list[float]:
+    """Optuna constraints API: c ≤ 0 is feasible. A trial without a recorded constraint is infeasible."""
+    c = trial.user_attrs.get("constraint")
+    return [float(c)] if c is not None else [1.0]
+
+
+def is_feasible(trial) -> bool:
+    """Feasible iff a constraint was recorded and every recorded value is ≤ 0."""
+    vals = list(getattr(trial, "constraints", {}) .values()) if getattr(trial, "constraints", None) else []
+    c = trial.user_attrs.get("constraint")
+    if c is not None:
+        vals.append(c)
+    return bool(vals) and all(math.isfinite(v) and v <= 0.0 for v in vals)
+
+
+def _native_constraints() -> bool:
+    import optuna
+
+    return hasattr(optuna.trial.Trial, "set_constraint")
+
+
+class Objective:
+    """The trial function for one frequency (see the module docstring)."""
+
+    def __init__(self, cfg: TuneConfig, freq_hz: float, sim=None, worker: int = 0):
+        from piezo_env import Simulator, references
+
+        self.cfg, self.freq_hz, self.worker = cfg, float(freq_hz), int(worker)
+        self.sim = sim or Simulator(_params(cfg.params_path))
+        self.is_stair = cfg.is_stair(self.freq_hz)
+        self.ref = references.stair() if self.is_stair else references.sine(self.freq_hz, cfg.duration_s,
+                                                                             warmup_s=cfg.warmup_s)
+        first = int(np.argmax(self.ref.mask > 0))
+        self.k_half = first + (self.ref.n - first) // 2       # half of the scored part
+        self.space = cfg.space()
+        self.penalise = cfg.sampler == "cmaes"                 # no constraints API
+        n = len(cfg.seeds)
+        self.base_half = self.base_full = [None] * n
+        if cfg.paths == "rel":                                 # the thesis on the same seeds
+            b = ChunkedBatch(self.sim, self.ref, [thesis_gains_at(cfg, 0.0 if self.is_stair else self.freq_hz)] * n,
+                             cfg.seeds)
+            self.base_half = b.advance(self.k_half)
+            self.base_full = b.advance(self.ref.n)
+
+    def suggest(self, trial) -> dict:
+        return {k: trial.suggest_float(k, lo, hi, log=log) for k, (lo, hi, log, _, _) in self.space.items()}
+
+    def margin(self, gains) -> tuple[float, float]:
+        from piezo_env.stability import small_gain
+
+        r = small_gain(gains, self.sim.params, with_margins=False)
+        return float(r["max_relative_uncertainty"]), float(r["hinf"])
+
+    def evaluate(self, gains, trial=None) -> tuple[float, dict]:
+        """Risk [nm] of one gain set over the seeds; reports the half-episode value to ``trial``."""
+        import optuna
+
+        n = len(self.cfg.seeds)
+        batch = ChunkedBatch(self.sim, self.ref, [gains] * n, self.cfg.seeds)
+        half = batch.advance(self.k_half)
+        r_half = cvar([episode_cost(m, self.cfg.w_sync, self.cfg.paths, b0) for m, b0 in zip(half, self.base_half)],
+                      self.cfg.alpha)
+        if trial is not None:
+            trial.report(r_half, 0)
+            if self.cfg.prune and trial.should_prune():
+                trial.set_user_attr("objective_half_nm", r_half)
+                raise optuna.TrialPruned(f"half-episode risk {r_half:.2f} nm")
+        full = batch.advance(self.ref.n)
+        costs = [episode_cost(m, self.cfg.w_sync, self.cfg.paths, b0) for m, b0 in zip(full, self.base_full)]
+        stats = {"std_a_nm": float(np.mean([m["error_std_nm"]["a"] for m in full])),
+                 "std_b_nm": float(np.mean([m["error_std_nm"]["b"] for m in full])),
+                 "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in full])),
+                 "diverged": any(m["diverged"] for m in full)}
+        risk = cvar(costs, self.cfg.alpha)
+        stats["costs"] = costs
+        if trial is not None:
+            trial.report(risk, 1)
+        return risk, stats
+
+    def __call__(self, trial) -> float:
+        gains = gains_from_params(self.suggest(trial), self.cfg.sync_mode)
+        m, h = self.margin(gains)
+        c = self.cfg.min_margin - m if m > 0 else self.cfg.min_margin + 1.0   # unstable: clearly infeasible
+        trial.set_user_attr("constraint", c)
+        trial.set_user_attr("margin", m)
+        trial.set_user_attr("info", {"worker": self.worker, "hinf": h if math.isfinite(h) else None})
+        if hasattr(trial, "set_constraint"):        # optuna >= 5: the constraints API samplers read
+            trial.set_constraint("robust_margin", c)
+        risk, stats = self.evaluate(gains, trial)
+        trial.set_user_attr("eval", stats)          # one write (each attribute is a DB transaction)
+        trial.set_user_attr("objective_nm", risk)
+        value = risk
+        if self.penalise and c > 0:
+            value += PENALTY_NM * (1.0 + c / max(self.cfg.min_margin, 1e-3))
+        return value
+
+
+# --------------------------------------------------------------------------- studies
+def make_storage(url: str, heartbeat_s: int | None = 10):
+    """RDBStorage with a heartbeat and re-queueing of stale trials (SQLite: a long lock timeout)."""
+    import optuna
+
+    if url.startswith("sqlite:///"):
+        p = url[len("sqlite:///"):]
+        if p and p != ":memory:":
+            Path(p).parent.mkdir(parents=True, exist_ok=True)
+    kw = {"connect_args": {"timeout": 60}} if url.startswith("sqlite") else {"pool_pre_ping": True}
+    retry_cls = getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", None) or \
+        optuna.storages.RetryFailedTrialCallback
+    import warnings
+
+    hb = {}
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+    if heartbeat_s:
+        cb_kw = "heartbeat_stale_trial_callback" if hasattr(optuna.storages, "RetryHeartbeatStaleTrialCallback") \
+            else "failed_trial_callback"
+        hb = {"heartbeat_interval": int(heartbeat_s), "grace_period": int(2 * heartbeat_s),
+              cb_kw: retry_cls(max_retry=3)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        try:
+            for attempt in range(6):
+                try:
+                    st = optuna.storages.RDBStorage(url, engine_kwargs=kw, **hb)
+                    break
+                except Exception as e:  # two processes creating the tables at once: one loses the race
+                    race = any(k in type(e).__name__ + str(e) for k in ("IntegrityError", "already exists", "locked"))
+                    if not race or attempt == 5:
+                        raise
+                    time.sleep(0.5 * (attempt + 1))
+            if url.startswith("sqlite:///") and ":memory:" not in url:
+                _sqlite_wal(st)
+            return st
+        except ImportError as e:
+            raise TuneError(f"storage {redact(url)}: the database driver is missing ({e}); "
+                            "for postgresql:// URLs install psycopg[binary] (SQLAlchemy 2's default driver), "
+                            "or use postgresql+psycopg2:// with psycopg2-binary") from None
+        except Exception as e:  # sqlalchemy errors: bad URL, server down
+            raise TuneError(f"storage {redact(url)}: {type(e).__name__}: {str(e).splitlines()[0]}") from None
+
+
+def _sqlite_wal(storage) -> None:
+    """WAL journal + synchronous=NORMAL on every connection: ~3x fewer ms per trial than the
+    default rollback journal with a full fsync per commit (measured 290 -> 105 ms/trial here);
+    a crash can lose the last commits but not corrupt the file."""
+    from sqlalchemy import event
+
+    @event.listens_for(storage.engine, "connect")
+    def _pragmas(dbapi_conn, _record):
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.close()
+
+    storage.engine.dispose()     # connections opened before the listener get replaced
+
+
+def redact(url: str) -> str:
+    """The URL without its password."""
+    if "://" in url and "@" in url:
+        scheme, rest = url.split("://", 1)
+        cred, host = rest.rsplit("@", 1)
+        user = cred.split(":", 1)[0]
+        return f"{scheme}://{user}:***@{host}"
+    return url
+
+
+def make_sampler(name: str, seed: int | None, n_startup: int = 10, x0: dict | None = None):
+    import optuna
+
+    # optuna 5 reads the constraint the objective sets with trial.set_constraint; older
+    # versions need constraints_func (deprecated in 5.0), which reads the same user attribute
+    cf = {} if _native_constraints() else {"constraints_func": constraints_func}
+    if name == "tpe":
+        return optuna.samplers.TPESampler(seed=seed, n_startup_trials=n_startup, multivariate=True, **cf)
+    if name == "gp":
+        return optuna.samplers.GPSampler(seed=seed, n_startup_trials=n_startup, **cf)
+    if name == "cmaes":
+        try:
+            import cmaes  # noqa: F401  (optuna's CmaEsSampler needs it)
+        except ImportError:
+            raise TuneError("--sampler cmaes needs the 'cmaes' package (pip install cmaes)") from None
+        import warnings
+
+        with warnings.catch_warnings():     # x0/sigma0 are deprecated in optuna 4.9 but work in 5.x
+            warnings.simplefilter("ignore", FutureWarning)
+            # start at the thesis (x0, in the 0-1 transformed space sigma0 = 0.15); pruned trials
+            # count with their half-episode value, so pruning does not starve the generations
+            return optuna.samplers.CmaEsSampler(seed=seed, n_startup_trials=1, x0=x0, sigma0=0.15 if x0 else None,
+                                                popsize=24, consider_pruned_trials=True,
+                                                warn_independent_sampling=False)
+    raise TuneError(f"sampler {name!r}: use one of {SAMPLERS}")
+
+
+def thesis_start(cfg: TuneConfig, freq_hz: float) -> dict:
+    """The thesis table's gains at f (PCHIP in log f, clamped), clipped into the search space: trial 0."""
+    g = thesis_gains_at(cfg, 0.0 if cfg.is_stair(freq_hz) else freq_hz).as_dict()
+    return {k: float(min(max(g[k], lo), hi)) for k, (lo, hi, *_rest) in cfg.space().items()}
+
+
+def thesis_gains_at(cfg: TuneConfig, freq_hz: float):
+    """The thesis table's gains at f (0 = the stair: its 30 Hz row), in the tune's sync mode."""
+    from .gaintable import GainTable
+
+    th = GainTable.from_thesis(cfg.sync_mode if cfg.sync_mode != "off" else "stage2")
+    return gains_from_params({k: v for k, v in th.gains_at(freq_hz).as_dict().items()
+                              if k not in ("sync_mode", "compensation")}, cfg.sync_mode)
+
+
+def derived_seed(seed: int, freq_hz: float, worker: int) -> int:
+    h = hashlib.sha256(f"{seed}/{freq_hz:g}/{worker}".encode()).digest()
+    return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
+
+
+def open_study(cfg: TuneConfig, freq_hz: float, storage=None, worker: int = 0, prev: dict | None = None):
+    """Create or load the study of one frequency; ``prev``: warm-start gains (a lower breakpoint's best)."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = storage if storage is not None else make_storage(cfg.storage, cfg.heartbeat_s)
+    n_startup = max(3, min(10, cfg.n_trials // 3))
+    x0 = prev if prev is not None else (thesis_start(cfg, freq_hz) if cfg.enqueue_thesis else None)
+    sampler = make_sampler(cfg.sampler, derived_seed(cfg.seed, freq_hz, worker), n_startup, x0)
+    pruner = optuna.pruners.MedianPruner(n_startup_trials=max(5, n_startup), n_warmup_steps=0) if cfg.prune \
+        else optuna.pruners.NopPruner()
+    study = optuna.create_study(storage=storage, sampler=sampler, pruner=pruner, study_name=cfg.study_name(freq_hz),
+                                direction="minimize", load_if_exists=True)
+    if not study.get_trials(deepcopy=False):
+        if cfg.enqueue_thesis:
+            study.enqueue_trial(thesis_start(cfg, freq_hz), user_attrs={"start": "thesis Table 7-1, PCHIP in log f"})
+        if prev is not None:
+            study.enqueue_trial(prev, user_attrs={"start": "best of the previous breakpoint"})
+    study.set_user_attr("frequency_hz", float(freq_hz))
+    study.set_user_attr("settings", {k: v for k, v in asdict(cfg).items() if k != "storage"})
+    return study
+
+
+def n_finished(study) -> int:
+    from optuna.trial import TrialState
+
+    return len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
+
+
+def optimize_until(study, objective: Callable, n_total: int, progress=None) -> int:
+    """Run trials until the study holds ``n_total`` finished ones (other workers' count too).
+
+    Resumes: a rerun after a kill only runs what is missing (re-queued stale trials first).
+    Returns the number of trials this call ran.
+    """
+    import optuna
+    from optuna.study import MaxTrialsCallback
+    from optuna.trial import TrialState
+
+    remaining = n_total - n_finished(study)
+    if remaining <= 0:
+        return 0
+    ran = [0]
+
+    def cb(st, tr):
+        ran[0] += 1
+        if progress is not None:
+            progress(tr)
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        # CmaEsSampler warns that it ignores constraints: it gets the penalty instead
+        warnings.filterwarnings("ignore", message="Constraints have been set, but CmaEsSampler")
+        study.optimize(objective, n_trials=remaining, catch=(FloatingPointError,),
+                       callbacks=[MaxTrialsCallback(n_total, states=(TrialState.COMPLETE, TrialState.PRUNED)), cb])
+    return ran[0]
+
+
+def best_feasible(study):
+    """The COMPLETE trial with the lowest recorded risk among those that satisfy the constraint.
+
+    Uses ``user_attrs["objective_nm"]`` (the raw risk, without a sampler penalty) when
+    present. Raises TuneError when no trial is feasible.
+    """
+    from optuna.trial import TrialState
+
+    trials = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))]
+    feas = [t for t in trials if is_feasible(t)]
+    if not feas:
+        raise TuneError(f"study {study.study_name}: none of the {len(trials)} complete trials satisfies the "
+                        "robust-stability constraint; lower --min-margin or run more trials")
+    return min(feas, key=lambda t: t.user_attrs.get("objective_nm", t.value))
+
+
+# --------------------------------------------------------------------------- workers & table
+def run_worker(cfg: TuneConfig, worker: int = 0, progress=None) -> dict:
+    """One worker: every frequency's study in turn, until each holds cfg.n_trials finished trials."""
+    cfg.validate()
+    storage = make_storage(cfg.storage, cfg.heartbeat_s)
+    from piezo_env import Simulator
+
+    sim = Simulator(_params(cfg.params_path))
+    ran = {}
+    prev = None
+    for f in cfg.breakpoints():             # the stair row, then the sines ascending
+        obj = Objective(cfg, f, sim, worker)
+        start = prev if cfg.warm_start and prev is not None and _better_start(obj, prev, cfg, f) else None
+        study = open_study(cfg, f, storage, worker, start)
+        ran[f] = optimize_until(study, obj, cfg.n_trials, progress)
+        if cfg.is_stair(f):
+            continue                        # the sines do not start from the stair's gains
+        try:
+            best = best_feasible(study)
+            prev = {k: best.params[k] for k in cfg.space() if k in best.params}
+        except TuneError:
+            prev = None
+    return ran
+
+
+def _better_start(obj: Objective, prev: dict, cfg: TuneConfig, freq_hz: float) -> bool:
+    """Is the previous breakpoint's best a better (feasible) start at f than the thesis?
+
+    Two evaluations without a trial (~10 ms): a neighbour's optimum can be far worse than the
+    thesis at f, and CMA-ES started in a bad or infeasible region may not recover.
+    """
+    g_prev = gains_from_params(prev, cfg.sync_mode)
+    if obj.margin(g_prev)[0] < cfg.min_margin:
+        return False
+    g_th = gains_from_params(thesis_start(cfg, freq_hz), cfg.sync_mode)
+    return obj.evaluate(g_prev)[0] < obj.evaluate(g_th)[0]
+
+
+def _worker_main(argv) -> int:
+    cfg = TuneConfig(**json.loads(argv[0]))
+    worker = int(argv[1]) if len(argv) > 1 else 0
+    ran = run_worker(cfg, worker)
+    print(json.dumps({"worker": worker, "ran": {f"{f:g}": n for f, n in ran.items()}}), flush=True)
+    return 0
+
+
+def spawn_workers(cfg: TuneConfig, k: int, progress_bar: bool = True, poll_s: float = 1.0) -> list[tuple[int, dict]]:
+    """Start k worker processes (``python -m tuners.bo worker CONFIG W``) and wait; a tqdm bar polls the storage.
+
+    Returns ``(exit code, {"worker", "ran": {freq: trials run}})`` per worker.
+    """
+    payload = json.dumps(asdict(cfg))
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    procs = [subprocess.Popen([sys.executable, "-m", "tuners.bo", "worker", payload, str(w)], env=env,
+                              stdout=subprocess.PIPE, text=True) for w in range(k)]
+    total = cfg.n_trials * len(cfg.breakpoints())
+    bar = None
+    if progress_bar:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=f"tune ({k} workers)", unit="trial")
+    storage = make_storage(cfg.storage, None)
+    try:
+        while any(p.poll() is None for p in procs):
+            time.sleep(poll_s)
+            if bar is not None:
+                bar.n = min(total, _count_all(cfg, storage))
+                bar.refresh()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.wait()
+        if bar is not None:
+            bar.n = min(total, _count_all(cfg, storage))
+            bar.close()
+    out = []
+    for p in procs:
+        text = p.stdout.read() if p.stdout else ""
+        info = {}
+        for line in text.splitlines():
+            if line.startswith("{"):
+                try:
+                    info = json.loads(line)
+                except json.JSONDecodeError:
+                    pass
+        out.append((p.returncode, info))
+    return out
+
+
+def _count_all(cfg, storage) -> int:
+    import optuna
+
+    n = 0
+    for f in cfg.breakpoints():
+        try:
+            st = optuna.load_study(study_name=cfg.study_name(f), storage=storage)
+        except KeyError:
+            continue
+        n += n_finished(st)
+    return n
+
+
+def study_summary(study) -> dict:
+    from optuna.trial import TrialState
+
+    ts = study.get_trials(deepcopy=False)
+    by = {s.name: sum(1 for t in ts if t.state == s) for s in TrialState}
+    feas = sum(1 for t in ts if t.state == TrialState.COMPLETE and is_feasible(t))
+    return {"trials": by, "feasible_complete": feas}
+
+
+def build_table(cfg: TuneConfig, wall_s: float | None = None, storage=None):
+    """The GainTable of the best feasible trial per frequency, with margins and provenance."""
+    import optuna
+
+    from .gaintable import GainTable
+
+    storage = storage if storage is not None else make_storage(cfg.storage, None)
+    rows, studies, best = [], {}, {}
+    for f in cfg.breakpoints():
+        try:
+            st = optuna.load_study(study_name=cfg.study_name(f), storage=storage)
+        except KeyError:
+            raise TuneError(f"no study {cfg.study_name(f)} in {redact(cfg.storage)}: run the tune first") from None
+        t = best_feasible(st)
+        rows.append(gains_from_params(t.params, cfg.sync_mode))
+        studies[f"{f:g}"] = {"name": st.study_name, **study_summary(st)}
+        ev = t.user_attrs.get("eval", {})
+        best[f"{f:g}"] = {"trial": t.number, "objective": t.user_attrs.get("objective_nm", t.value),
+                          "std_a_nm": ev.get("std_a_nm"), "std_b_nm": ev.get("std_b_nm"),
+                          "sync_std_nm": ev.get("sync_std_nm"), "margin": t.user_attrs.get("margin")}
+    params = _params(cfg.params_path)
+    settings = {k: v for k, v in asdict(cfg).items() if k != "storage"}
+    prov = {"tuner": f"optuna-{cfg.sampler}", "seed": cfg.seed, "study": studies,
+            "params_digest": params.digest(), "storage": redact(cfg.storage), "settings": settings,
+            "settings_hash": cfg.settings_hash(), "objective": (
+                f"CVaR_{cfg.alpha:g} over seeds {cfg.seeds} of {cfg.paths}(std_A, std_B) + {cfg.w_sync:g}*sync_std [nm], "
+                f"sine f, {cfg.duration_s:g} s, first {cfg.warmup_s:g} s unscored"),
+            "constraint": f"1/||T_I||inf >= {cfg.min_margin:g} (small_gain) and nominally stable",
+            "best": best, "optuna_version": optuna.__version__,
+            "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    if wall_s is not None:
+        prov["wall_s"] = round(float(wall_s), 2)
+    if cfg.stair_hz:
+        prov["stair_row"] = f"the {cfg.stair_hz:g} Hz row is tuned on the stair (references.stair), the others on sines"
+    return GainTable(cfg.breakpoints(), rows, cfg.sync_mode, prov, None, params=params)
+
+
+def tune(cfg: TuneConfig, workers: int = 1, progress_bar: bool = True):
+    """Run (or resume) the tune and return ``(GainTable, wall_s)``."""
+    cfg.validate()
+    t0 = time.perf_counter()
+    if workers <= 1:
+        bar = None
+        if progress_bar:
+            from tqdm import tqdm
+
+            bar = tqdm(total=cfg.n_trials * len(cfg.breakpoints()), desc="tune", unit="trial")
+            storage = make_storage(cfg.storage, None)
+            bar.n = _count_all(cfg, storage)
+            bar.refresh()
+        try:
+            run_worker(cfg, 0, (lambda tr: bar.update(1)) if bar is not None else None)
+        finally:
+            if bar is not None:
+                bar.close()
+    else:
+        make_storage(cfg.storage, None)       # create the tables once, before the workers race for it
+        res = spawn_workers(cfg, workers, progress_bar)
+        if any(c != 0 for c, _ in res):
+            raise TuneError(f"worker exit codes {[c for c, _ in res]}: see the messages above")
+    wall = time.perf_counter() - t0
+    return build_table(cfg, wall), wall
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 2 and sys.argv[1] == "worker":
+        sys.exit(_worker_main(sys.argv[2:]))
+    print("usage: python -m tuners.bo worker CONFIG_JSON [WORKER_INDEX]  (normally started by piezo-lab tune)")
+    sys.exit(2)

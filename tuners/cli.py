@@ -1,0 +1,251 @@
+"""``piezo-lab tune``, ``piezo-lab export``, ``piezo-lab compare`` (registered by piezo_env/cli.py).
+
+Light at import: optuna, matplotlib and the kernel are imported inside the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+#: presets of ``tune``: defaults that explicit options override
+PRESETS = {
+    "demo": {"frequencies": [30.0, 60.0, 100.0], "trials": 200, "sampler": "cmaes", "tune_outer": True,
+             "paths": "rel", "w_sync": 0.1, "stair_hz": 1.0,
+             "help": "30, 60, 100 Hz (+ a 1 Hz stair row) x 200 trials, cmaes, --tune-outer, --paths rel, "
+                     "--w-sync 0.1, --stair-hz 1 (a few minutes here)"},
+    "full": {"frequencies": [float(f) for f in range(10, 201, 10)], "trials": 400, "sampler": "cmaes",
+             "tune_outer": True, "paths": "rel", "w_sync": 0.1, "stair_hz": 1.0,
+             "help": "10, 20, ..., 200 Hz x 400 trials, otherwise as demo"},
+}
+DEFAULTS = {"frequencies": [30.0, 60.0, 100.0], "trials": 100, "sampler": "tpe", "tune_outer": False,
+            "paths": "max", "w_sync": 0.25, "stair_hz": None}
+
+
+def _cli_error(msg):
+    from piezo_env.cli import CliError
+
+    return CliError(msg)
+
+
+def _freqs(text: str) -> list[float]:
+    try:
+        out = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected frequencies in Hz separated by commas, e.g. 30,60,100") from None
+    if not out or any(not (math.isfinite(f) and f > 0) for f in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: frequencies must be positive numbers of Hz")
+    return out
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        out = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected integers separated by commas, e.g. 100,101,102,103") from None
+    if not out:
+        raise argparse.ArgumentTypeError("at least one seed")
+    return out
+
+
+def _pos_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 1")
+    return v
+
+
+# --------------------------------------------------------------------------- tune
+def cmd_tune(a) -> int:
+    from .bo import TuneConfig, TuneError, tune
+
+    preset = PRESETS.get(a.preset, {}) if a.preset else {}
+    pick = lambda k, v: v if v is not None else preset.get(k, DEFAULTS[k])  # noqa: E731
+    cfg = TuneConfig(frequencies_hz=pick("frequencies", a.frequencies), n_trials=pick("trials", a.trials),
+                     sampler=pick("sampler", a.sampler), seed=a.seed, seeds=a.seeds, duration_s=a.duration,
+                     alpha=a.alpha, w_sync=pick("w_sync", a.w_sync), paths=pick("paths", a.paths),
+                     min_margin=a.min_margin, tune_outer=pick("tune_outer", a.tune_outer), sync_mode=a.sync_mode,
+                     stair_hz=(pick("stair_hz", a.stair_hz) or None), storage=a.storage, prune=not a.no_prune, enqueue_thesis=not a.no_thesis_start,
+                     heartbeat_s=a.heartbeat, params_path=a.params, study_prefix=a.study_prefix)
+    try:
+        cfg.validate()
+        print(f"tune: {len(cfg.frequencies_hz)} frequencies {cfg.frequencies_hz} Hz x {cfg.n_trials} trials, "
+              f"sampler {cfg.sampler}, {a.workers} worker(s), storage {cfg.storage.split('@')[-1]}, "
+              f"studies {cfg.study_name(cfg.frequencies_hz[0])} ...", file=sys.stderr)
+        table, wall = tune(cfg, workers=a.workers, progress_bar=not a.no_progress)
+    except TuneError as e:
+        raise _cli_error(str(e)) from None
+    out = table.save(a.out)
+    n_total = sum(sum(s["trials"].values()) for s in table.provenance["study"].values())
+    print(f"{'freq [Hz]':>9s} {'risk':>9s} {'std A':>6s} {'std B':>6s} {'sync':>6s} {'margin':>6s}  "
+          f"{'K_A0':>6s} {'K_A1':>6s} {'beta1':>6s} {'Dp':>6s} {'Di':>6s}  trials (complete/pruned/feasible)")
+    for f, g, m in zip(table.breakpoints_hz, table.gains, table.margins):
+        b = table.provenance["best"][f"{f:g}"]
+        s = table.provenance["study"][f"{f:g}"]
+        print(f"{f:9g} {b['objective']:9.3f} {b['std_a_nm']:6.2f} {b['std_b_nm']:6.2f} {b['sync_std_nm']:6.2f} "
+              f"{m:6.3f}  {g.k_a0:6.2f} {g.k_a1:6.2f} {g.beta_f1:6.3f} {g.sync_kp:6.3f} {g.sync_ki:6.4f}  "
+              f"{s['trials']['COMPLETE']}/{s['trials']['PRUNED']}/{s['feasible_complete']}")
+    print(f"{n_total} trials in the studies; this run {wall:.1f} s wall "
+          f"({60 * n_total / max(wall, 1e-9):.0f} trials/min if none were done before)")
+    print(f"gain table written to {out}")
+    return 0
+
+
+# --------------------------------------------------------------------------- export
+def cmd_export(a) -> int:
+    from .gaintable import GainTableError, fit_ka
+
+    try:
+        from .compare import load_table
+
+        name, table = load_table(a.table)
+        if a.fit_ka:
+            stair_hz = (table.provenance.get("settings") or {}).get("stair_hz") if "stair_row" in table.provenance else None
+            rows = [(f, g) for f, g in zip(table.breakpoints_hz, table.gains) if f != stair_hz]
+            if stair_hz:
+                print(f"(the {stair_hz:g} Hz row is tuned on the stair: left out of the fit)")
+            fits = fit_ka([f for f, _ in rows], {"k_a0": [g.k_a0 for _, g in rows],
+                                                 "k_a1": [g.k_a1 for _, g in rows]}, a.fit_ka)
+            for axis, r in fits.items():
+                print(f"{axis}: {r['formula']}; relative fit error RMS {100 * r['rms_rel_error']:.2f} %, "
+                      f"max {100 * r['max_rel_error']:.2f} % over {r['n_points']} breakpoints")
+        if a.out:
+            if a.format == "json":
+                table.save(a.out)
+            elif a.format == "csv":
+                table.to_csv(a.out)
+            else:
+                table.to_c_header(a.out, prefix=a.prefix)
+            print(f"{name}: {len(table)} rows written as {a.format} to {a.out}")
+        elif not a.fit_ka:
+            text = (json.dumps(table.to_dict(), indent=2, ensure_ascii=False) if a.format == "json"
+                    else table.to_csv() if a.format == "csv" else table.to_c_header(prefix=a.prefix))
+            sys.stdout.write(text if text.endswith("\n") else text + "\n")
+    except GainTableError as e:
+        raise _cli_error(str(e)) from None
+    return 0
+
+
+# --------------------------------------------------------------------------- compare
+def cmd_compare(a) -> int:
+    from .compare import evaluate, format_table, load_table, plot, write_json
+    from .gaintable import GainTableError
+
+    params = None
+    if a.params:
+        from piezo_env.params import TwinParams
+
+        params = TwinParams.load(a.params)
+    tables = {}
+    try:
+        for spec in a.tables:
+            name, t = load_table(spec, params)
+            while name in tables:
+                name += "'"
+            tables[name] = t
+    except GainTableError as e:
+        raise _cli_error(str(e)) from None
+    t0 = time.perf_counter()
+    report = evaluate(tables, a.frequencies, a.seeds, a.duration, params)
+    report["settings"]["wall_s"] = time.perf_counter() - t0
+    print(format_table(report))
+    print(f"\n{len(report['results'])} evaluations x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
+    if a.json:
+        print(f"JSON written to {write_json(report, a.json)}")
+    if a.plots:
+        for p in plot(report, tables, a.plots):
+            print(f"plot written to {p}")
+    return 0
+
+
+def register(sub) -> None:
+    from .bo import DEFAULT_STORAGE, SEARCH_SPACE, OUTER_SPACE
+
+    space = "; ".join(f"{k} [{lo:g}, {hi:g}]{' log' if lg else ''} {u}" for k, (lo, hi, lg, u, _) in
+                      {**SEARCH_SPACE, **OUTER_SPACE}.items())
+    t = sub.add_parser(
+        "tune", help="Bayesian optimisation (Optuna) of the gains per frequency -> gain table",
+        description="One Optuna study per frequency: minimise CVaR over noise seeds of max(error std A, B) + "
+                    "w_sync * sync std [nm] on a sine of that frequency, subject to the robust-stability "
+                    "constraint 1/||T_I||inf >= --min-margin (small-gain test, piezo_env.stability), with "
+                    f"pruning on the half-episode value. Search space: {space}. Rerunning the same command "
+                    "resumes the studies (same storage and settings); several workers, also on other "
+                    "machines with a PostgreSQL URL, share them. Output: a piezo-lab-gaintable/1 JSON. "
+                    "See docs/TUNING.md.")
+    t.add_argument("--preset", choices=sorted(PRESETS),
+                   help="defaults for --frequencies/--trials/--sampler: " +
+                        "; ".join(f"{k}: {v['help']}" for k, v in PRESETS.items()))
+    t.add_argument("--frequencies", type=_freqs, help="breakpoints [Hz], comma-separated (default 30,60,100)")
+    t.add_argument("--trials", type=_pos_int, help="finished trials per frequency (complete + pruned; default 100)")
+    t.add_argument("--sampler", choices=("tpe", "gp", "cmaes"),
+                   help="tpe (default) and gp use Optuna's constraints API; cmaes gets a penalty instead")
+    t.add_argument("--storage", default=DEFAULT_STORAGE,
+                   help=f"Optuna storage URL (default {DEFAULT_STORAGE}; e.g. postgresql://user:pw@host:5432/db)")
+    t.add_argument("--workers", type=_pos_int, default=1,
+                   help="worker processes on the same studies (default 1: in this process)")
+    t.add_argument("--seed", type=int, default=0, help="sampler seed (reproducible with one worker; default 0)")
+    t.add_argument("--seeds", type=_ints, default=[100, 101, 102, 103],
+                   help="noise seeds of the repetitions per trial, one kernel batch (default 100,101,102,103; "
+                        "compare uses 0,1,2, so tuning and evaluation noise differ)")
+    t.add_argument("--duration", type=float, default=0.5, help="simulated sine per trial [s] (default 0.5; first 0.1 s unscored)")
+    t.add_argument("--alpha", type=float, default=0.25,
+                   help="CVaR level: mean of the worst alpha fraction of seeds (default 0.25 = worst of 4; 1 = mean)")
+    t.add_argument("--w-sync", type=float, help="weight of the sync error std y0-y1 in the cost (default 0.25)")
+    t.add_argument("--paths", choices=("max", "mean", "rel"),
+                   help="cost of a run: max = max(std A, std B) + w_sync*sync [nm] (default); mean = their mean; "
+                        "rel = max(std A/thesis, std B/thesis) + w_sync*sync/thesis, ratios to the thesis table's "
+                        "gains on the same seed (the issue's target is <= 0.7)")
+    t.add_argument("--min-margin", type=float, default=0.2,
+                   help="constraint: certified relative hysteresis residue 1/||T_I||inf >= this (W/psi, "
+                        "default 0.2; the thesis gains reach 0.236)")
+    t.add_argument("--tune-outer", action=argparse.BooleanOptionalAction, default=None, help="also tune the outer PI Kp [V/µm], Ki [V/µm per tick] and the F(z) pole beta_f "
+                        "(narrow ranges, see above; default off)")
+    t.add_argument("--sync-mode", choices=("stage2", "both", "off"), default="stage2",
+                   help="sync law of the table (default stage2, Fig. 6-9)")
+    t.add_argument("--stair-hz", type=float,
+                   help="add a breakpoint at this frequency [Hz] (below the others) tuned on the stair, "
+                        "which gains_at(0) uses for step references (presets: 1; 0 = none; default none)")
+    t.add_argument("--no-prune", action="store_true", help="disable the MedianPruner")
+    t.add_argument("--no-thesis-start", action="store_true",
+                   help="do not enqueue the thesis table's gains at f as trial 0 of each new study")
+    t.add_argument("--heartbeat", type=int, default=10,
+                   help="trial heartbeat [s]; a worker silent for 2x this is failed and its trial re-queued (default 10)")
+    t.add_argument("--params", help="twin parameter file (.toml/.json; default: the embedded twin)")
+    t.add_argument("--study-prefix", default="piezo", help="prefix of the study names (default piezo)")
+    t.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    t.add_argument("--out", default="out/table.json", help="gain table to write (default out/table.json)")
+    t.set_defaults(func=cmd_tune)
+
+    e = sub.add_parser("export", help="export a gain table as JSON, CSV or a C header; fit K_A(f)",
+                       description="TABLE is a piezo-lab-gaintable/1 JSON file or 'thesis' (Table 7-1). Without "
+                                   "--out the export goes to stdout.")
+    e.add_argument("table", help="gain table JSON, or 'thesis'")
+    e.add_argument("--format", choices=("json", "csv", "c-header"), default="json",
+                   help="json (canonical), csv (one row per breakpoint, units in the header), c-header "
+                        "(static const float arrays for an embedded controller)")
+    e.add_argument("--out", help="output file")
+    e.add_argument("--prefix", default="PIEZO_GT", help="identifier prefix in the C header (default PIEZO_GT)")
+    e.add_argument("--fit-ka", nargs="?", const="power", choices=("power", "hyperbolic"),
+                   help="print a least-squares closed form K_A(f) per axis and its relative fit error: "
+                        "power K_A = a f^-b (default) or hyperbolic K_A = a + b/f (f in Hz)")
+    e.set_defaults(func=cmd_export)
+
+    c = sub.add_parser("compare", help="evaluate gain tables side by side on the twin",
+                       description="Runs each table at the thesis's references (stair, 30, 60, 100 Hz) and at "
+                                   "--frequencies between the breakpoints; prints error std per laser path and "
+                                   "the sync std [nm], and the issue-4 targets of every table against the first.")
+    c.add_argument("tables", nargs="+", help="gain table JSON files, or 'thesis' (put the baseline first)")
+    c.add_argument("--frequencies", type=_freqs, default=[20.0, 45.0, 80.0, 150.0],
+                   help="extra sine frequencies [Hz] between breakpoints (default 20,45,80,150)")
+    c.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="noise seeds, results averaged (default 0,1,2)")
+    c.add_argument("--duration", type=float, default=1.0, help="sine duration [s] (default 1.0; first 0.1 s unscored)")
+    c.add_argument("--params", help="twin parameter file (default: the embedded twin)")
+    c.add_argument("--json", help="write the results as JSON")
+    c.add_argument("--plots", help="directory for error_std_vs_frequency.png and ka_vs_frequency.png")
+    c.set_defaults(func=cmd_compare)

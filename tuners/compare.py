@@ -1,0 +1,202 @@
+"""Gain tables side by side on the twin (``piezo-lab compare``).
+
+Every table is run at the thesis's references (stair, 30, 60, 100 Hz) and at frequencies
+between breakpoints (default 20, 45, 80, 150 Hz), with the same seeds as ``piezo-lab
+evaluate --baseline thesis`` (0, 1, 2; 1.0 s sines, first 0.1 s unscored; the stair of
+``references.stair``). A table's gains at a sine of f Hz are ``table.gains_at(f)``; the
+stair gets ``gains_at(0)``, the lowest row (the thesis runs its stair with the 30 Hz row).
+Metrics are the seed means of the error std per laser path (A centre, B edge) and of the
+sync error std, in nm. The robust margin of the interpolated gains is reported too.
+
+Targets of issue 4 (§6), checked for every table against the first one (normally the
+thesis): ≥ 30 % lower error std on both paths at 30, 60 and 100 Hz, and no worse at the
+stair.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+THESIS_REFS = ("stair", "sine30", "sine60", "sine100")
+BETWEEN_HZ = (20.0, 45.0, 80.0, 150.0)
+TARGET_REDUCTION = 0.30
+
+
+def load_table(spec: str, params=None):
+    """``thesis`` (Table 7-1, built in) or a gain-table JSON file; returns (name, GainTable)."""
+    from .gaintable import GainTable
+
+    if spec == "thesis":
+        return "thesis", GainTable.from_thesis()
+    t = GainTable.load(spec, params=params)
+    return Path(spec).stem, t
+
+
+def reference_list(between_hz: Sequence[float] = BETWEEN_HZ, duration_s: float = 1.0):
+    from piezo_env import references
+
+    refs = [references.by_name(r, duration_s) for r in THESIS_REFS]
+    have = {r.freq_hz for r in refs}
+    refs += [references.sine(float(f), duration_s) for f in sorted(between_hz) if float(f) not in have]
+    return refs
+
+
+def evaluate(tables: dict, between_hz: Sequence[float] = BETWEEN_HZ, seeds=(0, 1, 2), duration_s: float = 1.0,
+             params=None, progress=None) -> dict:
+    """Run every table at every reference; one kernel batch per reference (tables × seeds).
+
+    :returns: ``{"results": [{"reference", "freq_hz", "table", "std_a_nm", "std_b_nm", "sync_std_nm",
+        "diverged", "margin", "gains"}...], "targets": {...}, "settings": {...}}``.
+    """
+    from piezo_env import Simulator
+    from piezo_env.stability import small_gain
+
+    sim = Simulator(params)
+    names = list(tables)
+    seeds = list(seeds)
+    results = []
+    for ref in reference_list(between_hz, duration_s):
+        gains = {n: tables[n].gains_at(ref.freq_hz) for n in names}
+        runs = sim.run_batch([ref] * (len(names) * len(seeds)), [gains[n] for n in names for _ in seeds],
+                             seeds * len(names), record=False)
+        for i, n in enumerate(names):
+            ms = [r.metrics for r in runs[i * len(seeds):(i + 1) * len(seeds)]]
+            sg = small_gain(gains[n], sim.params, with_margins=False)
+            row = {"reference": ref.name, "freq_hz": ref.freq_hz, "table": n,
+                   "std_a_nm": float(np.mean([m["error_std_nm"]["a"] for m in ms])),
+                   "std_b_nm": float(np.mean([m["error_std_nm"]["b"] for m in ms])),
+                   "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in ms])),
+                   "diverged": any(m["diverged"] for m in ms),
+                   "margin": float(sg["max_relative_uncertainty"]), "gains": gains[n].as_dict()}
+            results.append(row)
+            if progress:
+                progress(row)
+    return {"tables": names, "results": results, "targets": targets(results, names),
+            "settings": {"seeds": seeds, "duration_s": duration_s, "between_hz": [float(f) for f in between_hz],
+                         "params_digest": sim.params.digest(),
+                         "provenance": {n: tables[n].provenance for n in names}}}
+
+
+def targets(results: list[dict], names: list[str]) -> dict:
+    """Issue 4 §6 for every table against the first: ratios per path and pass/fail."""
+    by = {(r["table"], r["reference"]): r for r in results}
+    base = names[0]
+    out = {}
+    for n in names[1:]:
+        rows = {}
+        ok = True
+        for ref in THESIS_REFS:
+            b, t = by[(base, ref)], by[(n, ref)]
+            ra, rb = t["std_a_nm"] / b["std_a_nm"], t["std_b_nm"] / b["std_b_nm"]
+            if ref == "stair":
+                good = ra <= 1.0 and rb <= 1.0 and not t["diverged"]
+                need = "no worse (ratio <= 1)"
+            else:
+                good = ra <= 1 - TARGET_REDUCTION and rb <= 1 - TARGET_REDUCTION and not t["diverged"]
+                need = f">= {TARGET_REDUCTION:.0%} lower (ratio <= {1 - TARGET_REDUCTION:.2f})"
+            rows[ref] = {"ratio_a": ra, "ratio_b": rb, "met": bool(good), "target": need}
+            ok &= good
+        out[n] = {"against": base, "per_reference": rows, "all_met": bool(ok)}
+    return out
+
+
+def format_table(report: dict) -> str:
+    names = report["tables"]
+    by = {(r["table"], r["reference"]): r for r in report["results"]}
+    refs = list(dict.fromkeys(r["reference"] for r in report["results"]))
+    w = max(10, max(len(n) for n in names) + 1)
+    head = f"{'reference':10s}" + "".join(f" | {n[:w]:>{w}s} A    B  sync" for n in names)
+    lines = ["error std [nm] per laser path (A centre, B edge) and sync std [nm]; "
+             f"seeds {report['settings']['seeds']}, sines {report['settings']['duration_s']:g} s", head,
+             "-" * len(head)]
+    for ref in refs:
+        cells = []
+        for n in names:
+            r = by[(n, ref)]
+            flag = "!" if r["diverged"] else " "
+            cells.append(f" | {'':{w - 10}s}{r['std_a_nm']:6.2f} {r['std_b_nm']:5.2f} {r['sync_std_nm']:5.2f}{flag}")
+        lines.append(f"{ref:10s}" + "".join(cells))
+    for n, t in report["targets"].items():
+        lines.append("")
+        lines.append(f"{n} against {t['against']} (issue 4 §6 targets):")
+        for ref, c in t["per_reference"].items():
+            lines.append(f"  {ref:8s} ratio A {c['ratio_a']:.3f}  B {c['ratio_b']:.3f}  target {c['target']}: "
+                         f"{'met' if c['met'] else 'NOT met'}")
+        lines.append(f"  all targets {'met' if t['all_met'] else 'NOT met'}")
+    return "\n".join(lines)
+
+
+def plot(report: dict, tables: dict, out_dir: str | Path) -> list[Path]:
+    """error_std_vs_frequency.png (A, B, sync against f per table) and ka_vs_frequency.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4), sharex=True)
+    for n in report["tables"]:
+        rows = sorted((r for r in report["results"] if r["table"] == n and r["freq_hz"] > 0), key=lambda r: r["freq_hz"])
+        f = [r["freq_hz"] for r in rows]
+        for ax, key, title in zip(axes, ("std_a_nm", "std_b_nm", "sync_std_nm"),
+                                  ("path A (centre)", "path B (edge)", "sync y0 - y1")):
+            ax.plot(f, [r[key] for r in rows], "o-", label=n)
+            ax.set_title(f"error std, {title}")
+    ticks = sorted({r["freq_hz"] for r in report["results"] if r["freq_hz"] > 0})
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    for ax in axes:
+        ax.set_xscale("log")
+        ax.set_xticks(ticks)
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel("reference frequency [Hz]")
+        ax.set_ylabel("std [nm]")
+        ax.grid(True, which="both", alpha=0.3)
+        for fb in (30, 60, 100):
+            ax.axvline(fb, color="0.8", lw=0.8, zorder=0)
+    axes[0].legend()
+    fig.tight_layout()
+    p = out / "error_std_vs_frequency.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    lo = min(min(t.breakpoints_hz) for t in tables.values())
+    hi = max(max(t.breakpoints_hz) for t in tables.values())
+    fq = np.geomspace(lo / 1.2, hi * 1.2, 300)
+    for n, t in tables.items():
+        for key, ls in (("k_a0", "-"), ("k_a1", "--")):
+            line, = ax.plot(fq, [getattr(t.gains_at(x), key) for x in fq], ls, label=f"{n} {key}")
+            ax.plot(t.breakpoints_hz, [getattr(g, key) for g in t.gains], "o", color=line.get_color())
+        if len(t) >= 2:
+            fit = t.ka_fit("power")["k_a0"]
+            ax.plot(fq, fit["a"] * fq ** -fit["b"], ":", color="k", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("reference frequency [Hz]")
+    ax.set_ylabel("K_A")
+    ax.set_title("K_A against frequency (PCHIP in log f; dotted: power fit of K_A0)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    p = out / "ka_vs_frequency.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+def write_json(report: dict, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2, default=lambda o: None if isinstance(o, float) and math.isnan(o) else str(o)) + "\n")
+    return path
