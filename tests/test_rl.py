@@ -11,8 +11,8 @@ torch = pytest.importorskip("torch")
 from baselines.policy import ThesisPolicy  # noqa: E402
 from piezo_env.envs.core import GAIN_SPECS, DEFAULT_ACTION_GAINS  # noqa: E402
 from tuners.gaintable import GainTable  # noqa: E402
-from tuners.rl import (RLError, evaluate_gains, export_table, make_env, model_predictor, policy_gains,  # noqa: E402
-                       save_weights, train)
+from tuners.rl import (DEFAULT_ACTION_GAINS, OUTER_RANGES, RLError, default_env_kwargs, evaluate_gains,  # noqa: E402
+                       export_table, make_env, model_predictor, policy_gains, save_weights, train)
 
 PPO_KW = {"n_steps": 64, "batch_size": 32, "n_epochs": 2}
 BPS = (30.0, 100.0)
@@ -82,6 +82,8 @@ def test_evaluate_gains_matches_simulator():
 
 
 def test_bad_settings():
+    with pytest.raises(RLError, match="reward_scale"):
+        train("sac", 10, reward_scale=float("nan"))
     with pytest.raises(RLError, match="algo"):
         train("dqn", 10)
     with pytest.raises(RLError, match="timesteps"):
@@ -128,6 +130,74 @@ def test_native_vec_env_equals_dummy():
 
 
 def test_sac_runs_and_exports(tmp_path):
-    res = train("sac", 64, seed=0, algo_kwargs={"learning_starts": 16, "batch_size": 16})
+    res = train("sac", 64, seed=0, n_envs=1, algo_kwargs={"learning_starts": 16, "batch_size": 16})
     t = export_table(model_predictor(res.model), (60.0,))
     assert GainTable.load(t.save(tmp_path / "sac.json")).breakpoints_hz == [60.0]
+
+
+SAC_KW = {"learning_starts": 16, "batch_size": 16}
+
+
+def test_sac_same_seed_same_table_and_settings_recorded():
+    """``piezo-lab train --seed s`` must reproduce a table: SAC with the train defaults (8 native envs,
+    the outer gains in the action), same seed -> same gains; another seed -> other gains."""
+    ek = default_env_kwargs()
+    runs = [train("sac", 96, seed=s, env_kwargs=ek, algo_kwargs=SAC_KW) for s in (7, 7, 8)]
+    # policy_gains, not export_table: a barely trained policy may pick nominally unstable gains
+    rows = [policy_gains(model_predictor(r.model), 30.0, env_kwargs=ek).as_dict() for r in runs]
+    assert rows[0] == rows[1] and rows[0] != rows[2]
+    r = runs[0]
+    assert r.n_envs == 8 and r.vec == "native"
+    assert r.algo_kwargs["gamma"] == 0.0 and r.algo_kwargs["learning_rate"] == 1e-3
+    # the outer gains are the agent's: they leave the thesis's 0.9 / 0.215 / 0.8 and stay in their box
+    g = policy_gains(model_predictor(r.model), 30.0, env_kwargs=ek)
+    for name, (lo, hi) in OUTER_RANGES.items():
+        assert lo <= getattr(g, name) <= hi
+    assert (g.kp, g.ki, g.beta_f) != (0.9, 0.215, 0.8)
+
+
+def test_outer_ranges_are_the_bo_box():
+    """The RL searches the outer gains in the BO's box (tuners/bo.py OUTER_SPACE), so their tables compare."""
+    from tuners.bo import OUTER_SPACE
+
+    assert set(OUTER_RANGES) == set(OUTER_SPACE)
+    for k, (lo, hi) in OUTER_RANGES.items():
+        assert (lo, hi) == OUTER_SPACE[k][:2]
+    assert DEFAULT_ACTION_GAINS[:5] == ("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki")
+
+
+def test_reward_scale_reaches_the_learner_only():
+    """reward_scale multiplies what SAC stores; the logged (Monitor) episode rewards stay unscaled.
+    Bandit episodes are one step, so the replay buffer's rewards are the episode rewards x scale."""
+    res = train("sac", 32, seed=2, n_envs=2, reward_scale=10.0, algo_kwargs={"learning_starts": 64})
+    buf = np.sort(res.model.replay_buffer.rewards[:16].ravel())
+    eps = np.sort([e["r"] for e in res.model.ep_info_buffer])
+    assert len(eps) == 32
+    assert np.allclose(buf, 10.0 * eps, rtol=1e-5)
+    # unscaled: -(1.75 log10(1 + std/nm) + ...) ~ -1..-7, -10 more on a safety end; scaled would be < -10
+    assert np.all(eps < 0) and np.median(eps) > -8
+
+
+def test_cli_rejects_sac_options_for_ppo_and_bad_gains():
+    from piezo_env.cli import main
+
+    assert main(["train", "--algo", "ppo", "--timesteps", "8", "--gradient-steps", "2", "--no-eval", "--quiet"]) == 2
+    assert main(["train", "--timesteps", "8", "--action-gains", "k_a0,kq", "--no-eval", "--quiet"]) == 2
+
+
+def test_shipped_rl_table_reproduces_its_documented_errors():
+    """tuners/data/rl_sac_table.json (docs/RL.md: the command, seed 0, 180000 steps) loads with its
+    stability check and gives the error std docs/RL.md reports at 30 and 100 Hz (1 s, seeds 0-2)."""
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tuners" / "data" / "rl_sac_table.json"
+    t = GainTable.load(path)
+    p = t.provenance
+    assert p["tuner"] == "rl-sac" and p["seed"] == 0 and p["timesteps"] == 180000 and p["dropped_unstable_hz"] == []
+    assert p["command"].startswith("piezo-lab train --algo sac --timesteps 180000 --seed 0")
+    assert t.breakpoints_hz == [10.0, 20.0, 30.0, 50.0, 70.0, 100.0, 150.0, 200.0]
+    ev = evaluate_gains(t.gains_at, [30.0, 100.0])
+    assert ev[30.0]["error_std_nm"]["a"] == pytest.approx(2.84, abs=0.006)
+    assert ev[30.0]["error_std_nm"]["b"] == pytest.approx(3.10, abs=0.006)
+    assert ev[100.0]["error_std_nm"]["a"] == pytest.approx(8.24, abs=0.006)
+    assert ev[100.0]["error_std_nm"]["b"] == pytest.approx(8.09, abs=0.006)

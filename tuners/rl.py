@@ -2,11 +2,13 @@
 
 :func:`train` trains SAC or PPO on a piezo-stage env over randomised reference frequencies
 (default the contextual bandit ``piezo_env/PiezoStageBandit-v0``: one set of gains per
-0.5 s sine, f log-uniform in 10-200 Hz), in ``n_envs`` copies (``DummyVecEnv`` or
-``SubprocVecEnv``, see docs/ENV.md for when the processes pay). :func:`export_table` runs the
-deterministic policy at each breakpoint frequency and records its gains as a
-:class:`tuners.gaintable.GainTable`; :func:`evaluate_gains` scores gain sets on the twin
-with seeded noise, as ``piezo-lab compare`` does (1 s sines, first 0.1 s unscored).
+0.5 s sine, f log-uniform in 10-200 Hz) in ``n_envs`` copies (default 8 in the env's native
+batched vector env; ``DummyVecEnv``/``SubprocVecEnv`` on request, see docs/ENV.md).
+``piezo-lab train`` puts the outer PI (Kp, Ki, β_f) in the action beside the env's five
+gains (:func:`default_env_kwargs`). :func:`export_table` runs the deterministic policy at each
+breakpoint frequency and records its gains as a :class:`tuners.gaintable.GainTable`;
+:func:`evaluate_gains` scores gain sets on the twin with seeded noise, as ``piezo-lab
+compare`` does (1 s sines, first 0.1 s unscored). Settings and measured results: docs/RL.md.
 
 The policy's weights are exported as a plain ``state_dict`` (``torch.save``). An SB3 model
 zip (``model.save``) contains cloudpickle data: load only zips you made yourself.
@@ -27,6 +29,21 @@ DEFAULT_ENV = "piezo_env/PiezoStageBandit-v0"
 DEFAULT_BREAKPOINTS = (10.0, 20.0, 30.0, 50.0, 70.0, 100.0, 150.0, 200.0)
 ALGOS = ("sac", "ppo")
 VEC_MODES = ("auto", "dummy", "subproc", "native")
+#: envs of ``piezo-lab train`` (native batched vector env): SAC's gradient step per vector step is
+#: then shared by 8 env steps (docs/RL.md, settings table)
+DEFAULT_N_ENVS = 8
+#: gains in the action of ``piezo-lab train``: the env's default five (K_A0, K_A1, β1, Dp, Di) plus
+#: the outer PI and F(z) (Kp, Ki, β_f). On the twin the outer gains matter (at 30 Hz the BO table's
+#: inner gains with the thesis's outer PI lose 14-40 % of its gain), so the RL searches them too, in
+#: the Bayesian optimisation's narrow box (``tuners.bo.OUTER_SPACE``: the error has a sharp valley in Ki).
+DEFAULT_ACTION_GAINS = ("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki", "kp", "ki", "beta_f")
+OUTER_RANGES = {"kp": (0.4, 1.5), "ki": (0.15, 0.35), "beta_f": (0.6, 0.9)}
+
+
+def default_env_kwargs(action_gains=DEFAULT_ACTION_GAINS) -> dict:
+    """``env_kwargs`` of ``piezo-lab train``: ``action_gains`` and the outer gains' ranges (:data:`OUTER_RANGES`)."""
+    ag = tuple(action_gains)
+    return {"action_gains": list(ag), "gain_ranges": {k: list(v) for k, v in OUTER_RANGES.items() if k in ag}}
 
 
 class RLError(ValueError):
@@ -139,6 +156,21 @@ def choose_vec(n_envs: int, env_id: str) -> str:
     return "dummy"
 
 
+def _ScaleReward(venv, scale: float):
+    """``VecEnvWrapper`` multiplying rewards by ``scale`` (above the VecMonitor: logs stay unscaled)."""
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class ScaleReward(VecEnvWrapper):
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            obs, rew, done, infos = self.venv.step_wait()
+            return obs, (rew * scale).astype(np.float32), done, infos
+
+    return ScaleReward(venv)
+
+
 @dataclass
 class TrainResult:
     """What :func:`train` returns."""
@@ -153,6 +185,7 @@ class TrainResult:
     n_envs: int
     vec: str
     history: list = field(default_factory=list)  # (timesteps, mean episode reward of the last 100 episodes)
+    algo_kwargs: dict = field(default_factory=dict)  # the settings used (defaults filled in)
 
     @property
     def steps_per_s(self) -> float:
@@ -182,22 +215,23 @@ def _progress_callback(progress: Callable[[dict], None] | None, every: int, hist
     return Progress()
 
 
-def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int = 1, vec: str = "auto",
+def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int = DEFAULT_N_ENVS, vec: str = "auto",
           env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None, algo_kwargs: dict | None = None,
           progress: Callable[[dict], None] | None = None, progress_every: int = 500,
-          torch_threads: int = 1) -> TrainResult:
+          torch_threads: int = 1, reward_scale: float = 1.0) -> TrainResult:
     """Train an SB3 agent on the piezo-stage env.
 
     :param algo: ``sac`` (default; off-policy, sample-efficient on the bandit) or ``ppo``.
     :param timesteps: env steps in total (over all ``n_envs``); one bandit step = one 0.5 s reference.
     :param seed: seeds SB3/torch (``set_random_seed``) and the envs (``seed + i``): the same seed,
         settings and machine give the same policy (with ``torch_threads=1``).
-    :param n_envs: parallel env copies.
+    :param n_envs: parallel env copies (default :data:`DEFAULT_N_ENVS`, as `piezo-lab train`).
     :param vec: ``dummy``, ``subproc``, ``native`` (the batched vector env) or ``auto`` (:func:`choose_vec`).
     :param algo_kwargs: overrides of the algorithm's defaults (e.g. ``learning_starts``, ``batch_size``,
         ``n_steps``).
     :param progress: called with a dict every ``progress_every`` timesteps.
     :param torch_threads: ``torch.set_num_threads`` (1: deterministic and fastest for these small nets).
+    :param reward_scale: the learner sees ``reward_scale · r`` (the logged episode rewards stay unscaled).
     """
     if algo not in ALGOS:
         raise RLError(f"algo = {algo!r}: one of {ALGOS}")
@@ -214,12 +248,18 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
     torch.set_num_threads(int(torch_threads))
     set_random_seed(seed)
     mode = choose_vec(n_envs, env_id) if vec == "auto" else vec
+    if not (math.isfinite(reward_scale) and reward_scale > 0):
+        raise RLError(f"reward_scale = {reward_scale!r}: a finite number > 0")
     venv = make_vec_env(env_id, n_envs, seed, mode, env_kwargs)
+    if reward_scale != 1.0:
+        venv = _ScaleReward(venv, reward_scale)
     kw = dict(algo_kwargs or {})
     if algo == "sac":
-        kw.setdefault("learning_starts", min(200, max(timesteps // 5, 10)))
-        kw.setdefault("learning_rate", 1e-3)  # SB3's 3e-4 barely moved the policy in 20k bandit steps
-        kw.setdefault("batch_size", 128)
+        # measured settings (docs/RL.md): SB3's lr 3e-4 barely moved the policy in 20k bandit steps;
+        # one gradient step per vector step of n_envs envs; gamma 0 = the bandit's one-step episodes
+        kw.setdefault("learning_starts", min(1000, max(timesteps // 5, 10)))
+        kw.setdefault("learning_rate", 1e-3)
+        kw.setdefault("batch_size", 256)
         kw.setdefault("gamma", 0.0 if "Bandit" in env_id else 0.9)
         model = SAC("MlpPolicy", venv, seed=seed, device="cpu", verbose=0, **kw)
     else:
@@ -234,7 +274,18 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
     finally:
         venv.close()
     wall = time.perf_counter() - t0
-    return TrainResult(model, algo, seed, int(timesteps), wall, env_id, dict(env_kwargs or {}), n_envs, mode, history)
+    return TrainResult(model, algo, seed, int(timesteps), wall, env_id, dict(env_kwargs or {}), n_envs, mode, history,
+                       {k: v for k, v in kw.items() if _jsonable(v)})
+
+
+def _jsonable(v) -> bool:
+    import json
+
+    try:
+        json.dumps(v)
+        return True
+    except (TypeError, ValueError):
+        return False
 
 
 def policy_gains(predict: Callable, freq_hz: float, env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None,

@@ -26,6 +26,26 @@ def _freqs(text: str) -> list[float]:
     return out
 
 
+def _pos_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number > 0")
+    return v
+
+
+def _unit_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (0.0 <= v <= 1.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be in [0, 1]")
+    return v
+
+
 def _pos_int(text: str) -> int:
     try:
         v = int(text)
@@ -41,8 +61,16 @@ def cmd_train(a) -> int:
 
     from .rl import RLError, evaluate_gains, export_table, model_predictor, save_weights, train
 
+    from piezo_env.envs.core import GAIN_SPECS
+
+    from .rl import default_env_kwargs
+
     env_id = ENV_ALIASES[a.env]
-    env_kwargs = {}
+    gains = [g.strip() for g in a.action_gains.split(",") if g.strip()]
+    bad = [g for g in gains if g not in GAIN_SPECS]
+    if bad or not gains or len(set(gains)) != len(gains):
+        raise CliError(f"--action-gains {a.action_gains!r}: unknown, repeated or no gains {bad}; known: {list(GAIN_SPECS)}")
+    env_kwargs = default_env_kwargs(gains)
     if a.params:
         env_kwargs["params"] = a.params
     params = None
@@ -57,14 +85,25 @@ def cmd_train(a) -> int:
 
     print(f"training {a.algo.upper()} on {env_id}: {a.timesteps} steps, seed {a.seed}, {a.n_envs} env(s)",
           file=sys.stderr, flush=True)
+    algo_kwargs = {}
+    for opt, key in (("learning_rate", "learning_rate"), ("batch_size", "batch_size"),
+                     ("gradient_steps", "gradient_steps"), ("learning_starts", "learning_starts"), ("gamma", "gamma")):
+        v = getattr(a, opt)
+        if v is not None:
+            algo_kwargs[key] = v
+    if a.algo == "ppo" and any(k in algo_kwargs for k in ("gradient_steps", "learning_starts")):
+        raise CliError("--gradient-steps and --learning-starts are SAC options (off-policy); PPO has neither")
     try:
-        res = train(a.algo, a.timesteps, a.seed, a.n_envs, a.vec, env_id, env_kwargs,
-                    progress=None if a.quiet else progress, progress_every=a.progress_every)
+        res = train(a.algo, a.timesteps, a.seed, a.n_envs, a.vec, env_id, env_kwargs, algo_kwargs=algo_kwargs,
+                    progress=None if a.quiet else progress, progress_every=a.progress_every,
+                    reward_scale=a.reward_scale)
     except RLError as e:
         raise CliError(str(e)) from None
     print(f"trained in {res.wall_s:.1f} s ({res.steps_per_s:.0f} steps/s, {res.vec} vec env)", file=sys.stderr)
     prov = {"tuner": f"rl-{a.algo}", "seed": a.seed, "study": None, "timesteps": a.timesteps, "env": env_id,
-            "n_envs": a.n_envs, "wall_s": round(res.wall_s, 2)}
+            "n_envs": a.n_envs, "vec": res.vec, "wall_s": round(res.wall_s, 2), "reward_scale": a.reward_scale,
+            "algo_kwargs": res.algo_kwargs, "env_kwargs": env_kwargs,
+            "command": "piezo-lab " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None}
     t0 = time.perf_counter()
     try:
         table = export_table(model_predictor(res.model), a.breakpoints, env_id, env_kwargs, prov, params)
@@ -98,7 +137,7 @@ def cmd_train(a) -> int:
 
 
 def register(sub) -> None:
-    from .rl import DEFAULT_BREAKPOINTS
+    from .rl import DEFAULT_ACTION_GAINS, DEFAULT_BREAKPOINTS, DEFAULT_N_ENVS
 
     t = sub.add_parser(
         "train", help="reinforcement learning (SB3 SAC/PPO) of the gains -> gain table + state_dict",
@@ -113,7 +152,22 @@ def register(sub) -> None:
     t.add_argument("--timesteps", type=_pos_int, default=5000,
                    help="env steps in total (default 5000; one bandit step = one 0.5 s reference = 2500 ticks)")
     t.add_argument("--seed", type=int, default=0, help="seed of SB3/torch and of the envs (default 0)")
-    t.add_argument("--n-envs", type=_pos_int, default=1, help="parallel env copies (default 1)")
+    t.add_argument("--n-envs", type=_pos_int, default=DEFAULT_N_ENVS,
+                   help=f"parallel env copies (default {DEFAULT_N_ENVS}: with --vec auto the native batched env; "
+                        "SAC takes --gradient-steps gradient steps per vector step of n envs)")
+    t.add_argument("--learning-rate", type=_pos_float, default=None,
+                   help="Adam learning rate (default: SAC 1e-3, PPO SB3's 3e-4)")
+    t.add_argument("--batch-size", type=_pos_int, default=None,
+                   help="minibatch size in transitions (default: SAC 256, PPO min(64, rollout))")
+    t.add_argument("--gradient-steps", type=_pos_int, default=None,
+                   help="SAC: gradient steps per vector-env step (default 1; i.e. one per n-envs env steps)")
+    t.add_argument("--learning-starts", type=_pos_int, default=None,
+                   help="SAC: env steps of uniform random actions before learning (default min(1000, timesteps/5))")
+    t.add_argument("--gamma", type=_unit_float, default=None,
+                   help="discount per decision (default 0 for the bandit, whose episode is one step; 0.9 for v0)")
+    t.add_argument("--reward-scale", type=_pos_float, default=1.0,
+                   help="the learner sees reward x this factor (default 1; the logged rewards stay unscaled; "
+                        "the reward is -log10(1 + error/nm) terms, docs/ENV.md)")
     t.add_argument("--vec", choices=("auto", "dummy", "subproc", "native"), default="auto",
                    help="vector env: dummy (SB3 DummyVecEnv, one process), subproc (SB3 SubprocVecEnv, one "
                         "process per env), native (the env's batched vector env: all envs in one kernel call); "
@@ -121,6 +175,11 @@ def register(sub) -> None:
     t.add_argument("--env", choices=sorted(ENV_ALIASES), default="bandit",
                    help="bandit: gains once per 0.5 s reference (default); v0: gains every 20 ms, "
                         "25 steps per episode (the table takes the median gains of an episode's second half)")
+    t.add_argument("--action-gains", default=",".join(DEFAULT_ACTION_GAINS),
+                   help="gains the agent sets, comma-separated (default " + ",".join(DEFAULT_ACTION_GAINS) +
+                        "): k_a0, k_a1 [1] in 2-40, beta_f1 [1] in 0.5-0.995, sync_kp [V/µm] in 0-1.2, "
+                        "sync_ki [V/µm per tick] in 0-0.12, kp [V/µm] in 0.4-1.5, ki [V/µm per tick] in "
+                        "0.15-0.35, beta_f [1] in 0.6-0.9 (the BO's box); the others stay at the thesis's values")
     t.add_argument("--breakpoints", type=_freqs, default=list(DEFAULT_BREAKPOINTS),
                    help="breakpoint frequencies of the exported table [Hz] (default "
                         + ",".join(f"{f:g}" for f in DEFAULT_BREAKPOINTS) + ")")
