@@ -97,6 +97,22 @@ SPECS: list[ParamSpec] = [
     ParamSpec("sensing.ai_noise_v", 3e-4, "V", "assumption: ~1 LSB rms input noise of the PCI-6229 at ±10 V", "nonnegative", "white noise on V_e readings (std)"),
     ParamSpec("sensing.laser_resolution_nm", 0.3, "nm", "Table 2-2: 10705A / N1231A", "positive", "interferometer quantum"),
     ParamSpec("sensing.laser_noise_nm", 1.25, "nm", "calibrated (docs/CALIBRATION.md): air turbulence and floor vibration of a benchtop heterodyne path, sets the stair error floor", "nonnegative", "white displacement noise per path (std)"),
+    # --- effects found by the mismatch diagnosis (docs/DIAGNOSIS.md); every default = effect off ---
+    ParamSpec("effects.delay_samples", 0, "samples", "diagnosis", "int_nonneg", "extra output delay found (kernel: timing.extra_delay_samples)"),
+    ParamSpec("effects.amplifier_bandwidth_hz", 0.0, "Hz", "diagnosis", "nonnegative", "amplifier small-signal bandwidth found, 0 = as amplifier.r_out_ohm gives (kernel: set r_out)"),
+    ParamSpec("effects.slew_v_per_ms", 0.0, "V/ms", "diagnosis", "nonnegative", "amplifier slew limit found, 0 = off (kernel: amplifier.slew_v_per_ms)"),
+    ParamSpec("effects.v_max_v", 0.0, "V", "diagnosis", "nonnegative", "amplifier output saturation found, 0 = off (kernel: amplifier.v_max)"),
+    ParamSpec("effects.relax_tau_ms", 0.0, "ms", "diagnosis", "nonnegative", "rate-dependence time constant found, 0 = as hysteresis.relax_tau_ms (kernel: that key)"),
+    ParamSpec("effects.daq_bits", 0, "bit", "diagnosis", "int_nonneg", "DAQ output resolution found, 0 = as sensing.daq_bits (kernel: that key)"),
+    ParamSpec("effects.creep_per_decade", 0.0, "", "diagnosis", "finite", "creep: fraction of the displacement per decade of time (open-loop diagnosis simulator only)"),
+    ParamSpec("effects.drift_nm_per_s", 0.0, "nm/s", "diagnosis", "finite", "thermal drift rate (open-loop diagnosis simulator only)"),
+    ParamSpec("effects.cyclic_error_nm", 0.0, "nm", "diagnosis", "nonnegative", "interferometer cyclic error amplitude (diagnosis simulator only)"),
+    ParamSpec("effects.cyclic_period_um", 0.0, "µm", "diagnosis", "nonnegative", "cyclic error period (λ/2 = 0.3164 or λ/4 = 0.1582 µm for 633 nm), 0 = off"),
+    ParamSpec("effects.resonance_hz", 0.0, "Hz", "diagnosis", "nonnegative", "extra structural mode frequency, 0 = off (diagnosis simulator only)"),
+    ParamSpec("effects.resonance_zeta", 0.0, "", "diagnosis", "nonnegative", "extra mode damping ratio"),
+    ParamSpec("effects.resonance_gain", 0.0, "", "diagnosis", "finite", "extra mode gain relative to the static path"),
+    ParamSpec("effects.g10_scale", 1.0, "", "diagnosis", "positive", "cross-coupling asymmetry: G10 scale found (kernel: multiply mechanics.g10_ratio)"),
+    ParamSpec("effects.leak_tau_s", 0.0, "s", "diagnosis", "nonnegative", "charge leakage of c_e, time constant R·c_e, 0 = no leak (affects V_e; diagnosis simulator only)"),
 ]
 
 _SPEC = {s.name: s for s in SPECS}

@@ -1,0 +1,87 @@
+"""``piezo-lab diagnose``: sim-to-real mismatch diagnosis of an open-loop recording (light import)."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    d = sub.add_parser(
+        "diagnose",
+        help="locate and name the twin-recording mismatch of an open-loop recording (issue 6)",
+        description="Calibrate the nominal twin on the first part of an open-loop recording (u0 [V] -> y0 [µm], "
+                    "optionally u1/y1 and ve0 [V]), test the residual (Ljung-Box, prewhitened cross-correlation, "
+                    "coherence, ARX error model, bins with Holm control), fit the catalogue of candidate physics "
+                    "(creep, rate_dependent_hysteresis, delay, amplifier_bandwidth, slew_limit, resonance, "
+                    "thermal_drift, charge_leakage, cross_coupling, saturation, sensor_nonlinearity, quantization) "
+                    "and score each by held-out NRMSE and ΔBIC. See docs/DIAGNOSIS.md.")
+    d.add_argument("recording", help="recording file (CSV/Parquet/HDF5/NPZ/MAT in the recording format, or any "
+                                     "table with --map)")
+    d.add_argument("--params", default=None, help="nominal twin parameters (.toml/.json); default: the calibrated "
+                                                  "defaults")
+    d.add_argument("--json", default=None, help="write the piezo-lab-diagnosis/1 JSON here (exactly the schema; "
+                                                "--report DIR also writes diagnosis_full.json with every test and "
+                                                "candidate)")
+    d.add_argument("--report", default=None, help="write the Markdown report and PNG plots into this directory")
+    d.add_argument("--map", default=None, help="column mapping with scale factors, e.g. 't=col1,u0=col3*0.1,y0=col2' "
+                                               "(u in DAQ volts, y in µm, t in s)")
+    d.add_argument("--no-header", action="store_true", help="the text file has no header row (columns col0, col1, …)")
+    d.add_argument("--sample-rate", type=float, default=None, help="sample rate [Hz] when the file has no t column "
+                                                                   "or states none")
+    d.add_argument("--t-rtol", type=float, default=None, help="tolerance on each time step relative to 1/sample "
+                                                              "rate (default the format's 1e-6; loosen for lab files)")
+    d.add_argument("--train-frac", type=float, default=0.65, help="fraction of the recording (from its start) "
+                                                                  "used for fitting; the rest is held out "
+                                                                  "(default 0.65)")
+    d.add_argument("--params-out", default=None, help="write the nominal twin with the findings' effects.* "
+                                                      "parameters set (.toml/.json), loadable by Simulator/env")
+    d.add_argument("--quick", action="store_true", help="coarser candidate grids (faster, slightly less precise)")
+    d.set_defaults(func=cmd_diagnose)
+
+
+def cmd_diagnose(a) -> int:
+    import json
+    from pathlib import Path
+
+    from ..cli import CliError
+    from ..params import ParameterError, TwinParams
+    from ..recording import RecordingError, read_recording
+    from . import DiagnosisError, diagnose
+    from .report import to_json, write_report
+
+    try:
+        params = TwinParams.load(a.params) if a.params else None
+    except ParameterError as e:
+        raise CliError(f"--params {a.params}: {e}") from None
+    kw = {}
+    if a.t_rtol is not None:
+        kw["t_rtol"] = a.t_rtol
+    try:
+        rec = read_recording(a.recording, mapping=a.map, header=not a.no_header, sample_rate_hz=a.sample_rate, **kw)
+    except (RecordingError, FileNotFoundError) as e:
+        raise CliError(f"{a.recording}: {e}") from None
+    try:
+        res = diagnose(rec, params, train_frac=a.train_frac, quick=a.quick)
+    except DiagnosisError as e:
+        raise CliError(f"{a.recording}: {e}") from None
+    js = to_json(res)
+    full = to_json(res, full=True)
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(js, indent=2) + "\n")
+    if a.params_out:
+        try:
+            TwinParams({**(params or TwinParams()).as_dict(), **full["effects"]}).save(a.params_out, overwrite=True)
+        except ParameterError as e:
+            raise CliError(f"--params-out: {e}") from None
+        print(f"twin with effects: {a.params_out}")
+    if a.report:
+        p = write_report(res, a.report)
+        (Path(a.report) / "diagnosis_full.json").write_text(json.dumps(to_json(res, full=True), indent=2) + "\n")
+        print(f"report: {p}")
+    n = js["nominal"]
+    print(f"nominal NRMSE train {n['nrmse_train']:.4g}, test {n['nrmse_test']:.4g}; "
+          f"with findings test {full['final']['nrmse_test']:.4g}")
+    for f in js["findings"]:
+        print(f"  {f['effect']}: {f['parameters']}  test NRMSE {f['nrmse_test_before']:.4g} -> "
+              f"{f['nrmse_test_after']:.4g}, ΔBIC {f['delta_bic']:.4g}")
+    print("verdict: " + ", ".join(js["verdict"]))
+    return 0

@@ -1,0 +1,192 @@
+"""Proof of the mismatch diagnosis on twin recordings with one concealed effect each, and null runs.
+
+For every (effect, seed) the generator (``piezo_env.diagnosis.synth``: the twin's own
+open-loop runner, a randomly perturbed twin, the effect scaled until its RMS contribution is
+at most ``--conceal`` × the uncalibrated nominal twin's misfit) writes a recording file
+(CSV, recording format) into ``out/prove/recordings/``; the diagnosis then reads that file
+through the public API (``read_recording`` + ``piezo_env.diagnosis.diagnose``) and never sees
+the generator's settings. Reports the confusion matrix (true effect × top-1 verdict),
+parameter recovery, held-out NRMSE improvement and the false-discovery rate on null runs, as
+JSON and Markdown in ``--out`` (default out/prove/).
+
+    .venv/bin/python scripts/prove_diagnosis.py --seeds 3 --nulls 12 --quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+EXCITATIONS = ("zigzag", "chirp", "stair")
+
+
+def recovered(effect, truth, finding):
+    """(true value, estimated value, name) of the main parameter, where comparable."""
+    s = truth["settings"]
+    p = finding["parameters"] if finding else {}
+    if effect == "delay":
+        return s.get("timing.extra_delay_samples"), p.get("extra_delay_samples"), "extra delay [samples]"
+    if effect == "rate_dependent_hysteresis":
+        return s.get("hysteresis.relax_tau_ms"), p.get("relax_tau_ms"), "relax τ [ms]"
+    if effect == "slew_limit":
+        return s.get("amplifier.slew_v_per_ms"), p.get("slew_v_per_ms"), "slew [V/ms]"
+    if effect == "saturation":
+        return s.get("amplifier.v_max"), p.get("v_max_v"), "v_max [V]"
+    if effect == "quantization":
+        return s.get("sensing.daq_bits"), p.get("daq_bits"), "DAQ bits"
+    if effect == "amplifier_bandwidth":
+        from piezo_env.plant.amplifier import bandwidth_hz, load_capacitance_uF
+
+        c = load_capacitance_uF(1.8, 2, 84.0)
+        r = s.get("amplifier.r_out_ohm")
+        return (bandwidth_hz(r, c, 30000.0) if r else None), p.get("amplifier_bandwidth_hz"), "bandwidth [Hz]"
+    if effect == "cross_coupling":
+        return (s.get("mechanics.g10_ratio", 1.23) / 1.23 if s else None), p.get("g10_scale"), "G10 scale"
+    if effect == "charge_leakage":
+        return (4.0 / s["magnitude"] if s else None), p.get("leak_tau_s"), "leak τ [s]"
+    if effect == "sensor_nonlinearity":
+        return (5.0 * s["magnitude"] if s else None), p.get("amplitude_nm"), "cyclic amplitude [nm]"
+    if effect == "resonance":
+        # the generator's 700 Hz mode is Tustin-discretised: in discrete time it sits at (fs/π)·atan(π f/fs)
+        import math
+
+        return 5000.0 / math.pi * math.atan(math.pi * 700.0 / 5000.0), p.get("f_hz"), "mode f [Hz]"
+    return None, None, ""
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=3, help="seeds per effect (each uses the next excitation)")
+    ap.add_argument("--nulls", type=int, default=12, help="null runs (no hidden effect)")
+    ap.add_argument("--seed0", type=int, default=0, help="first seed (effects: seed0…; nulls: 100 + seed0…)")
+    ap.add_argument("--duration", type=float, default=4.0, help="recording length [s] (5 kHz)")
+    ap.add_argument("--conceal", type=float, default=0.5,
+                    help="effect RMS contribution at most this × the uncalibrated twin's misfit")
+    ap.add_argument("--effects", default="all", help="comma list of effects, or all")
+    ap.add_argument("--quick", action="store_true", help="coarser candidate grids in the diagnosis")
+    ap.add_argument("--out", type=Path, default=Path("out/prove"), help="output directory")
+    ap.add_argument("--render-only", action="store_true", help="re-render prove.md/json from the runs in --out/prove.json")
+    a = ap.parse_args(argv)
+    from piezo_env.diagnosis import EFFECTS, diagnose
+    from piezo_env.diagnosis.synth import make_recording
+    from piezo_env.recording import read_recording, write_recording
+
+    effects = EFFECTS if a.effects == "all" else tuple(a.effects.split(","))
+    if a.render_only:
+        runs = json.loads((a.out / "prove.json").read_text())["runs"]
+        effects = tuple(e for e in effects if any(r["effect"] == e for r in runs))
+        render(runs, effects, a)
+        return 0
+    recdir = a.out / "recordings"
+    recdir.mkdir(parents=True, exist_ok=True)
+    jobs = [(e, a.seed0 + s) for e in effects for s in range(a.seeds)] + \
+        [(None, 100 + a.seed0 + s) for s in range(a.nulls)]
+    runs = []
+    for i, (eff, seed) in enumerate(jobs):
+        exc = EXCITATIONS[seed % 3]
+        # variants: every third run two-axis, every third (other) run without the charge channel
+        two = seed % 3 == 1
+        no_ve = seed % 3 == 2 and eff != "charge_leakage"
+        rec, truth = make_recording(eff, excitation_kind=exc, seed=seed, duration_s=a.duration, conceal=a.conceal,
+                                    two_axis=two)
+        if no_ve:
+            rec.data.pop("ve0", None)
+        path = recdir / f"{eff or 'none'}_s{seed}_{exc}.csv"
+        write_recording(rec, path, overwrite=True)
+        t0 = time.perf_counter()
+        res = diagnose(read_recording(path), quick=a.quick)  # the file only: no generator settings
+        dt = time.perf_counter() - t0
+        top = res["verdict"][0]
+        f0 = res["findings"][0] if res["findings"] else None
+        imp = (1 - f0["nrmse_test_after"] / f0["nrmse_test_before"]) if f0 else 0.0
+        tv, ev, pname = recovered(eff, truth, f0 if (f0 and f0["effect"] == eff) else None)
+        run = {"effect": eff or "none", "seed": seed, "excitation": exc, "axes": 2 if truth["two_axis"] else 1,
+               "charge_channel": not no_ve, "verdict": res["verdict"], "top1": top,
+               "correct": top == (eff or "none"), "improvement": imp,
+               "concealment_ratio": truth["contribution_rms"] / max(truth["nominal_misfit_rms"], 1e-300),
+               "contribution_rms": truth["contribution_rms"], "nominal_misfit_rms": truth["nominal_misfit_rms"],
+               "param_name": pname, "param_true": tv, "param_est": ev, "seconds": dt,
+               "nominal_nrmse_test": res["nominal"]["nrmse_test"], "uncalibrated_nrmse_test":
+                   res["nominal"]["uncalibrated_nrmse_test"]}
+        runs.append(run)
+        print(f"[{i + 1}/{len(jobs)}] {run['effect']:26s} s{seed} {exc:6s} -> {res['verdict']} "
+              f"ratio {run['concealment_ratio']:.2f} imp {imp:.2f} {pname} {tv} -> {ev} ({dt:.1f} s)", flush=True)
+    render(runs, effects, a)
+    return 0
+
+
+def render(runs, effects, a):
+    """Confusion matrix, recovery, improvement and FDR: prove.json and prove.md in ``a.out``."""
+    for r in runs:  # (true values recomputed, so --render-only picks up corrections of `recovered`)
+        if r["effect"] == "resonance":
+            r["param_true"] = recovered("resonance", {"settings": {}}, None)[0]
+    labels = list(effects) + ["none", "unexplained"]
+    conf = {t: {p: 0 for p in labels} for t in list(effects) + ["none"]}
+    for r in runs:
+        conf[r["effect"]][r["top1"] if r["top1"] in labels else "unexplained"] += 1
+    eff_runs = [r for r in runs if r["effect"] != "none"]
+    null_runs = [r for r in runs if r["effect"] == "none"]
+    top1 = float(np.mean([r["correct"] for r in eff_runs])) if eff_runs else float("nan")
+    fdr = float(np.mean([r["verdict"] != ["none"] for r in null_runs])) if null_runs else float("nan")
+    med_imp = float(np.median([r["improvement"] for r in eff_runs])) if eff_runs else float("nan")
+    conc = [r for r in eff_runs if r["concealment_ratio"] < 1.0]
+    extra = float(np.mean([len(r["verdict"]) > 1 for r in eff_runs])) if eff_runs else float("nan")
+    summary = {"top1_single_effect": top1,
+               "top1_concealed_only": float(np.mean([r["correct"] for r in conc])) if conc else float("nan"),
+               "n_concealed": len(conc), "share_with_extra_findings": extra, "false_discovery_rate_null": fdr, "median_heldout_improvement": med_imp,
+               "n_effect_runs": len(eff_runs), "n_null_runs": len(null_runs),
+               "targets": {"top1": 0.9, "fdr": 0.05, "median_improvement": 0.5},
+               "settings": {"duration_s": a.duration, "conceal": a.conceal, "quick": a.quick, "seeds": a.seeds},
+               "max_concealment_ratio": float(max([r["concealment_ratio"] for r in eff_runs], default=0.0))}
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "prove.json").write_text(json.dumps({"summary": summary, "confusion": conf, "runs": runs}, indent=2,
+                                                 default=float) + "\n")
+    L = ["# Diagnosis proof on concealed effects", "",
+         f"- top-1 on single hidden effects: **{100 * top1:.1f} %** ({len(eff_runs)} runs; target ≥ 90 %)",
+         f"- false discoveries on null runs: **{100 * fdr:.1f} %** ({len(null_runs)} runs; target ≤ 5 %)",
+         f"- median held-out NRMSE improvement where an effect is present: **{100 * med_imp:.1f} %** (target ≥ 50 %)",
+         f"- runs where the effect was truly concealed (ratio < 1): {len(conc)} of {len(eff_runs)}; top-1 among them "
+         f"{100 * summary['top1_concealed_only']:.1f} %",
+         f"- effect runs whose verdict adds a second (spurious) effect: {100 * extra:.0f} %",
+         f"- recordings {a.duration:g} s at 5 kHz, excitations zigzag/chirp/stair by seed, effect scaled to RMS ≤ "
+         f"{a.conceal:g} × the uncalibrated twin's misfit where the effect can be scaled (largest ratio reached "
+         f"{summary['max_concealment_ratio']:.2f}: the kernel's smallest delay is one sample)", "",
+         "## Confusion matrix (rows: hidden effect, columns: top-1 verdict)", "",
+         "| hidden \\ found | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+    for t, row in conf.items():
+        L.append(f"| {t} | " + " | ".join(str(row[p]) if row[p] else "·" for p in labels) + " |")
+    L += ["", "## Runs", "", "| effect | seed | excitation | axes | ve | verdict | concealment | held-out gain | "
+          "parameter | true | estimated | s |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        fmt = lambda v: "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+        L.append(f"| {r['effect']} | {r['seed']} | {r['excitation']} | {r.get('axes', '')} | {'yes' if r.get('charge_channel', True) else 'no'} | "
+                 f"{', '.join(r['verdict'])} | {r['concealment_ratio']:.2f} | {100 * r['improvement']:.0f} % | "
+                 f"{r['param_name']} | {fmt(r['param_true'])} | {fmt(r['param_est'])} | {r['seconds']:.1f} |")
+    # parameter recovery: median relative error of the main parameter per effect (correct top-1 only)
+    rec_rows = []
+    for e in effects:
+        rr = [r for r in runs if r["effect"] == e and r["correct"] and r["param_true"] not in (None, 0)
+              and r["param_est"] is not None]
+        if rr:
+            rel = [abs(r["param_est"] - r["param_true"]) / abs(r["param_true"]) for r in rr]
+            rec_rows.append((e, rr[0]["param_name"], len(rr), float(np.median(rel)), float(np.max(rel))))
+    summary["parameter_recovery"] = {e: {"parameter": n, "runs": k, "median_rel_error": m, "max_rel_error": x}
+                                     for e, n, k, m, x in rec_rows}
+    (a.out / "prove.json").write_text(json.dumps({"summary": summary, "confusion": conf, "runs": runs}, indent=2,
+                                                 default=float) + "\n")
+    i = L.index("## Runs")
+    L[i:i] = ["## Parameter recovery (runs with a correct top-1)", "",
+              "| effect | parameter | runs | median relative error | max relative error |", "|---|---|---|---|---|"]
+    L[i + 4:i + 4] = [f"| {e} | {n} | {k} | {100 * m:.2f} % | {100 * x:.2f} % |" for e, n, k, m, x in rec_rows] + \
+        ["", "creep, thermal drift: generator forms differ from the candidate terms (no common parameter); "
+         "resonance: the generator's 700 Hz continuous mode, Tustin-discretised, is at 659.9 Hz in discrete time.", ""]
+    (a.out / "prove.md").write_text("\n".join(L) + "\n")
+    print(json.dumps(summary, indent=2))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
