@@ -28,6 +28,51 @@ from .plant.sensing import daq_lsb
 from .references import Reference
 from .hysteresis.preisach import relax_coefficient
 
+#: effects of the mismatch diagnosis (docs/DIAGNOSIS.md) that only its open-loop simulator models
+OPEN_LOOP_ONLY_EFFECTS = ("effects.creep_per_decade", "effects.drift_nm_per_s", "effects.cyclic_error_nm",
+                          "effects.resonance_hz", "effects.leak_tau_s")
+
+
+def fold_effects(p: TwinParams) -> TwinParams:
+    """The twin the kernel runs: the diagnosis's ``effects.*`` findings that the closed-loop
+    kernel models, written into its own keys (and reset to "off"), so that an improved twin
+    from ``piezo-lab diagnose --params-out`` loads into the Simulator and the env:
+
+    delay → ``timing.extra_delay_samples`` (added), amplifier bandwidth → ``amplifier.r_out_ohm``
+    (1/(2π f C_load); ``bw_max_hz`` raised if needed), slew → ``amplifier.slew_v_per_ms``,
+    saturation → ``amplifier.v_max``, rate dependence → ``hysteresis.relax_tau_ms``, DAQ bits →
+    ``sensing.daq_bits``, cross-coupling → ``mechanics.g10_ratio`` × scale.
+
+    Creep, thermal drift, cyclic error, an extra resonance and charge leakage are not in the
+    kernel: a non-zero value warns (:class:`RuntimeWarning`) instead of being dropped silently.
+    """
+    import warnings
+
+    over = {}
+    if p["effects.delay_samples"]:
+        over["timing.extra_delay_samples"] = p["timing.extra_delay_samples"] + p["effects.delay_samples"]
+    f = p["effects.amplifier_bandwidth_hz"]
+    if f > 0:
+        c_load = load_capacitance_uF(p["charge.c_p_uF"], p["charge.n_parallel"], p["charge.c_e_uF"])
+        over["amplifier.r_out_ohm"] = 1.0 / (2.0 * np.pi * f * c_load * 1e-6)
+        over["amplifier.bw_max_hz"] = max(p["amplifier.bw_max_hz"], f)
+    for eff, key in (("effects.slew_v_per_ms", "amplifier.slew_v_per_ms"), ("effects.v_max_v", "amplifier.v_max"),
+                     ("effects.relax_tau_ms", "hysteresis.relax_tau_ms"), ("effects.daq_bits", "sensing.daq_bits")):
+        if p[eff] > 0:
+            over[key] = p[eff]
+    if p["effects.g10_scale"] != 1.0:
+        over["mechanics.g10_ratio"] = p["mechanics.g10_ratio"] * p["effects.g10_scale"]
+    ignored = [k for k in OPEN_LOOP_ONLY_EFFECTS if p[k] != 0]
+    if ignored:
+        warnings.warn(f"{', '.join(ignored)}: modelled by the diagnosis's open-loop simulator only; the closed-loop "
+                      "kernel ignores them (docs/DIAGNOSIS.md)", RuntimeWarning, stacklevel=3)
+    if not over:
+        return p
+    defaults = TwinParams()
+    reset = {k: defaults[k] for k in ("effects.delay_samples", "effects.amplifier_bandwidth_hz", "effects.slew_v_per_ms",
+                                       "effects.v_max_v", "effects.relax_tau_ms", "effects.daq_bits", "effects.g10_scale")}
+    return TwinParams({**p.as_dict(), **over, **reset})
+
 
 @dataclass
 class GainSchedule:
@@ -67,7 +112,8 @@ class Result:
 class Simulator:
     """The twin of the dual-actuator stage with the thesis controller.
 
-    :param params: twin parameters (defaults: the calibrated twin).
+    :param params: twin parameters (defaults: the calibrated twin); diagnosis findings in
+        ``effects.*`` are folded into the kernel's keys (:func:`fold_effects`).
     :param charge_feedback: ``None`` (the thesis: the controller reads the laser) or
         ``(K0, C0, K1, C1)``: the controller reads ``K_i·V_e,i + C_i`` [µm] from the charge
         capacitor instead (charge feedback, Chen et al.; ``baselines.charge_feedback``). The
@@ -82,7 +128,7 @@ class Simulator:
 
     def __init__(self, params: TwinParams | None = None, controller_coeffs: np.ndarray | None = None,
                  charge_feedback=None):
-        self.params = params if params is not None else TwinParams()
+        self.params = fold_effects(params) if params is not None else TwinParams()
         if charge_feedback is not None:
             cf = np.asarray(charge_feedback, dtype=float)
             if cf.shape != (4,) or not np.all(np.isfinite(cf)) or cf[0] == 0.0 or cf[2] == 0.0:

@@ -81,3 +81,28 @@ def test_bad_gains_are_rejected_by_name(kw, needle):
 def test_gain_dict_rejects_unknown_keys():
     with pytest.raises(GainError, match="k_a"):
         Gains.from_dict({"k_a": 3.0})
+
+
+def test_diagnosis_effects_fold_into_the_kernel_twin():
+    """An improved twin from `diagnose --params-out` runs in the Simulator (and so the env):
+    the effects the kernel models land in its keys; the others warn, not vanish."""
+    import warnings
+
+    from piezo_env import Gains, Simulator, references
+
+    ref = references.sine(60.0, 0.2)
+    found = Simulator(TwinParams({"effects.delay_samples": 1, "effects.g10_scale": 1.1,
+                                  "effects.amplifier_bandwidth_hz": 700.0}))
+    direct = Simulator(TwinParams({"timing.extra_delay_samples": 1, "mechanics.g10_ratio": 1.23 * 1.1}))
+    assert found.params["timing.extra_delay_samples"] == 1 and found.params["effects.delay_samples"] == 0
+    assert found.amp_bandwidth_hz == pytest.approx(700.0, rel=1e-9)
+    g = Gains(kp=0.3, ki=0.05)  # stable with the extra sample of delay
+    a = found.run(ref, g, seed=0, record=False).metrics
+    b = Simulator(TwinParams({**direct.params.as_dict(), "amplifier.r_out_ohm": found.params["amplifier.r_out_ohm"]})
+                  ).run(ref, g, seed=0, record=False).metrics
+    assert a == b
+    with pytest.warns(RuntimeWarning, match="effects.creep_per_decade"):
+        Simulator(TwinParams({"effects.creep_per_decade": 0.01}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Simulator(TwinParams())  # the default twin folds nothing and warns nothing

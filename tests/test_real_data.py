@@ -15,7 +15,9 @@ from piezo_env.identify.common import InputDataError
 from piezo_env.identify.real import fit_loop, predict, residual_breakdown
 from piezo_env.recording import read_recording
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+# the shared data beside the checkout (../shared), wherever the clone lives, else the lab's copy
+REAL = next((p for p in (Path(__file__).resolve().parents[2] / "shared" / "data" / "real", Path("/work/shared/data/real"))
+             if p.exists()), Path("/work/shared/data/real"))
 SMART = REAL / "smarthysteresis" / "hysteresis_v_150_1hz.csv"
 YAN = REAL / "yan9a"
 Q = np.array([0.655, 0.0129, -0.0129, 0, 0, 0, 0, 0, 0, 0])  # the twin's Everett coefficients
