@@ -19,7 +19,8 @@ def main(argv=None) -> int:
     ap.add_argument("--effect", default="delay", help="hidden effect of the benchmark recording, or 'none'")
     ap.add_argument("--excitation", default="zigzag", help="zigzag | chirp | stair")
     ap.add_argument("--seed", type=int, default=0, help="seed of the recording")
-    ap.add_argument("--quick", action="store_true", help="coarser candidate grids")
+    ap.add_argument("--quick", action="store_true", default=True, help="coarser candidate grids (the diagnosis's default)")
+    ap.add_argument("--fine", dest="quick", action="store_false", help="finer candidate grids (diagnose --fine)")
     ap.add_argument("--json", type=Path, default=None, help="write the timings here")
     a = ap.parse_args(argv)
     from piezo_env.diagnosis import diagnose

@@ -33,7 +33,12 @@ def register(sub) -> None:
                                                                   "(default 0.65)")
     d.add_argument("--params-out", default=None, help="write the nominal twin with the findings' effects.* "
                                                       "parameters set (.toml/.json), loadable by Simulator/env")
-    d.add_argument("--quick", action="store_true", help="coarser candidate grids (faster, slightly less precise)")
+    d.add_argument("--fine", dest="quick", action="store_false",
+                   help="finer candidate grids: slower (a 60 s two-axis recording takes ~75-80 s instead of ~40 s), "
+                        "parameters a little more precise. Default: the coarser grids that the proof on concealed "
+                        "effects (scripts/prove_diagnosis.py --quick, docs/DIAGNOSIS.md) was measured with")
+    d.add_argument("--quick", dest="quick", action="store_true", help="the coarser grids (the default; kept for scripts)")
+    d.set_defaults(quick=True)
     d.set_defaults(func=cmd_diagnose)
 
 

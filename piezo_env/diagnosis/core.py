@@ -248,7 +248,7 @@ def _n_eff(model: RecordingModel, fit: Fit) -> float:
 
 
 # ---------------------------------------------------------------------------------- main
-def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = False, max_effects: int = 3,
+def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, max_effects: int = 3,
              progress=None) -> DiagnosisResult:
     """Diagnose the model mismatch of an open-loop recording (``docs/DIAGNOSIS.md``).
 
@@ -258,7 +258,9 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = False,
         calibrated defaults.
     :param train_frac: fraction of the recording (from its start) used for fitting; the rest
         is held out.
-    :param quick: coarser grids (for the proof runs).
+    :param quick: coarser candidate grids (default: the setting the proof on concealed effects
+        was measured with, and the one that diagnoses a 60 s two-axis recording in under a
+        minute); ``False`` for the finer grids (``diagnose --fine``).
     :returns: :class:`DiagnosisResult`, the JSON dict of the issue.
     :raises DiagnosisError: missing columns, NaN, too short, constant input.
     """
