@@ -11,6 +11,10 @@ import math
 import sys
 import time
 
+from piezo_env.cli import _positive as _pos_float  # the argparse types the other commands use
+
+from .cli import _pos_int
+
 ENV_ALIASES = {"bandit": "piezo_env/PiezoStageBandit-v0", "v0": "piezo_env/PiezoStage-v0"}
 
 
@@ -26,16 +30,6 @@ def _freqs(text: str) -> list[float]:
     return out
 
 
-def _pos_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number > 0")
-    return v
-
-
 def _unit_float(text: str) -> float:
     try:
         v = float(text)
@@ -43,16 +37,6 @@ def _unit_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not (0.0 <= v <= 1.0):
         raise argparse.ArgumentTypeError(f"{text!r}: must be in [0, 1]")
-    return v
-
-
-def _pos_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 1")
     return v
 
 
