@@ -153,13 +153,12 @@ def comparison_plot(all_report: dict, path) -> str:
     for j, name in enumerate(names):
         vals = [e["error_std_nm"]["b"] if not e["diverged"] else math.nan for e in methods[name]["results"]]
         xs = [i + (j - len(names) / 2 + 0.5) * w for i in range(len(REFERENCES))]
-        bars = ax.bar(xs, vals, w, label=name)
+        ax.bar(xs, vals, w, label=name)
         key = get(name).published
         if key:
             pub = [PUBLISHED[key]["std_nm"][r] for r in REFERENCES]
             ax.scatter([x for x, p in zip(xs, pub) if p], [p for p in pub if p], marker="_", s=200, color="k",
                        zorder=3, label="published" if j == 0 else None)
-            _ = bars
     ax.set_xticks(range(len(REFERENCES)), REFERENCES)
     ax.set_yscale("log")
     ax.set_ylabel("tracking error std, edge path B [nm]")

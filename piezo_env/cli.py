@@ -111,22 +111,29 @@ def _open_loop_axis(a, params, ref):
     return 0
 
 
+def _read_identify_input(a, path):
+    """A recording named on ``identify``'s command line, read with its mapping and text options
+    (None stays None); a broken file is a :class:`CliError` naming it."""
+    from .recording import RecordingError, read_recording
+
+    if path is None:
+        return None
+    try:
+        return read_recording(path, a.mapping, sample_rate_hz=a.sample_rate, header=not a.no_header, t_rtol=a.t_rtol)
+    except (RecordingError, OSError) as e:
+        raise CliError(f"{path}: {e}") from None
+
+
 def cmd_identify(a) -> int:
     from .identify import identify
     from .identify.charge import twin_equivalent_gamma
     from .identify.common import IdentificationError
     from .params import TwinParams
-    from .recording import RecordingError, read_recording
 
     params = _load_params(a.params)
 
     def rd(path):
-        if path is None:
-            return None
-        try:
-            return read_recording(path, a.mapping)
-        except (RecordingError, OSError) as e:
-            raise CliError(f"{path}: {e}") from None
+        return _read_identify_input(a, path)
 
     if a.loop:
         return _identify_loop(a)
@@ -163,14 +170,9 @@ def _identify_loop(a) -> int:
     """``identify --loop``: displacement Preisach model of a one-axis recording without charge channel."""
     from .identify.common import IdentificationError
     from .identify.real import fit_loop, format_fit, plot_fit, predict
-    from .recording import RecordingError, read_recording
 
     def rd(path):
-        try:
-            return read_recording(path, a.mapping, sample_rate_hz=a.sample_rate, header=not a.no_header,
-                                  t_rtol=a.t_rtol)
-        except (RecordingError, OSError) as e:
-            raise CliError(f"{path}: {e}") from None
+        return _read_identify_input(a, path)
 
     rec = rd(a.loop)
     lag = "auto" if a.lag == "auto" else _nonneg_int(a.lag, "--lag")
@@ -260,7 +262,7 @@ def _evaluate_baselines(a) -> int:
     else:
         report = evaluate_baseline(a.baseline, params, a.seeds, a.duration, progress=progress)
         print(format_baseline(report))
-        names = [a.baseline] if a.baseline == "thesis" else ["thesis", a.baseline]
+        names = ["thesis", a.baseline]
     wall = time.perf_counter() - t0
     print(f"\n{len(a.seeds)} seed(s), {a.duration:g} s per sine, {wall:.1f} s wall")
     if a.json:
@@ -389,8 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--validate", help="with --loop: a second recording to predict with the fitted model")
     i.add_argument("--lag", default="auto", help="with --loop: samples by which y lags u, or 'auto' (chosen on the training part; default)")
     i.add_argument("--train-fraction", type=float, default=0.7, help="with --loop: share of the samples after the first global maximum that are fitted (default 0.7)")
-    i.add_argument("--sample-rate", type=_positive, help="sampling rate [Hz] for files without a time column (generates t)")
-    i.add_argument("--no-header", action="store_true", help="text files without a header row (columns are col0, col1, …)")
+    i.add_argument("--sample-rate", type=_positive, help="sampling rate [Hz] of the recordings; generates t for files without a time column")
+    i.add_argument("--no-header", action="store_true", help="text recordings without a header row (columns are col0, col1, …)")
     i.add_argument("--t-rtol", type=_positive, default=1e-6, help="tolerance on the time step relative to 1/sample rate (default 1e-6, the format's; loosen for lab files with jittery stamps)")
     i.add_argument("--y-unit", default="µm", help="with --loop: unit of y for the report (default µm; 'raw' for an unscaled sensor)")
     i.add_argument("--plots", help="with --loop: directory for the loop / residual plot (PNG)")

@@ -39,9 +39,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..hysteresis.everett import N_POLY
+from ..hysteresis.everett import KIND_POLY, N_POLY
 from ..hysteresis.preisach import preisach_run
-from ..hysteresis.everett import KIND_POLY
 from .common import InputDataError, as_signal
 from .preisach_fit import _basis, _unscale, reversal_rows
 
