@@ -1,6 +1,8 @@
 """Speed benchmark of the twin (``piezo-lab bench``), measured in one process.
 
-What is measured (best of 3 with :func:`time.perf_counter`, after warming numba up):
+What is measured (the shortest of ``repeat`` runs, default 10, with :func:`time.perf_counter`,
+after warming numba up; on a shared machine the minimum is the figure least disturbed by
+other tenants, as :mod:`timeit` recommends):
 
 * ``closed_loop_ticks_per_s`` — one stage, a 10 s episode (50,000 ticks at 5 kHz) of the
   thesis controller (Table 7-1, 30 Hz row) on sine30, ``record=False``: the kernel call
@@ -22,7 +24,7 @@ What is measured (best of 3 with :func:`time.perf_counter`, after warming numba 
 
 Targets: ``closed_loop_ticks_per_s ≥ 2e7`` and ``speedup ≥ 200``. ``quick=True`` runs
 shorter episodes (a smoke test; numbers less precise): 1 s episodes, 500 reference ticks,
-10^5 Preisach samples, 8 stages in the batch, best of 2; the keys stay the same and
+10^5 Preisach samples, 8 stages in the batch, best of 2 unless ``repeat`` is given; the keys stay the same and
 ``setup`` records the sizes used.
 """
 
@@ -113,7 +115,7 @@ def _random_walk(n: int, u_lo: float, u_hi: float, seed: int = 0) -> np.ndarray:
     return u_lo + np.where(w > span, 2 * span - w, w)
 
 
-def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False) -> dict:
+def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, repeat: int | None = None) -> dict:
     """Measure the speed figures (see the module docstring); print a table; optionally write JSON."""
     import numba
 
@@ -129,7 +131,10 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False) -
     n_ref = 500 if quick else 2000
     n_preisach = 100_000 if quick else 1_000_000
     n_batch = 8 if quick else 64
-    repeat = 2 if quick else 3
+    if repeat is None:
+        repeat = 2 if quick else 10
+    if not (isinstance(repeat, int) and repeat >= 1):
+        raise ValueError(f"repeat = {repeat!r}: a positive integer (runs per figure, the shortest is kept)")
 
     sim = Simulator()
     gains = Gains()  # thesis Table 7-1, 30 Hz row, linearization + sync

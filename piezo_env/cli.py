@@ -199,6 +199,17 @@ def _identify_loop(a) -> int:
     return 0
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1 (shared by the extensions' commands)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 1")
+    return v
+
+
 def _nonneg_int(text, name):
     try:
         v = int(text)
@@ -331,7 +342,7 @@ def cmd_stability(a) -> int:
 def cmd_bench(a) -> int:
     from .bench import run_bench
 
-    res = run_bench(json_path=a.json, quick=a.quick)
+    res = run_bench(json_path=a.json, quick=a.quick, repeat=a.repeat)
     return 0 if res.get("all_targets_met", True) or a.no_fail else 1
 
 
@@ -406,6 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", help="write the measurements as JSON")
     b.add_argument("--quick", action="store_true", help="short runs (smoke test), numbers less precise")
     b.add_argument("--no-fail", action="store_true", help="exit 0 even if a speed target is missed")
+    b.add_argument("--repeat", type=positive_int, default=None,
+                   help="runs per figure, the shortest kept (default 10; 2 with --quick)")
     b.set_defaults(func=cmd_bench)
     for modname in EXTENSIONS:
         _register_extension(modname, sub)

@@ -51,14 +51,7 @@ def _ints(text: str) -> list[int]:
     return out
 
 
-def _pos_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 1")
-    return v
+from piezo_env.cli import positive_int as _pos_int  # noqa: E402  (argparse type, light import)
 
 
 # --------------------------------------------------------------------------- tune

@@ -17,3 +17,16 @@ import numba as nb
 def compensator_step(prsh_now, prsh_prev, f1_prev, k_a, beta_f1):
     """One tick of F1(K_A · Prsh_diff): returns the new filter output u_cmp [V]."""
     return beta_f1 * f1_prev + (1.0 - beta_f1) * k_a * (prsh_now - prsh_prev)
+
+
+@nb.njit(cache=True, inline="always")
+def compensator_output(prsh_now, prsh_prev, f1_prev, k_a, beta_f1, on):
+    """``on · compensator_step(...)``, the term added to the command [V] (``on`` = 1 or 0).
+
+    Same value, re-associated for the loop's dependency chain: the new Preisach output
+    ``prsh_now`` is followed by one multiply and one add, ``(on·k)·P_now + (on·β1·f1 −
+    on·k·P_prev)`` with ``k = (1 − β1)·K_A``, instead of a subtract, two multiplies and an
+    add (equal up to the last bits; the reference in ``loop/reference.py`` does the same).
+    """
+    kf = (1.0 - beta_f1) * k_a
+    return (on * kf) * prsh_now + ((on * beta_f1) * f1_prev - (on * kf) * prsh_prev)

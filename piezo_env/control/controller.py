@@ -12,7 +12,7 @@ from __future__ import annotations
 import numba as nb
 
 from ..hysteresis.preisach import preisach_reset, preisach_step
-from .compensator import compensator_step
+from .compensator import compensator_output, compensator_step
 from .gains import BETA_F, BETA_F1, COMP_ON, KA0, KA1, KI, KP, SYNC_KI, SYNC_KP, SYNC_MODE
 from .sync import sync_step
 from .tracking import feedback_filter
@@ -46,20 +46,23 @@ def controller_core(y0, y1, r, u_ff, g, st, cstk, cpre, cmeta, kind, coeffs, tab
     # The equations of feedback_filter and pi_step, re-associated so that fewer operations
     # follow the measurement y0 on the loop's dependency chain (same values up to the last
     # bits): e = r − (β yf + (1 − β) y0) = (r − β yf) − (1 − β) y0, and
-    # u_ctrl = Kp e + (I + Ki e) + u_ff = (Kp + Ki) e + (I + u_ff).
+    # u_ctrl = Kp e + (I + Ki e) + u_ff = (Kp + Ki) e + (I + u_ff)
+    #        = ((Kp + Ki)(r − β yf) + (I + u_ff)) − ((Kp + Ki)(1 − β)) y0: one multiply and
+    # one subtract after y0 (e itself only feeds the integrator, off the chain).
     beta = g[BETA_F]
+    kpi = g[KP] + g[KI]
     e = (r - beta * yf) - (1.0 - beta) * y0
-    u_ctrl = (g[KP] + g[KI]) * e + (integ + u_ff)
+    u_ctrl = (kpi * (r - beta * yf) + (integ + u_ff)) - (kpi * (1.0 - beta)) * y0
     yf = feedback_filter(yf, y0, beta)
     integ = integ + g[KI] * e
     c0, c1, sync = sync_step(u_ctrl, y0 - y1, sync, g[SYNC_KP], g[SYNC_KI], int(g[SYNC_MODE]))
     p0 = preisach_step(cstk[0], cpre[0], cmeta[0], c0, kind, coeffs[0], table, u_lo, u_hi, h)
     p1 = preisach_step(cstk[1], cpre[1], cmeta[1], c1, kind, coeffs[1], table, u_lo, u_hi, h)
+    on = g[COMP_ON]
+    u_cmp0 = compensator_output(p0, prev0, f1_0, g[KA0], g[BETA_F1], on)
+    u_cmp1 = compensator_output(p1, prev1, f1_1, g[KA1], g[BETA_F1], on)
     f1_0 = compensator_step(p0, prev0, f1_0, g[KA0], g[BETA_F1])
     f1_1 = compensator_step(p1, prev1, f1_1, g[KA1], g[BETA_F1])
-    on = g[COMP_ON]
-    u_cmp0 = on * f1_0
-    u_cmp1 = on * f1_1
     return (c0 + u_cmp0, c1 + u_cmp1, u_ctrl, u_cmp0, u_cmp1), (integ, yf, sync, f1_0, f1_1, p0, p1)
 
 

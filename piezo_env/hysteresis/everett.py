@@ -154,7 +154,7 @@ def everett_poly_run(coeffs, u, other, ascending):
         c1 = coeffs[2] + o * (coeffs[4] + o * coeffs[7])
         c2 = coeffs[5] + o * coeffs[8]
         c3 = coeffs[9]
-    return (u - o) * (c0 + u * (c1 + u * (c2 + u * c3)))
+    return (u - o) * ((c0 + u * c1) + (u * u) * (c2 + u * c3))
 
 
 @numba.njit(cache=True, inline="always")

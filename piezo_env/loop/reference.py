@@ -166,7 +166,7 @@ def poly_everett(q):
             c1 = q01 + o * (q11 + o * q21)
             c2 = q02 + o * q12
             c3 = q03
-        return (u - o) * (c0 + u * (c1 + u * (c2 + u * c3)))
+        return (u - o) * ((c0 + u * c1) + (u * u) * (c2 + u * c3))
 
     P.run = R
     return P
@@ -410,7 +410,8 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         # in the kernel's operation order (controller_core)
         yc0, yc1 = (y0m, y1m) if fb is None else (fb[0] * ve0 + fb[1], fb[2] * ve1 + fb[3])
         e = (r - beta_f * yf) - (1.0 - beta_f) * yc0
-        u_ctrl = (kp + ki) * e + (integ + uff_arr[k])
+        kpi = kp + ki
+        u_ctrl = (kpi * (r - beta_f * yf) + (integ + uff_arr[k])) - (kpi * (1.0 - beta_f)) * yc0
         yf = beta_f * yf + (1.0 - beta_f) * yc0
         integ = integ + ki * e
         dy = yc0 - yc1
@@ -427,9 +428,10 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         u_cmp = [0.0, 0.0]
         for i in range(2):
             pi_ = model[i].step(c[i])
-            f1[i] = beta_f1 * f1[i] + (1.0 - beta_f1) * k_a[i] * (pi_ - p_prev[i])
+            kf = (1.0 - beta_f1) * k_a[i]
+            u_cmp[i] = (on * kf) * pi_ + ((on * beta_f1) * f1[i] - (on * kf) * p_prev[i])
+            f1[i] = beta_f1 * f1[i] + kf * (pi_ - p_prev[i])
             p_prev[i] = pi_
-            u_cmp[i] = on * f1[i]
             u_cmd[i] = c[i] + u_cmp[i]
 
         # 3. write (DAQ outputs, then the optional extra delay)
