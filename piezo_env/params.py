@@ -104,15 +104,21 @@ SPECS: list[ParamSpec] = [
     ParamSpec("effects.v_max_v", 0.0, "V", "diagnosis", "nonnegative", "amplifier output saturation found, 0 = off (kernel: amplifier.v_max)"),
     ParamSpec("effects.relax_tau_ms", 0.0, "ms", "diagnosis", "nonnegative", "rate-dependence time constant found, 0 = as hysteresis.relax_tau_ms (kernel: that key)"),
     ParamSpec("effects.daq_bits", 0, "bit", "diagnosis", "int_nonneg", "DAQ output resolution found, 0 = as sensing.daq_bits (kernel: that key)"),
-    ParamSpec("effects.creep_per_decade", 0.0, "", "diagnosis", "finite", "creep: fraction of the displacement per decade of time (open-loop diagnosis simulator only)"),
-    ParamSpec("effects.drift_nm_per_s", 0.0, "nm/s", "diagnosis", "finite", "thermal drift rate (open-loop diagnosis simulator only)"),
-    ParamSpec("effects.cyclic_error_nm", 0.0, "nm", "diagnosis", "nonnegative", "interferometer cyclic error amplitude (diagnosis simulator only)"),
+    ParamSpec("effects.creep_per_decade", 0.0, "", "diagnosis", "finite", "creep: equal weight of the three creep elements (≈ fraction of the displacement per decade of time between 50 ms and 5 s); shorthand for the creep_w_* keys (set one or the other) (kernel: plant/effects.py)"),
+    ParamSpec("effects.creep_w_50ms", 0.0, "", "diagnosis", "finite", "creep: weight of the Kelvin-Voigt element τ = 50 ms, creep = Σ w_j (lag_j(y) − y) (kernel: plant/effects.py)"),
+    ParamSpec("effects.creep_w_500ms", 0.0, "", "diagnosis", "finite", "creep: weight of the element τ = 500 ms"),
+    ParamSpec("effects.creep_w_5s", 0.0, "", "diagnosis", "finite", "creep: weight of the element τ = 5 s"),
+    ParamSpec("effects.drift_nm_per_s", 0.0, "nm/s", "diagnosis", "finite", "thermal drift of the frame, linear rate, same on both paths, from the start of the run (kernel: plant/effects.py)"),
+    ParamSpec("effects.drift_nm_per_s2", 0.0, "nm/s²", "diagnosis", "finite", "thermal drift, quadratic term: d(t) = rate·t + this·t²"),
+    ParamSpec("effects.cyclic_error_nm", 0.0, "nm", "diagnosis", "nonnegative", "interferometer cyclic error amplitude A: the laser sees y + A cos(2π y / period + phase) (kernel: plant/effects.py)"),
     ParamSpec("effects.cyclic_period_um", 0.0, "µm", "diagnosis", "nonnegative", "cyclic error period (λ/2 = 0.3164 or λ/4 = 0.1582 µm for 633 nm), 0 = off"),
-    ParamSpec("effects.resonance_hz", 0.0, "Hz", "diagnosis", "nonnegative", "extra structural mode frequency, 0 = off (diagnosis simulator only)"),
-    ParamSpec("effects.resonance_zeta", 0.0, "", "diagnosis", "nonnegative", "extra mode damping ratio"),
-    ParamSpec("effects.resonance_gain", 0.0, "", "diagnosis", "finite", "extra mode gain relative to the static path"),
+    ParamSpec("effects.cyclic_phase_rad", 0.0, "rad", "diagnosis", "finite", "cyclic error phase"),
+    ParamSpec("effects.resonance_hz", 0.0, "Hz", "diagnosis", "nonnegative", "extra structural mode frequency (below Nyquist), 0 = off (kernel: plant/effects.py)"),
+    ParamSpec("effects.resonance_zeta", 0.0, "", "diagnosis", "nonnegative", "extra mode damping ratio ζ > 0 when the mode is on (ζ ≥ 1: a double real pole at e^(−ζωTs), as the diagnosis fits it)"),
+    ParamSpec("effects.resonance_gain", 0.0, "", "diagnosis", "finite", "extra mode: weight g_a of its response r_k = (M(z) − 1) z⁻¹ ũ_p (dimensionless; the position gains g_a r_k + g_b r_(k−1) per µm of G's input)"),
+    ParamSpec("effects.resonance_gain_delayed", 0.0, "", "diagnosis", "finite", "extra mode: weight g_b of r_(k−1) (sets the mode's phase)"),
     ParamSpec("effects.g10_scale", 1.0, "", "diagnosis", "positive", "cross-coupling asymmetry: G10 scale found (kernel: multiply mechanics.g10_ratio)"),
-    ParamSpec("effects.leak_tau_s", 0.0, "s", "diagnosis", "nonnegative", "charge leakage of c_e, time constant R·c_e, 0 = no leak (affects V_e; diagnosis simulator only)"),
+    ParamSpec("effects.leak_tau_s", 0.0, "s", "diagnosis", "nonnegative", "charge leakage of c_e through a resistor R: time constant of V_e's decay at a held actuator voltage, τ = R (c_e + c_p2); 0 = no leak (kernel: plant/effects.py, plant/charge.py)"),
 ]
 
 _SPEC = {s.name: s for s in SPECS}
@@ -209,6 +215,22 @@ class TwinParams:
             raise ParameterError(f"amplifier.v_min ({v['amplifier.v_min']}) must be below amplifier.v_max ({v['amplifier.v_max']})")
         if v["hysteresis.u_lo"] >= v["hysteresis.u_hi"]:
             raise ParameterError("hysteresis.u_lo must be below hysteresis.u_hi")
+        if v["effects.creep_per_decade"] != 0 and any(v[f"effects.creep_w_{t}"] != 0 for t in ("50ms", "500ms", "5s")):
+            raise ParameterError("effects.creep_per_decade and effects.creep_w_*: set either the equal weight or the "
+                                 "three element weights, not both")
+        if v["effects.cyclic_error_nm"] > 0 and v["effects.cyclic_period_um"] <= 0:
+            raise ParameterError(f"effects.cyclic_error_nm = {v['effects.cyclic_error_nm']} nm needs "
+                                 "effects.cyclic_period_um > 0 (λ/2 = 0.3164 or λ/4 = 0.1582 µm)")
+        f_res, z_res = v["effects.resonance_hz"], v["effects.resonance_zeta"]
+        if f_res > 0:
+            if f_res >= 0.5 * v["timing.sample_rate_hz"]:
+                raise ParameterError(f"effects.resonance_hz = {f_res}: must be below the Nyquist frequency "
+                                     f"{0.5 * v['timing.sample_rate_hz']:g} Hz")
+            if not z_res > 0.0:
+                raise ParameterError(f"effects.resonance_zeta = {z_res}: an extra mode needs a damping ratio ζ > 0")
+        elif v["effects.resonance_gain"] != 0 or v["effects.resonance_gain_delayed"] != 0:
+            raise ParameterError("effects.resonance_gain(_delayed) set but effects.resonance_hz = 0: give the mode's "
+                                 "frequency [Hz]")
         for g in ("g00", "g01", "g11"):
             a1, a2, p = v[f"mechanics.{g}_a1"], v[f"mechanics.{g}_a2"], v[f"mechanics.{g}_pole"]
             poles = np.concatenate([np.roots([1.0, a1, a2]), [-p]])

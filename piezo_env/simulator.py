@@ -23,14 +23,12 @@ from .loop.kernel import run_batch
 from .metrics import new_accumulators, summarize
 from .params import TwinParams
 from .plant.amplifier import bandwidth_hz, lag_coefficient, load_capacitance_uF
+from .plant.effects import pack_effects
 from .plant.mechanics import plant_coefficients
 from .plant.sensing import daq_lsb
 from .references import Reference
 from .hysteresis.preisach import relax_coefficient
 
-#: effects of the mismatch diagnosis (docs/DIAGNOSIS.md) that only its open-loop simulator models
-OPEN_LOOP_ONLY_EFFECTS = ("effects.creep_per_decade", "effects.drift_nm_per_s", "effects.cyclic_error_nm",
-                          "effects.resonance_hz", "effects.leak_tau_s")
 
 
 def fold_effects(p: TwinParams) -> TwinParams:
@@ -43,11 +41,10 @@ def fold_effects(p: TwinParams) -> TwinParams:
     saturation → ``amplifier.v_max``, rate dependence → ``hysteresis.relax_tau_ms``, DAQ bits →
     ``sensing.daq_bits``, cross-coupling → ``mechanics.g10_ratio`` × scale.
 
-    Creep, thermal drift, cyclic error, an extra resonance and charge leakage are not in the
-    kernel: a non-zero value warns (:class:`RuntimeWarning`) instead of being dropped silently.
+    Creep, thermal drift, an extra structural mode, cyclic error and charge leakage keep
+    their ``effects.*`` keys: the kernel's effects variant reads them directly
+    (:mod:`piezo_env.plant.effects`, packed by :meth:`Simulator._stage_vector`).
     """
-    import warnings
-
     over = {}
     if p["effects.delay_samples"]:
         over["timing.extra_delay_samples"] = p["timing.extra_delay_samples"] + p["effects.delay_samples"]
@@ -62,10 +59,6 @@ def fold_effects(p: TwinParams) -> TwinParams:
             over[key] = p[eff]
     if p["effects.g10_scale"] != 1.0:
         over["mechanics.g10_ratio"] = p["mechanics.g10_ratio"] * p["effects.g10_scale"]
-    ignored = [k for k in OPEN_LOOP_ONLY_EFFECTS if p[k] != 0]
-    if ignored:
-        warnings.warn(f"{', '.join(ignored)}: modelled by the diagnosis's open-loop simulator only; the closed-loop "
-                      "kernel ignores them (docs/DIAGNOSIS.md)", RuntimeWarning, stacklevel=3)
     if not over:
         return p
     defaults = TwinParams()
@@ -188,6 +181,7 @@ class Simulator:
         P[L.P_OBS_CP], P[L.P_OBS_CE], P[L.P_OBS_TEM] = p["charge.c_p_uF"], p["charge.c_e_uF"], p["charge.t_em"]
         P[L.P_CKIND] = KIND_POLY
         P[L.P_CU_LO], P[L.P_CU_HI], P[L.P_CH] = self.u_lo, self.u_hi, 1.0
+        pack_effects(p, self.ts, P[L.P_CP2], P[L.P_CE], P)
         if self.charge_feedback is not None:
             P[L.P_FB_CHARGE] = 1.0
             P[L.P_FB_K0], P[L.P_FB_C0], P[L.P_FB_K1], P[L.P_FB_C1] = self.charge_feedback

@@ -85,7 +85,7 @@ def test_gain_dict_rejects_unknown_keys():
 
 def test_diagnosis_effects_fold_into_the_kernel_twin():
     """An improved twin from `diagnose --params-out` runs in the Simulator (and so the env):
-    the effects the kernel models land in its keys; the others warn, not vanish."""
+    the effects with a kernel key land in it (the output-side ones: tests/test_effects.py)."""
     import warnings
 
     from piezo_env import Gains, Simulator, references
@@ -101,8 +101,6 @@ def test_diagnosis_effects_fold_into_the_kernel_twin():
     b = Simulator(TwinParams({**direct.params.as_dict(), "amplifier.r_out_ohm": found.params["amplifier.r_out_ohm"]})
                   ).run(ref, g, seed=0, record=False).metrics
     assert a == b
-    with pytest.warns(RuntimeWarning, match="effects.creep_per_decade"):
-        Simulator(TwinParams({"effects.creep_per_decade": 0.01}))
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         Simulator(TwinParams())  # the default twin folds nothing and warns nothing

@@ -11,6 +11,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ..plant.effects import CREEP_KEYS, CREEP_TAUS_S
 from .model import LAMBDA_NM, DiagnosisError, Fit, RecordingModel, Spec
 
 __all__ = ["diagnose", "EFFECTS", "FORMAT", "recording_arrays", "DiagnosisResult"]
@@ -230,8 +231,9 @@ def _effect_parameters(effect, fit: Fit, model: RecordingModel):
         return {"period_um": float(s.sensor_period_um), "amplitude_nm": float(1e3 * math.hypot(c, d)),
                 "phase_rad": float(math.atan2(-d, c))}
     if effect == "resonance":
-        return {"f_hz": float(s.resonance[0]), "zeta": float(s.resonance[1]),
-                "gain": float(math.hypot(fit.extra_coef.get("mode_a", 0.0), fit.extra_coef.get("mode_b", 0.0)))}
+        ga, gb = fit.extra_coef.get("mode_a", 0.0), fit.extra_coef.get("mode_b", 0.0)
+        return {"f_hz": float(s.resonance[0]), "zeta": float(s.resonance[1]), "gain": float(math.hypot(ga, gb)),
+                "gain_a": float(ga), "gain_b": float(gb)}
     if effect == "cross_coupling":
         return {"g10_scale": float(1 + fit.extra_coef.get("g10_scale_minus_1", 0.0)),
                 "g01_scale": float(1 + fit.extra_coef.get("g01_scale_minus_1", 0.0))}
@@ -483,16 +485,21 @@ def effects_section(findings, model) -> dict:
         elif e == "quantization":
             out["effects.daq_bits"] = p["daq_bits"]
         elif e == "creep":
-            out["effects.creep_per_decade"] = p.get("creep_per_decade", 0.0)
+            w = p.get("creep_weights", {})
+            for key, tau in zip(CREEP_KEYS, CREEP_TAUS_S):
+                out[key] = float(w.get(f"creep_w_{tau:g}s", 0.0))
         elif e == "thermal_drift":
             out["effects.drift_nm_per_s"] = 1e3 * p["drift_um_per_s"]
+            out["effects.drift_nm_per_s2"] = 1e3 * p.get("drift_quad_um_per_s2", 0.0)
         elif e == "sensor_nonlinearity":
             out["effects.cyclic_error_nm"] = p["amplitude_nm"]
             out["effects.cyclic_period_um"] = p["period_um"]
+            out["effects.cyclic_phase_rad"] = p.get("phase_rad", 0.0)
         elif e == "resonance":
             out["effects.resonance_hz"] = p["f_hz"]
             out["effects.resonance_zeta"] = p["zeta"]
-            out["effects.resonance_gain"] = p["gain"]
+            out["effects.resonance_gain"] = p.get("gain_a", p["gain"])
+            out["effects.resonance_gain_delayed"] = p.get("gain_b", 0.0)
         elif e == "cross_coupling":
             out["effects.g10_scale"] = p["g10_scale"]
         elif e == "charge_leakage":

@@ -15,13 +15,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..plant.effects import CREEP_TAUS_S, mode_biquad  # the kernel's creep chain and extra mode
 from .sim import (PlantConstants, front_end, highpass, lag_coef, lowpass, preisach_basis, relax_coef,
                   resonance_filter, volts_to_scaled)
 
 __all__ = ["DiagnosisError", "Spec", "Fit", "RecordingModel", "CREEP_TAUS_S", "LAMBDA_NM"]
 
-CREEP_TAUS_S = (0.05, 0.5, 5.0)
-"""Time constants [s] of the creep chain (spring-damper / Kelvin-Voigt elements, one decade apart)."""
 LAMBDA_NM = 632.8
 """HeNe wavelength [nm]: interferometer cyclic error periods λ/2 and λ/4 (0.3164 / 0.1582 µm)."""
 
@@ -200,7 +199,7 @@ class RecordingModel:
             if spec.resonance is not None:
                 # an extra structural mode in parallel with G: (M(z) − 1)·z⁻¹ on the actuator's u_p
                 f, z = spec.resonance
-                b, a = _mode_biquad(f, z, self.fs)
+                b, a = mode_biquad(f, z, self.fs)
                 ax = c if c in self.active else 0
                 up = self._up_hat(spec, theta_base, tags)[ax]
                 upd = np.r_[0.0, up[:-1]]
@@ -402,16 +401,6 @@ def _nrmse(y, yhat) -> float:
     """RMS(y − ŷ) / std(y) (0 = perfect)."""
     s = float(np.std(y))
     return float(np.sqrt(np.mean((y - yhat) ** 2)) / (s if s > 0 else 1.0))
-
-
-def _mode_biquad(f_hz: float, zeta: float, fs: float):
-    """Discrete (matched-pole) 2nd-order mode ω²/(s² + 2ζωs + ω²), unit DC gain."""
-    w = 2 * math.pi * f_hz / fs
-    r = math.exp(-zeta * w)
-    a1 = -2 * r * math.cos(w * math.sqrt(max(1 - zeta * zeta, 1e-12)))
-    a2 = r * r
-    g = 1 + a1 + a2
-    return np.array([0.0, g, 0.0]), np.array([1.0, a1, a2])
 
 
 _ = replace

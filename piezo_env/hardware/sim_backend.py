@@ -22,7 +22,8 @@ import numpy as np
 
 from ..loop import layout as L
 from ..loop.kernel import actuator_step, delay_outputs, path_coefficients
-from ..plant.charge import charge_solve
+from ..plant.charge import charge_solve_leak
+from ..plant.effects import effects_read, leak_write, mode_write
 from ..plant.mechanics import siso_fold
 from ..plant.sensing import daq_convert, laser_read
 from .backend import SAMPLE_RATE_HZ, Backend, ChannelConfig, SampleRateError
@@ -45,10 +46,13 @@ def plant_read(p, fs, noise_row, out):
     lsb, daq_range, laser_res = p[L.P_DAQ_LSB], p[L.P_DAQ_RANGE], p[L.P_LASER_RES]
     y0 = fs[L.FS_MECH + 0] + fs[L.FS_MECH + 3]
     y1 = fs[L.FS_MECH + 6] + fs[L.FS_MECH + 9]
+    ys0, ys1 = y0, y1
+    if p[L.P_FX] != 0.0:  # output-side effects (plant/effects.py); advances their state: one read per clock
+        y0, y1, ys0, ys1 = effects_read(p, fs, y0, y1)
     out[O_Y0] = y0
     out[O_Y1] = y1
-    out[O_Y0M] = laser_read(y0, noise_row[L.N_LASER0], laser_res)
-    out[O_Y1M] = laser_read(y1, noise_row[L.N_LASER1], laser_res)
+    out[O_Y0M] = laser_read(ys0, noise_row[L.N_LASER0], laser_res)
+    out[O_Y1M] = laser_read(ys1, noise_row[L.N_LASER1], laser_res)
     ve0, h0 = daq_convert(fs[L.FS_VE] + noise_row[L.N_AI0], lsb, daq_range)
     ve1, h1 = daq_convert(fs[L.FS_VE + 1] + noise_row[L.N_AI1], lsb, daq_range)
     out[O_VE0] = ve0
@@ -94,14 +98,29 @@ def plant_write(p, B, A, hkind, hcoef, htable, fs, stk, pre, meta, u0_cmd, u1_cm
                                            amp_gain, a_bw, slew_step, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h01)
     u_h0 = L.REF_GAIN * dh0
     u_h1 = L.REF_GAIN * dh1 * hscale1
-    v_e0, u_p0 = charge_solve(v_amp0, u_h0, y0, c_p2, c_e, t_em2)
-    v_e1, u_p1 = charge_solve(v_amp1, u_h1, y1, c_p2, c_e, t_em2)
+    fx = p[L.P_FX] != 0.0
+    lk0, lk1 = fs[L.FS_LEAK], fs[L.FS_LEAK + 1]  # 0 unless the leak of c_e is on (L = 0 is charge_solve)
+    v_e0, u_p0 = charge_solve_leak(v_amp0, u_h0, y0, c_p2, c_e, t_em2, lk0)
+    v_e1, u_p1 = charge_solve_leak(v_amp1, u_h1, y1, c_p2, c_e, t_em2, lk1)
     up0 = u_p0 * L.INV_REF_GAIN
     up1 = u_p1 * L.INV_REF_GAIN
-    s00 = siso_fold(s00, c00, up0, (kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
-    s10 = siso_fold(s10, c10, up1, (kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
-    s01 = siso_fold(s01, c01, up0, (kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
-    s11 = siso_fold(s11, c11, up1, (kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
+    if fx:  # the kernel's effects variant: the leak term in the folded first state
+        kl = L.INV_REF_GAIN * np.divide(k2, c_p2)
+        s00 = siso_fold(s00, c00, up0, ((kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
+                        + (c00[0] * kl) * lk0)
+        s10 = siso_fold(s10, c10, up1, ((kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
+                        + (c10[0] * kl) * lk1)
+        s01 = siso_fold(s01, c01, up0, ((kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
+                        + (c01[0] * kl) * lk0)
+        s11 = siso_fold(s11, c11, up1, ((kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
+                        + (c11[0] * kl) * lk1)
+        mode_write(p, fs, up0, up1)
+        leak_write(p, fs, v_e0, v_e1)
+    else:
+        s00 = siso_fold(s00, c00, up0, (kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
+        s10 = siso_fold(s10, c10, up1, (kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
+        s01 = siso_fold(s01, c01, up0, (kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
+        s11 = siso_fold(s11, c11, up1, (kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
     fs[L.FS_MECH + 0], fs[L.FS_MECH + 1], fs[L.FS_MECH + 2] = s00
     fs[L.FS_MECH + 3], fs[L.FS_MECH + 4], fs[L.FS_MECH + 5] = s10
     fs[L.FS_MECH + 6], fs[L.FS_MECH + 7], fs[L.FS_MECH + 8] = s01

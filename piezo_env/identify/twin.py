@@ -24,7 +24,8 @@ import numpy as np
 
 from ..loop import layout as L
 from ..loop.kernel import actuator_step, delay_outputs, path_coefficients
-from ..plant.charge import charge_solve
+from ..plant.charge import charge_solve_leak
+from ..plant.effects import effects_read, leak_write, mode_write
 from ..plant.mechanics import siso_step
 from ..plant.sensing import daq_convert, laser_read
 from ..references import Reference
@@ -53,12 +54,16 @@ def _open_loop_kernel(p, B, A, hkind, hcoef, htable, cmd, noise, fs, stk, pre, m
     s11 = (fs[L.FS_MECH + 9], fs[L.FS_MECH + 10], fs[L.FS_MECH + 11])
     v_amp0, v_amp1, x0, x1 = fs[L.FS_VAMP], fs[L.FS_VAMP + 1], fs[L.FS_RELAX], fs[L.FS_RELAX + 1]
     v_e0, v_e1 = fs[L.FS_VE], fs[L.FS_VE + 1]
+    fx = p[L.P_FX] != 0.0  # output-side effects (plant/effects.py)
     for k in range(cmd.shape[0]):
         # read
         y0 = s00[0] + s10[0]
         y1 = s01[0] + s11[0]
-        y0m = laser_read(y0, noise[k, L.N_LASER0], laser_res)
-        y1m = laser_read(y1, noise[k, L.N_LASER1], laser_res)
+        yt0, yt1, ys0, ys1 = y0, y1, y0, y1
+        if fx:
+            yt0, yt1, ys0, ys1 = effects_read(p, fs, y0, y1)
+        y0m = laser_read(ys0, noise[k, L.N_LASER0], laser_res)
+        y1m = laser_read(ys1, noise[k, L.N_LASER1], laser_res)
         ve0, _h0 = daq_convert(v_e0 + noise[k, L.N_AI0], lsb, daq_range)
         ve1, _h1 = daq_convert(v_e1 + noise[k, L.N_AI1], lsb, daq_range)
         # write
@@ -72,19 +77,22 @@ def _open_loop_kernel(p, B, A, hkind, hcoef, htable, cmd, noise, fs, stk, pre, m
                                                 amp_gain, a_bw, slew, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h01)
         u_h0 = L.REF_GAIN * dh0
         u_h1 = L.REF_GAIN * dh1 * hscale1
-        v_e0, u_p0 = charge_solve(v_amp0, u_h0, y0, c_p2, c_e, t_em2)
-        v_e1, u_p1 = charge_solve(v_amp1, u_h1, y1, c_p2, c_e, t_em2)
+        v_e0, u_p0 = charge_solve_leak(v_amp0, u_h0, y0, c_p2, c_e, t_em2, fs[L.FS_LEAK])
+        v_e1, u_p1 = charge_solve_leak(v_amp1, u_h1, y1, c_p2, c_e, t_em2, fs[L.FS_LEAK + 1])
         up0 = u_p0 * L.INV_REF_GAIN
         up1 = u_p1 * L.INV_REF_GAIN
         s00 = siso_step(s00, c00, up0)
         s10 = siso_step(s10, c10, up1)
         s01 = siso_step(s01, c01, up0)
         s11 = siso_step(s11, c11, up1)
+        if fx:
+            mode_write(p, fs, up0, up1)
+            leak_write(p, fs, v_e0, v_e1)
         o = out[k]
         o[0] = cmd[k, 0]  # the command, as the Simulator records it (before the DAQ)
         o[1] = cmd[k, 1]
-        o[2] = y0
-        o[3] = y1
+        o[2] = yt0
+        o[3] = yt1
         o[4] = y0m
         o[5] = y1m
         o[6] = ve0

@@ -15,7 +15,8 @@ from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_PREV0, CS_PREV1,
 from ..control.observer import observe_u_remain
 from ..hysteresis.preisach import preisach_step, relax_step
 from ..plant.amplifier import amplifier_step
-from ..plant.charge import charge_solve
+from ..plant.charge import charge_solve, charge_solve_leak
+from ..plant.effects import effects_read, leak_write, mode_write
 from ..plant.mechanics import siso_fold
 from ..plant.sensing import daq_convert, laser_read
 from .layout import *  # noqa: F403  (index constants)
@@ -68,8 +69,12 @@ def delay_outputs(fs, u0, u1, d):
 
 @nb.njit(cache=True, inline="always")
 def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
-              fs, cs, stk, pre, meta, m, out, record):
+              fs, cs, stk, pre, meta, m, out, record, fx):
     """Advance one stage from tick k0 to k1 (see :func:`run_batch` for the arguments).
+
+    ``record`` and ``fx`` are compile-time constants of the four compiled variants: ``fx``
+    adds the output-side effects of :mod:`piezo_env.plant.effects` (creep, drift, extra
+    mode, cyclic error, leak of c_e); without it that code is not in the loop at all.
 
     Why it is written this way (one stage-tick is a serial dependency chain, y → laser →
     controller → DAQ → amplifier → Preisach → charge circuit → mechanics → next y, so its
@@ -101,6 +106,9 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
     ky00, ky10, ky01, ky11 = c00[0] * ky, c10[0] * ky, c01[0] * ky, c11[0] * ky
     kh00, kh01 = kw00 * REF_GAIN, kw01 * REF_GAIN
     kh10, kh11 = kw10 * (REF_GAIN * hscale1), kw11 * (REF_GAIN * hscale1)
+    # leak of c_e (fx): b1·ũ gains b1 · k2 / c_p2 / REF_GAIN · L (plant/effects.py)
+    kl = INV_REF_GAIN * np.divide(k2, c_p2)
+    kl00, kl10, kl01, kl11 = c00[0] * kl, c10[0] * kl, c01[0] * kl, c11[0] * kl
     # ---- state ----
     s00 = (fs[FS_MECH + 0], fs[FS_MECH + 1], fs[FS_MECH + 2])    # y0 <- u0
     s10 = (fs[FS_MECH + 3], fs[FS_MECH + 4], fs[FS_MECH + 5])    # y0 <- u1
@@ -144,8 +152,12 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
             break
         ku = np.uint64(k)  # k >= 0: an unsigned index needs no negative-index wraparound code
         rk = r[ku]
-        y0m = laser_read(y0, noise[ku, N_LASER0], laser_res)
-        y1m = laser_read(y1, noise[ku, N_LASER1], laser_res)
+        if fx:  # creep, drift, extra mode (the true position), cyclic error (what the laser sees)
+            yt0, yt1, ys0, ys1 = effects_read(p, fs, y0, y1)
+        else:
+            yt0, yt1, ys0, ys1 = y0, y1, y0, y1
+        y0m = laser_read(ys0, noise[ku, N_LASER0], laser_res)
+        y1m = laser_read(ys1, noise[ku, N_LASER1], laser_res)
         ve0, h0 = daq_convert(v_e0 + noise[ku, N_AI0], lsb, daq_range)
         ve1, h1 = daq_convert(v_e1 + noise[ku, N_AI1], lsb, daq_range)
         ai_clip += h0 + h1
@@ -167,21 +179,39 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
                                                amp_gain, a_bw, slew_step, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h01)
         u_h0 = REF_GAIN * dh0
         u_h1 = REF_GAIN * dh1 * hscale1  # actuator 1's loss relative to actuator 0 (output scaling = Everett scaling)
-        v_e0, u_p0 = charge_solve(v_amp0, u_h0, y0, c_p2, c_e, t_em2)
-        v_e1, u_p1 = charge_solve(v_amp1, u_h1, y1, c_p2, c_e, t_em2)
+        if fx:
+            lk0, lk1 = fs[FS_LEAK], fs[FS_LEAK + 1]
+            v_e0, u_p0 = charge_solve_leak(v_amp0, u_h0, y0, c_p2, c_e, t_em2, lk0)
+            v_e1, u_p1 = charge_solve_leak(v_amp1, u_h1, y1, c_p2, c_e, t_em2, lk1)
+        else:
+            lk0, lk1 = 0.0, 0.0
+            v_e0, u_p0 = charge_solve(v_amp0, u_h0, y0, c_p2, c_e, t_em2)
+            v_e1, u_p1 = charge_solve(v_amp1, u_h1, y1, c_p2, c_e, t_em2)
         up0 = u_p0 * INV_REF_GAIN
         up1 = u_p1 * INV_REF_GAIN
         # y0 = G00 ũ0 + G10 ũ1, y1 = G01 ũ0 + G11 ũ1 (eq. 5.14); each path sees its own output.
         # The first state, next tick's output, is on the loop's dependency chain: with the
         # charge circuit substituted, b1·ũ = kw·v_amp − ky·y − kh·(hv − h0), so only one
         # multiply and one subtract follow the Preisach output (the other states use ũ).
-        s00 = siso_fold(s00, c00, up0, (kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
-        s10 = siso_fold(s10, c10, up1, (kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
-        s01 = siso_fold(s01, c01, up0, (kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
-        s11 = siso_fold(s11, c11, up1, (kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
+        if fx:
+            s00 = siso_fold(s00, c00, up0, ((kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
+                            + kl00 * lk0)
+            s10 = siso_fold(s10, c10, up1, ((kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
+                            + kl10 * lk1)
+            s01 = siso_fold(s01, c01, up0, ((kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
+                            + kl01 * lk0)
+            s11 = siso_fold(s11, c11, up1, ((kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
+                            + kl11 * lk1)
+            mode_write(p, fs, up0, up1)
+            leak_write(p, fs, v_e0, v_e1)
+        else:
+            s00 = siso_fold(s00, c00, up0, (kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
+            s10 = siso_fold(s10, c10, up1, (kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
+            s01 = siso_fold(s01, c01, up0, (kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
+            s11 = siso_fold(s11, c11, up1, (kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
         amp_hit += 0.0 + hit0 + hit1
         ticks += 1.0
-        if abs(y0) > trav or abs(y1) > trav:
+        if abs(yt0) > trav or abs(yt1) > trav:
             travel += 1.0
         # ---- metrics on the measured error (what the thesis could compute) ----
         if mask[ku]:
@@ -206,8 +236,8 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
         if record:
             o = out[k]
             o[0] = rk
-            o[1] = y0
-            o[2] = y1
+            o[1] = yt0
+            o[2] = yt1
             o[3] = y0m
             o[4] = y1m
             o[5] = ctl[2]
@@ -246,7 +276,7 @@ def _run_stage_rec(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff,
                    fs, cs, stk, pre, meta, m, out):
     """:func:`run_stage` compiled with ``record=True``."""
     return run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
-                     fs, cs, stk, pre, meta, m, out, True)
+                     fs, cs, stk, pre, meta, m, out, True, False)
 
 
 @nb.njit(cache=True)
@@ -255,7 +285,23 @@ def _run_stage_norec(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uf
     """:func:`run_stage` compiled with ``record=False``: without the recording block
     (fewer live values in the loop, fewer register spills)."""
     return run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
-                     fs, cs, stk, pre, meta, m, out, False)
+                     fs, cs, stk, pre, meta, m, out, False, False)
+
+
+@nb.njit(cache=True)
+def _run_stage_fx_rec(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
+                      fs, cs, stk, pre, meta, m, out):
+    """:func:`run_stage` with the effects of :mod:`piezo_env.plant.effects`, recording."""
+    return run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
+                     fs, cs, stk, pre, meta, m, out, True, True)
+
+
+@nb.njit(cache=True)
+def _run_stage_fx_norec(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains,
+                        mask, fs, cs, stk, pre, meta, m, out):
+    """:func:`run_stage` with the effects, not recording."""
+    return run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
+                     fs, cs, stk, pre, meta, m, out, False, True)
 
 
 @nb.njit(cache=True)
@@ -288,7 +334,16 @@ def run_batch(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
         if m[s, M_STATUS] != STATUS_OK:
             stop[s] = int(m[s, M_STOP_TICK])
             continue
-        if record:
+        if P[s, P_FX] != 0.0:
+            if record:
+                stop[s] = _run_stage_fx_rec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s],
+                                            uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s],
+                                            pre[s], meta[s], m[s], out[s])
+            else:
+                stop[s] = _run_stage_fx_norec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable,
+                                              r[s], uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s],
+                                              stk[s], pre[s], meta[s], m[s], out[s])
+        elif record:
             stop[s] = _run_stage_rec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s], uff[s],
                                      noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s], pre[s], meta[s],
                                      m[s], out[s])

@@ -5,9 +5,20 @@
  P_HKIND, P_HU_LO, P_HU_HI, P_HH, P_DAQ_LSB, P_DAQ_RANGE, P_LASER_RES, P_TRAVEL, P_DELAY,
  P_OBS_CP, P_OBS_CE, P_OBS_TEM, P_CKIND, P_CU_LO, P_CU_HI, P_CH,
  P_FB_CHARGE, P_FB_K0, P_FB_C0, P_FB_K1, P_FB_C1) = range(31)
-NP = 31
 #: P_FB_CHARGE = 1: the controller is fed the charge estimate y_i = K_i·V_e,i + C_i [µm]
 #: instead of the laser (charge feedback, Chen et al.; baselines/charge_feedback.py)
+
+# ---- output-side effects (piezo_env/plant/effects.py; what `piezo-lab diagnose` finds) ----
+# P_FX = 1 runs the kernel's effects variant; every coefficient 0 = that effect off.
+(P_FX,
+ P_CREEP_W0, P_CREEP_W1, P_CREEP_W2,       # creep chain weights (dimensionless)
+ P_CREEP_A0, P_CREEP_A1, P_CREEP_A2,       # their lag coefficients 1 − exp(−Ts/τ_j)
+ P_DRIFT1, P_DRIFT2,                       # drift [µm per tick], [µm per tick²]
+ P_CYC_AMP, P_CYC_K, P_CYC_PHI,            # cyclic error amplitude [µm], 2π/period [rad/µm], phase [rad]
+ P_MODE_G, P_MODE_A1, P_MODE_A2,           # extra mode: matched-pole biquad g z⁻¹/(1 + a1 z⁻¹ + a2 z⁻²)
+ P_MODE_GA, P_MODE_GB,                     # its weights on r_k and r_(k−1) (dimensionless)
+ P_LEAK_K) = range(31, 49)                 # leak of c_e: Ts/R [µF], 0 = none
+NP = 49
 
 #: the loop refers piezo-side volts to the DAQ side by the nominal amplifier gain (docs/MODEL.md)
 REF_GAIN = 10.0
@@ -25,7 +36,12 @@ FS_UP = 18           # 2
 FS_H0 = 20           # 2: hysteresis output at rest, subtracted so that u_h(rest) = 0
 FS_FIFO = 22         # 2 * DMAX
 FS_FIFO_POS = FS_FIFO + 2 * DMAX
-NFS = FS_FIFO_POS + 1
+# effects state (used only when P_FX = 1)
+FS_CREEP = FS_FIFO_POS + 1   # 2 axes x 3 lag states [µm]
+FS_TICK = FS_CREEP + 6       # ticks since the start of the run (drift time)
+FS_MODE = FS_TICK + 1        # 2 axes x (z1, z2, r_k, r_(k−1)) of the extra mode
+FS_LEAK = FS_MODE + 8        # 2: charge leaked from c_e [µC]
+NFS = FS_LEAK + 2
 
 # ---- noise columns (float64[n_t, 4]): laser A, laser B [µm], AI V_e0, V_e1 [V] ----
 N_LASER0, N_LASER1, N_AI0, N_AI1 = range(4)

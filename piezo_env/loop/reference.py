@@ -296,6 +296,30 @@ def _path(p, name: str):
     return (k, k * n, 0.0, pole + a1, a2 + pole * a1, pole * a2)
 
 
+def _effects(p, ts: float, c_p2: float, c_e: float):
+    """Coefficients of the output-side effects from the ``effects.*`` parameters (the
+    equations of :mod:`piezo_env.plant.effects`, written out again), or None if all are off."""
+    w = [p["effects.creep_w_50ms"], p["effects.creep_w_500ms"], p["effects.creep_w_5s"]]
+    if not any(w):
+        w = [p["effects.creep_per_decade"]] * 3
+    f, zeta = p["effects.resonance_hz"], p["effects.resonance_zeta"]
+    g = a1 = a2 = 0.0
+    if f > 0:   # matched poles of ω²/(s² + 2ζωs + ω²), unit DC gain
+        wd = 2.0 * math.pi * f * ts
+        rad = math.exp(-zeta * wd)
+        a1, a2 = -2.0 * rad * math.cos(wd * math.sqrt(max(1.0 - zeta * zeta, 1e-12))), rad * rad  # ζ ≥ 1: double pole
+        g = 1.0 + a1 + a2
+    tau = p["effects.leak_tau_s"]
+    fx = {"w": w, "a": [-math.expm1(-ts / t) for t in (0.05, 0.5, 5.0)],
+          "r1": p["effects.drift_nm_per_s"] * 1e-3, "r2": p["effects.drift_nm_per_s2"] * 1e-3,
+          "cyc_a": p["effects.cyclic_error_nm"] * 1e-3, "cyc_p": p["effects.cyclic_period_um"],
+          "cyc_phi": p["effects.cyclic_phase_rad"], "g": g, "a1": a1, "a2": a2,
+          "ga": p["effects.resonance_gain"], "gb": p["effects.resonance_gain_delayed"],
+          "k_leak": (c_e + c_p2) * -math.expm1(-ts / tau) if tau > 0 else 0.0}
+    on = any(w) or fx["r1"] or fx["r2"] or fx["cyc_a"] > 0 or f > 0 or tau > 0
+    return fx if on else None
+
+
 # --------------------------------------------------------------------------------------
 # the loop
 # --------------------------------------------------------------------------------------
@@ -329,6 +353,7 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
     u_lo, u_hi = p["hysteresis.u_lo"], p["hysteresis.u_hi"]
     fb = sim.charge_feedback   # None (laser feedback) or (K0, C0, K1, C1): y_i = K_i·V_e,i + C_i
     paths = [_path(p, name) for name in ("g00", "g10", "g01", "g11")]   # y0←u0, y0←u1, y1←u0, y1←u1
+    fx = _effects(p, ts, c_p2, c_e)   # output-side effects (plant/effects.py), None if all off
     # first mechanical state: b1·ũ = b1·(v − u_h − V_e)/REF_GAIN = (b1·k_q)·(v − u_h) − (b1·k_y)·y
     k_2 = 1.0 / (1.0 + c_e / c_p2)
     k_q = INV_REF_GAIN * (1.0 - k_2)
@@ -356,6 +381,10 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
     u_p = [0.0, 0.0]
     fifo = [(0.0, 0.0)] * delay
     fifo_pos = 0
+    lag = [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]      # creep elements per path [µm]
+    mode_z = [[0.0, 0.0], [0.0, 0.0]]             # extra mode: (z1, z2) per path
+    r_mode = [[0.0, 0.0], [0.0, 0.0]]             # (r_k, r_(k−1)) per path
+    leaked = [0.0, 0.0]                           # charge leaked from c_e [µC]
     yf = integ = sync_i = 0.0
     f1 = [0.0, 0.0]
 
@@ -399,8 +428,20 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
             acc[L.M_STOP_TICK] = float(k)
             stop = k
             break
-        y0m = quantize(y0 + n_l0, laser_res)
-        y1m = quantize(y1 + n_l1, laser_res)
+        yt, ys = [y0, y1], [y0, y1]
+        if fx is not None:  # y_true = y + creep + drift + mode; the laser sees y_true + cyclic error
+            t = k * ts
+            drift = fx["r1"] * t + fx["r2"] * t * t
+            for i in range(2):
+                creep = 0.0
+                for j in range(3):
+                    lag[i][j] += fx["a"][j] * (yt[i] - lag[i][j])
+                    creep += fx["w"][j] * (lag[i][j] - yt[i])
+                yt[i] = yt[i] + creep + drift + (fx["ga"] * r_mode[i][0] + fx["gb"] * r_mode[i][1])
+                ys[i] = yt[i] + (fx["cyc_a"] * math.cos(2.0 * math.pi * yt[i] / fx["cyc_p"] + fx["cyc_phi"])
+                                 if fx["cyc_a"] > 0 else 0.0)
+        y0m = quantize(ys[0] + n_l0, laser_res)
+        y1m = quantize(ys[1] + n_l1, laser_res)
         ve0, hit0 = daq(v_e[0] + n_ai0, lsb, daq_range)
         ve1, hit1 = daq(v_e[1] + n_ai1, lsb, daq_range)
         acc[L.M_AI_CLIP] += hit0 + hit1
@@ -449,7 +490,7 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         hits = 0.0
         u_h = [0.0, 0.0]
         dh = [0.0, 0.0]
-        y_true = (y0, y1)
+        y_mech = (y0, y1)   # the mechanics' positions (the charge circuit's strain)
         for i in range(2):
             v_prev = v_amp[i]
             v = v_prev + a_bw * (amp_gain * w[i] - v_prev)   # first-order lag
@@ -471,7 +512,8 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
             u_h[i] = REF_GAIN * dh[i]
             if i == 1:
                 u_h[i] *= h_scale[1]
-            v_e[i] = (v - u_h[i] + t_em2 * 0.5 * y_true[i] / c_p2) * (1.0 / (1.0 + c_e / c_p2))
+            # charge balance c_e V_e + L = c_p2 u_p + T_em2 y / 2 (L: charge leaked from c_e, 0 without a leak)
+            v_e[i] = (v - u_h[i] + t_em2 * 0.5 * y_mech[i] / c_p2 - leaked[i] / c_p2) * (1.0 / (1.0 + c_e / c_p2))
             u_p[i] = v - u_h[i] - v_e[i]
         ut = (u_p[0] * INV_REF_GAIN, u_p[1] * INV_REF_GAIN)
         for j, (b1, b2, b3, a1, a2, a3) in enumerate(paths):
@@ -480,14 +522,23 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
             u = ut[i]
             y = s[0]
             kw, kyj, k_h = folded[j]  # b1·ũ with the charge circuit substituted (kernel's order)
-            s[0] = (kw * v_amp[i] + ((s[1] - a1 * y) - kyj * y_true[i])) - k_h * dh[i]
+            s[0] = (kw * v_amp[i] + ((s[1] - a1 * y) - kyj * y_mech[i])) - k_h * dh[i]
+            if fx is not None:  # −V_e's leak term: + b1 · k_2 / c_p2 / REF_GAIN · L
+                s[0] += (b1 * (INV_REF_GAIN * (k_2 / c_p2))) * leaked[i]
             s[1] = b2 * u - a2 * y + s[2]
             s[2] = b3 * u - a3 * y
+        if fx is not None:
+            for i in range(2):
+                x = ut[i]                       # the mode sees z⁻¹ũ_p: r_(k+1) = M·x − x with b0 = 0
+                y_m = mode_z[i][0]
+                mode_z[i] = [fx["g"] * x - fx["a1"] * y_m + mode_z[i][1], -fx["a2"] * y_m]
+                r_mode[i] = [y_m - x, r_mode[i][0]]
+                leaked[i] += fx["k_leak"] * v_e[i]
         acc[L.M_AMP_HIT] += hits
         acc[L.M_TICKS] += 1.0
 
         # 5. metrics
-        if abs(y0) > travel or abs(y1) > travel:
+        if abs(yt[0]) > travel or abs(yt[1]) > travel:
             acc[L.M_TRAVEL] += 1.0
         if mask[k]:
             ea, eb, es = r - y0m, r - y1m, y0m - y1m
@@ -505,7 +556,7 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         # record
         u_rem0 = ((c_e * ve0 - t_em * y0m) / c_p + ve0) / REF_GAIN
         u_rem1 = ((c_e * ve1 - t_em * y1m) / c_p + ve1) / REF_GAIN
-        rows.append((r, y0, y1, y0m, y1m, u_ctrl, u_cmd[0], u_cmd[1], u_cmp[0], u_cmp[1],
+        rows.append((r, yt[0], yt[1], y0m, y1m, u_ctrl, u_cmd[0], u_cmd[1], u_cmp[0], u_cmp[1],
                   v_amp[0], v_amp[1], u_h[0], u_h[1], u_p[0], u_p[1], ve0, ve1, u_rem0, u_rem1))
 
     rec = np.zeros((n, L.NSIG))          # ticks after a divergence stay 0, as in the kernel

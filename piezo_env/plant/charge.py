@@ -28,3 +28,15 @@ def charge_solve(v_amp, u_h, y_um, c_p2_uF, c_e_uF, t_em2):
     v_e = (v_amp - u_h + np.divide(t_em2 * 0.5 * y_um, c_p2_uF)) * np.divide(1.0, 1.0 + np.divide(c_e_uF, c_p2_uF))
     u_p = v_amp - u_h - v_e
     return v_e, u_p
+
+
+@nb.njit(cache=True, inline="always")
+def charge_solve_leak(v_amp, u_h, y_um, c_p2_uF, c_e_uF, t_em2, leaked_uC):
+    """:func:`charge_solve` with ``leaked_uC`` [µC] carried away from c_e by a leak resistor
+    (``piezo_env.plant.effects``): ``c_e V_e + L = c_p2 u_p + T_em2 · 0.5 y`` gives
+    ``V_e = (v_amp − u_h + T_em2 · 0.5 y / c_p2 − L / c_p2) / (1 + c_e / c_p2)``; L = 0 is
+    :func:`charge_solve` to the bit."""
+    v_e = (v_amp - u_h + np.divide(t_em2 * 0.5 * y_um, c_p2_uF) - np.divide(leaked_uC, c_p2_uF)) \
+        * np.divide(1.0, 1.0 + np.divide(c_e_uF, c_p2_uF))
+    u_p = v_amp - u_h - v_e
+    return v_e, u_p
