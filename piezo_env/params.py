@@ -118,6 +118,7 @@ SPECS: list[ParamSpec] = [
     ParamSpec("effects.resonance_gain", 0.0, "", "diagnosis", "finite", "extra mode: weight g_a of its response r_k = (M(z) − 1) z⁻¹ ũ_p (dimensionless; the position gains g_a r_k + g_b r_(k−1) per µm of G's input)"),
     ParamSpec("effects.resonance_gain_delayed", 0.0, "", "diagnosis", "finite", "extra mode: weight g_b of r_(k−1) (sets the mode's phase)"),
     ParamSpec("effects.g10_scale", 1.0, "", "diagnosis", "positive", "cross-coupling asymmetry: G10 scale found (kernel: multiply mechanics.g10_ratio)"),
+    ParamSpec("effects.g01_scale", 1.0, "", "diagnosis", "positive", "cross-coupling: G01 scale found (kernel: multiply mechanics.g01_gain and divide mechanics.g10_ratio by it, since G10 = g10_ratio·G01)"),
     ParamSpec("effects.leak_tau_s", 0.0, "s", "diagnosis", "nonnegative", "charge leakage of c_e through a resistor R: time constant of V_e's decay at a held actuator voltage, τ = R (c_e + c_p2); 0 = no leak (kernel: plant/effects.py, plant/charge.py)"),
 ]
 

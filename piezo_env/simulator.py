@@ -39,7 +39,8 @@ def fold_effects(p: TwinParams) -> TwinParams:
     delay → ``timing.extra_delay_samples`` (added), amplifier bandwidth → ``amplifier.r_out_ohm``
     (1/(2π f C_load); ``bw_max_hz`` raised if needed), slew → ``amplifier.slew_v_per_ms``,
     saturation → ``amplifier.v_max``, rate dependence → ``hysteresis.relax_tau_ms``, DAQ bits →
-    ``sensing.daq_bits``, cross-coupling → ``mechanics.g10_ratio`` × scale.
+    ``sensing.daq_bits``, cross-coupling → ``mechanics.g01_gain`` × g01 scale and
+    ``mechanics.g10_ratio`` × g10 scale / g01 scale (G10 = g10_ratio·G01).
 
     Creep, thermal drift, an extra structural mode, cyclic error and charge leakage keep
     their ``effects.*`` keys: the kernel's effects variant reads them directly
@@ -57,13 +58,16 @@ def fold_effects(p: TwinParams) -> TwinParams:
                      ("effects.relax_tau_ms", "hysteresis.relax_tau_ms"), ("effects.daq_bits", "sensing.daq_bits")):
         if p[eff] > 0:
             over[key] = p[eff]
-    if p["effects.g10_scale"] != 1.0:
-        over["mechanics.g10_ratio"] = p["mechanics.g10_ratio"] * p["effects.g10_scale"]
+    s10, s01 = p["effects.g10_scale"], p["effects.g01_scale"]
+    if s10 != 1.0 or s01 != 1.0:  # G10 = g10_ratio·G01: scaling G01 alone must leave G10 as found
+        over["mechanics.g01_gain"] = p["mechanics.g01_gain"] * s01
+        over["mechanics.g10_ratio"] = p["mechanics.g10_ratio"] * s10 / s01
     if not over:
         return p
     defaults = TwinParams()
     reset = {k: defaults[k] for k in ("effects.delay_samples", "effects.amplifier_bandwidth_hz", "effects.slew_v_per_ms",
-                                       "effects.v_max_v", "effects.relax_tau_ms", "effects.daq_bits", "effects.g10_scale")}
+                                       "effects.v_max_v", "effects.relax_tau_ms", "effects.daq_bits", "effects.g10_scale",
+                                       "effects.g01_scale")}
     return TwinParams({**p.as_dict(), **over, **reset})
 
 

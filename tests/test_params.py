@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from piezo_env.control.gains import GainError, Gains
@@ -101,6 +102,12 @@ def test_diagnosis_effects_fold_into_the_kernel_twin():
     b = Simulator(TwinParams({**direct.params.as_dict(), "amplifier.r_out_ohm": found.params["amplifier.r_out_ohm"]})
                   ).run(ref, g, seed=0, record=False).metrics
     assert a == b
+    # G01 scaled by the diagnosis: G01's gain moves, G10 (= g10_ratio·G01) stays as found
+    both = Simulator(TwinParams({"effects.g01_scale": 0.9, "effects.g10_scale": 1.1}))
+    assert both.params["mechanics.g01_gain"] == pytest.approx(0.9 * TwinParams()["mechanics.g01_gain"], rel=1e-12)
+    B0 = Simulator().B
+    np.testing.assert_allclose(both.B[2], 0.9 * B0[2], rtol=1e-12)   # G01: y1 <- u0
+    np.testing.assert_allclose(both.B[1], 1.1 * B0[1], rtol=1e-12)   # G10: y0 <- u1
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         Simulator(TwinParams())  # the default twin folds nothing and warns nothing

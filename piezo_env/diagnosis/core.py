@@ -502,6 +502,7 @@ def effects_section(findings, model) -> dict:
             out["effects.resonance_gain_delayed"] = p.get("gain_b", 0.0)
         elif e == "cross_coupling":
             out["effects.g10_scale"] = p["g10_scale"]
+            out["effects.g01_scale"] = p.get("g01_scale", 1.0)
         elif e == "charge_leakage":
             out["effects.leak_tau_s"] = p["leak_tau_s"]
     return out
