@@ -18,7 +18,7 @@ from ..plant.amplifier import amplifier_step
 from ..plant.charge import charge_solve, charge_solve_leak
 from ..plant.effects import effects_read, leak_write, mode_write
 from ..plant.mechanics import siso_fold
-from ..plant.sensing import daq_convert, laser_read
+from ..plant.sensing import daq_clipped, daq_convert, laser_read
 from .layout import *  # noqa: F403  (index constants)
 
 
@@ -158,14 +158,16 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
             yt0, yt1, ys0, ys1 = y0, y1, y0, y1
         y0m = laser_read(ys0, noise[ku, N_LASER0], laser_res)
         y1m = laser_read(ys1, noise[ku, N_LASER1], laser_res)
-        ve0, h0 = daq_convert(v_e0 + noise[ku, N_AI0], lsb, daq_range)
-        ve1, h1 = daq_convert(v_e1 + noise[ku, N_AI1], lsb, daq_range)
-        ai_clip += h0 + h1
+        # V_e as the AI reads it; quantised only where it is used (charge feedback, the
+        # recording): the thesis loop itself only counts its clips
+        ai0 = v_e0 + noise[ku, N_AI0]
+        ai1 = v_e1 + noise[ku, N_AI1]
+        ai_clip += daq_clipped(ai0, lsb, daq_range) + daq_clipped(ai1, lsb, daq_range)
         # ---- compute (charge feedback: the controller sees K·V_e + C instead of the laser) ----
         yc0, yc1 = y0m, y1m
         if fb_charge:
-            yc0 = fb_k0 * ve0 + fb_c0
-            yc1 = fb_k1 * ve1 + fb_c1
+            yc0 = fb_k0 * daq_convert(ai0, lsb, daq_range)[0] + fb_c0
+            yc1 = fb_k1 * daq_convert(ai1, lsb, daq_range)[0] + fb_c1
         ctl, cst = controller_core(yc0, yc1, rk, uff[ku], g, cst, cstk, cpre, cmeta, ckind, ccoef, ctable,
                                    cu_lo, cu_hi, ch)
         # ---- write (DAQmxWriteAnalogF64), then the plant runs until the next clock ----
@@ -234,6 +236,8 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
             u0sq += u0 * u0
             u1sq += u1 * u1
         if record:
+            ve0 = daq_convert(ai0, lsb, daq_range)[0]
+            ve1 = daq_convert(ai1, lsb, daq_range)[0]
             o = out[k]
             o[0] = rk
             o[1] = yt0

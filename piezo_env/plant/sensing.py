@@ -70,6 +70,13 @@ def daq_convert(x, lsb, range_v):
 
 
 @nb.njit(cache=True, inline="always")
+def daq_clipped(x, lsb, range_v):
+    """1.0 if :func:`daq_convert` would clip ``x`` [V], else 0.0 (the clip count alone, for a
+    reading whose value the loop does not use)."""
+    return 1.0 if (x > range_v - lsb or x < -range_v) else 0.0
+
+
+@nb.njit(cache=True, inline="always")
 def laser_read(y_um, noise_um, resolution_um):
     """Interferometer reading [µm]: true position plus noise, in steps of the resolution."""
     return quantize(y_um + noise_um, resolution_um)
