@@ -19,7 +19,7 @@ from .control.gains import NG, SYNC_MODE, SYNC_OFF, Gains, GainError
 from .hysteresis.everett import KIND_POLY, KIND_TABLE, tabulate
 from .hysteresis.preisach import MAXD, preisach_reset, preisach_step
 from .loop import layout as L
-from .loop.kernel import run_batch
+from .loop.kernel import batch_kernel
 from .metrics import new_accumulators, summarize
 from .params import TwinParams
 from .plant.amplifier import bandwidth_hz, lag_coefficient, load_capacitance_uF
@@ -271,7 +271,7 @@ class Simulator:
         A = np.repeat(self.A[None], n, axis=0)
         hcoef = np.repeat(self.plant_coeffs[None], n, axis=0)
         ccoef = np.repeat(self.controller_coeffs[None], n, axis=0)
-        run_batch(0, nt, P, B, A, self.hkind, hcoef, self.htable, ccoef, np.zeros((1, 1)), r, uff, noise,
+        batch_kernel(P)(0, nt, P, B, A, self.hkind, hcoef, self.htable, ccoef, np.zeros((1, 1)), r, uff, noise,
                   starts, seg_gains, mask, fs, cs, stk, pre, meta, m, out, record)
         results = []
         for s in range(n):

@@ -266,14 +266,14 @@ class ChunkedBatch:
         self.ccoef = np.repeat(sim.controller_coeffs[None], n, axis=0)
 
     def advance(self, k1: int) -> list[dict]:
-        from piezo_env.loop.kernel import run_batch
+        from piezo_env.loop.kernel import batch_kernel
         from piezo_env.metrics import summarize
 
         k1 = min(int(k1), self.nt)
         if k1 > self.k:
             fs, cs, stk, pre, meta, m = self.state
             s = self.sim
-            run_batch(self.k, k1, self.P, self.B, self.A, s.hkind, self.hcoef, s.htable, self.ccoef,
+            batch_kernel(self.P)(self.k, k1, self.P, self.B, self.A, s.hkind, self.hcoef, s.htable, self.ccoef,
                       np.zeros((1, 1)), self.r, self.uff, self.noise, self.starts, self.seg, self.mask,
                       fs, cs, stk, pre, meta, m, self.out, False)
             self.k = k1

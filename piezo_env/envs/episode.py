@@ -20,7 +20,7 @@ import numpy as np
 
 from ..control.gains import NG
 from ..loop import layout as L
-from ..loop.kernel import run_batch
+from ..loop.kernel import batch_kernel
 from ..metrics import new_accumulators
 from ..references import Reference
 from ..simulator import Simulator
@@ -125,7 +125,7 @@ class StageBatch:
         self.m[:, _CHUNK_COLS] = new_accumulators(self.n)[:, _CHUNK_COLS]
         seg_gains = np.ascontiguousarray(gains[:, None, :])
         was_ok = ~self.diverged()
-        stop = run_batch(0, nt, self.P, self.B, self.A, self.sim.hkind, self.hcoef, self.sim.htable, self.ccoef,
+        stop = batch_kernel(self.P)(0, nt, self.P, self.B, self.A, self.sim.hkind, self.hcoef, self.sim.htable, self.ccoef,
                          self.ctable, r, self._uff, nz, self.seg_start, seg_gains, mask, self.fs, self.cs, self.stk,
                          self.pre, self.meta, self.m, out, record)
         # the kernel's stop tick is relative to the chunk: make it the episode's tick

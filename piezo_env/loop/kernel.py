@@ -339,14 +339,39 @@ def run_batch(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
             stop[s] = int(m[s, M_STOP_TICK])
             continue
         if P[s, P_FX] != 0.0:
-            if record:
-                stop[s] = _run_stage_fx_rec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s],
-                                            uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s],
-                                            pre[s], meta[s], m[s], out[s])
-            else:
-                stop[s] = _run_stage_fx_norec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable,
-                                              r[s], uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s],
-                                              stk[s], pre[s], meta[s], m[s], out[s])
+            raise ValueError("run_batch: a stage has effects on (P_FX = 1): run it with run_batch_fx (batch_kernel(P))")
+        if record:
+            stop[s] = _run_stage_rec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s], uff[s],
+                                     noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s], pre[s], meta[s],
+                                     m[s], out[s])
+        else:
+            stop[s] = _run_stage_norec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s],
+                                       uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s], pre[s],
+                                       meta[s], m[s], out[s])
+    return stop
+
+
+@nb.njit(cache=True)
+def run_batch_fx(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
+                 fs, cs, stk, pre, meta, m, out, record):
+    """:func:`run_batch` for batches with the effects of :mod:`piezo_env.plant.effects` on some
+    stages (``P[s, P_FX] = 1``): those run the kernel's effects variant, the others the plain
+    one. A separate entry point so that the plain kernel does not compile the effects variants."""
+    n = P.shape[0]
+    stop = np.empty(n, np.int64)
+    for s in range(n):
+        if m[s, M_STATUS] != STATUS_OK:
+            stop[s] = int(m[s, M_STOP_TICK])
+            continue
+        fx = P[s, P_FX] != 0.0
+        if fx and record:
+            stop[s] = _run_stage_fx_rec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s],
+                                        uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s],
+                                        pre[s], meta[s], m[s], out[s])
+        elif fx:
+            stop[s] = _run_stage_fx_norec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable,
+                                          r[s], uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s],
+                                          stk[s], pre[s], meta[s], m[s], out[s])
         elif record:
             stop[s] = _run_stage_rec(k0, k1, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, r[s], uff[s],
                                      noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s], pre[s], meta[s],
@@ -356,3 +381,9 @@ def run_batch(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
                                        uff[s], noise[s], seg_start, seg_gains[s], mask[s], fs[s], cs[s], stk[s], pre[s],
                                        meta[s], m[s], out[s])
     return stop
+
+
+def batch_kernel(P):
+    """The batch entry point for stage vectors ``P`` float64[n, NP]: :func:`run_batch_fx` if any
+    stage has effects on, else :func:`run_batch` (a Python-level choice, outside the loop)."""
+    return run_batch_fx if np.any(np.asarray(P)[..., P_FX] != 0.0) else run_batch
