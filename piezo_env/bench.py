@@ -1,8 +1,9 @@
 """Speed benchmark of the twin (``piezo-lab bench``), measured in one process.
 
-What is measured (the shortest of ``repeat`` runs, default 10, with :func:`time.perf_counter`,
-after warming numba up; on a shared machine the minimum is the figure least disturbed by
-other tenants, as :mod:`timeit` recommends):
+What is measured (the shortest of at least ``repeat`` runs, default 10, continued until 1 s
+of measured time, with :func:`time.perf_counter`, after warming numba up; on a shared
+machine the minimum is the figure least disturbed by other tenants, as :mod:`timeit`
+recommends):
 
 * ``closed_loop_ticks_per_s`` — one stage, a 10 s episode (50,000 ticks at 5 kHz) of the
   thesis controller (Table 7-1, 30 Hz row) on sine30, ``record=False``: the kernel call
@@ -44,12 +45,20 @@ import numpy as np
 TARGETS = {"closed_loop_ticks_per_s": 2e7, "speedup": 200.0}
 
 
-def _best_of(fn, repeat: int = 3) -> float:
-    """Shortest wall time [s] of ``repeat`` calls of ``fn()`` (``fn`` may prepare untimed state)."""
+def _best_of(fn, repeat: int = 3, budget_s: float = 1.0, max_runs: int = 2000) -> float:
+    """Shortest wall time [s] of at least ``repeat`` calls of ``fn()``, continued until
+    ``budget_s`` of measured time have passed (at most ``max_runs`` calls), as
+    :meth:`timeit.Timer.autorange` does: one 10 s episode takes ~2.5 ms, so a few calls can
+    all fall into another tenant's burst on a shared machine. ``fn`` returns its own measured
+    time and may prepare untimed state."""
     best = math.inf
-    for _ in range(repeat):
+    spent = 0.0
+    runs = 0
+    while runs < repeat or (spent < budget_s and runs < max_runs):
         dt = fn()
         best = min(best, dt)
+        spent += dt
+        runs += 1
     return best
 
 
