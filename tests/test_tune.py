@@ -213,15 +213,18 @@ def _check_shared(cfg, outs):
     assert len({t.number for t in trials}) == len(trials)
 
 
+# The workers' heartbeat is 5 s here (grace 10 s): a fresh worker loads the numba kernel with
+# the GIL held, and on a loaded 2-core machine that can starve a 1 s heartbeat past its 2 s
+# grace, so that the other worker fails a live trial as stale (seen once in CI).
 def test_two_workers_sqlite(tmp_path):
-    cfg = _cfg(tmp_path, n_trials=16)
+    cfg = _cfg(tmp_path, n_trials=16, heartbeat_s=5)
     _check_shared(cfg, _two_workers(cfg))
 
 
 @pytest.mark.skipif(not os.environ.get("PIEZO_LAB_PG_URL"),
                     reason="PIEZO_LAB_PG_URL not set: start a server with eval \"$(.ci/postgres.sh start)\"")
 def test_two_workers_postgres(tmp_path):
-    cfg = _cfg(tmp_path, n_trials=16, storage=os.environ["PIEZO_LAB_PG_URL"])
+    cfg = _cfg(tmp_path, n_trials=16, storage=os.environ["PIEZO_LAB_PG_URL"], heartbeat_s=5)
     _check_shared(cfg, _two_workers(cfg))
     table = bo.build_table(cfg)
     assert table.margins[0] >= cfg.min_margin
