@@ -201,3 +201,100 @@ def test_shipped_rl_table_reproduces_its_documented_errors():
     assert ev[30.0]["error_std_nm"]["b"] == pytest.approx(3.10, abs=0.006)
     assert ev[100.0]["error_std_nm"]["a"] == pytest.approx(8.24, abs=0.006)
     assert ev[100.0]["error_std_nm"]["b"] == pytest.approx(8.09, abs=0.006)
+
+
+# ---- robust-margin penalty, residual prior, export projection (docs/RL.md "constrained RL") ----
+
+def test_fast_margin_matches_small_gain():
+    """FastMargin (batched, fixed grid) against the exact small_gain margin on gain sets of the BO box:
+    never below it on a stable loop and within 0.005 of it where the margin is > 0.1."""
+    from piezo_env.control.gains import Gains
+    from piezo_env.stability import small_gain
+    from tuners.rl import FastMargin
+
+    rng = np.random.default_rng(1)
+    n = 40
+    kp, ki, bf = rng.uniform(0.4, 1.5, n), rng.uniform(0.15, 0.35, n), rng.uniform(0.6, 0.9, n)
+    dp, di = rng.uniform(0, 0.3, n), rng.uniform(0, 0.4, n)
+    fast = FastMargin()(kp, ki, bf, dp, di)
+    exact = np.array([small_gain(Gains(kp=a, ki=b, beta_f=c, sync_kp=d, sync_ki=e), with_margins=False)
+                      ["max_relative_uncertainty"] for a, b, c, d, e in zip(kp, ki, bf, dp, di)])
+    stable = exact > 0
+    assert stable.sum() >= 10 and (exact > 0.1).sum() >= 5
+    assert np.all(fast[stable] >= exact[stable] - 1e-12)
+    sel = exact > 0.1
+    assert np.max(fast[sel] - exact[sel]) < 0.005
+    # the thesis gains: 0.236 (docs/STABILITY.md)
+    assert FastMargin()([0.9], [0.215], [0.8], [0.21], [0.02])[0] == pytest.approx(0.236, abs=0.002)
+
+
+def test_action_map_prior_and_penalty():
+    """prior='thesis': a zero policy action gives the Table 7-1 gains (PCHIP in ln f) at the observed
+    frequency; the penalty is 0 for the thesis's margin 0.236 and positive for a low-margin Ki."""
+    from tuners.gaintable import GainTable
+    from tuners.rl import ActionMap, _env_config
+
+    ek = default_env_kwargs()
+    ek["gain_ranges"].update({"sync_ki": [0.0, 0.4], "k_a0": [2.0, 100.0], "k_a1": [2.0, 100.0]})
+    cfg = _env_config("piezo_env/PiezoStageBandit-v0", ek)
+    amap = ActionMap(cfg, prior="thesis", min_margin=0.2, margin_penalty=5.0)
+    thesis = GainTable.from_thesis()
+    env = make_env(env_kwargs=ek)
+    for f in (30.0, 45.0, 100.0):
+        obs, _ = env.reset(options={"frequency_hz": f})
+        a = amap.env_action(obs[None], np.zeros((1, len(cfg.action_gains))))
+        vals = cfg.action_to_values(a[0])
+        want = thesis.gains_at(f).vector()[cfg.idx]
+        assert np.allclose(vals, want, rtol=1e-6), f   # float32 observation of f
+        assert amap.penalty(a)[0] == 0.0
+    env.close()
+    # Ki at the top of the box: margin ~0.1 -> penalised
+    a = amap.env_action(obs[None], np.zeros((1, len(cfg.action_gains))))
+    a[0, cfg.action_gains.index("ki")] = 1.0
+    assert amap.margins(a)[0] < 0.2 and amap.penalty(a)[0] > 0.5
+    with pytest.raises(RLError, match="prior"):
+        ActionMap(cfg, prior="bo")
+
+
+def test_export_projects_low_margin_rows():
+    """export_table(min_margin=0.2) moves a row with a low margin toward the thesis gains until the exact
+    margin is >= 0.2; without min_margin the row ships as the policy gave it."""
+    from piezo_env.control.gains import Gains
+
+    ek = default_env_kwargs()
+    env = make_env(env_kwargs=ek)
+    cfg = env.unwrapped.cfg
+    env.close()
+    bad = Gains(kp=0.9, ki=0.345, beta_f=0.716, sync_kp=0.19, sync_ki=0.111)  # the old RL table, 60 Hz: margin ~0.05
+    act = cfg.gains_to_action(bad)
+    t0 = export_table(lambda obs: act, (60.0,), env_kwargs=ek)
+    assert t0.margins[0] < 0.2
+    t = export_table(lambda obs: act, (60.0,), env_kwargs=ek, min_margin=0.2)
+    assert 0.2 <= t.margins[0] < 0.21
+    pr = t.provenance["projected"]["60"]
+    assert 0 < pr["t"] < 1 and pr["margin_before"] == pytest.approx(t0.margins[0], abs=1e-5)
+    assert t.gains[0].k_a0 == pytest.approx(bad.k_a0)  # K_A does not enter the margin: kept
+
+
+def test_cli_train_constrained_residual(tmp_path):
+    """``piezo-lab train --prior thesis --residual-map stretch --min-margin 0.2``: every exported row has an
+    exact margin >= 0.2 (projected if the barely trained policy asked for less), the settings are in the
+    provenance, and the stair row (--stair-hz) comes first."""
+    from piezo_env.cli import main
+    from tuners.gaintable import compute_margins
+
+    out = tmp_path / "c.json"
+    rc = main(["train", "--timesteps", "64", "--learning-starts", "16", "--batch-size", "16", "--seed", "2",
+               "--prior", "thesis", "--residual-map", "stretch", "--min-margin", "0.2", "--gain-range", "sync_ki=0:0.4",
+               "--target-entropy", "-24", "--stair-hz", "1", "--breakpoints", "30,100", "--out", str(out),
+               "--no-eval", "--quiet"])
+    assert rc == 0
+    t = GainTable.load(out)
+    assert t.breakpoints_hz == [1.0, 30.0, 100.0]
+    assert min(t.margins) >= 0.2
+    assert min(compute_margins(t.gains)[0]) >= 0.2
+    p = t.provenance
+    assert p["action_map"]["prior"] == "thesis" and p["action_map"]["residual_map"] == "stretch"
+    assert p["min_margin"] == 0.2 and p["env_kwargs"]["gain_ranges"]["sync_ki"] == [0.0, 0.4]
+    assert p["algo_kwargs"]["target_entropy"] == -24.0
+    assert main(["train", "--timesteps", "8", "--gain-range", "kq=0:1", "--no-eval", "--quiet"]) == 2

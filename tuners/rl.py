@@ -10,6 +10,12 @@ breakpoint frequency and records its gains as a :class:`tuners.gaintable.GainTab
 :func:`evaluate_gains` scores gain sets on the twin with seeded noise, as ``piezo-lab
 compare`` does (1 s sines, first 0.1 s unscored). Settings and measured results: docs/RL.md.
 
+Robust stability (``action_map``, ``piezo-lab train --min-margin``): :class:`ActionMap` adds a
+penalty to the learner's reward when the robust margin 1/‖T_I‖∞ of the gains (batched,
+:class:`FastMargin`) is below the constraint, and can make the action a residual around the
+thesis's Table 7-1 schedule (``--prior thesis``); :func:`export_table` checks every row with
+the exact ``compute_margins`` and projects rows below the constraint toward the thesis gains.
+
 The policy's weights are exported as a plain ``state_dict`` (``torch.save``). An SB3 model
 zip (``model.save``) contains cloudpickle data: load only zips you made yourself.
 
@@ -48,6 +54,195 @@ def default_env_kwargs(action_gains=DEFAULT_ACTION_GAINS) -> dict:
 
 class RLError(ValueError):
     """Bad RL settings; the message names the option."""
+
+
+#: priors of the residual action space (``prior=``): name -> gain table file in tuners/data
+PRIORS = {"thesis": "thesis_table_7_1.json"}
+#: residual maps of the prior: ``add`` = clip(a0 + s·a, -1, 1); ``stretch`` = piecewise linear with
+#: -1 -> -1, 0 -> a0, +1 -> +1 (the whole box, no mass piled on its edges by the clip)
+RESIDUAL_MAPS = ("add", "stretch")
+
+
+class FastMargin:
+    """Batched robust margin 1/‖T_I‖∞ of many gain sets, for the reward's margin penalty.
+
+    The same quantity as ``small_gain(...)["max_relative_uncertainty"]`` (``piezo_env.stability``,
+    ``tuners.gaintable.compute_margins``): T_I = (I + K H)⁻¹ K H with the plant's H = z^{−d} Ĝ Ψ
+    computed once (it does not depend on the gains) and K from (Kp, Ki, β_f, Dp, Di); σ̄ by the
+    closed form of a 2×2 matrix, the peak over a fixed grid (``n_log`` log-spaced points from
+    1 mHz plus ``n_lin`` linear ones up to Nyquist). It skips small_gain's nominal-stability
+    test (closed-loop poles) and its peak refinement, so it is cheaper (~0.5 ms per gain set
+    against ~4 ms) and never below the exact value on a stable loop (a sampled peak is ≤ the
+    true peak): measured here, at most 0.0022 above it for margins > 0.1 (300 random gain sets
+    of the BO box, ``out/rl2/fastmargin_check.py``); a nominally unstable loop can read as
+    feasible (1 of 204 in that sample), which the simulation's divergence penalty and the
+    export's exact test (:func:`export_table`) catch. ``tests/test_rl.py`` checks it against
+    ``small_gain``.
+    """
+
+    def __init__(self, params=None, sync_mode: str = "stage2", n_log: int = 200, n_lin: int = 600):
+        from piezo_env.control.gains import Gains
+        from piezo_env.stability import linear_loop
+
+        loop = linear_loop(Gains(sync_mode=sync_mode), params)
+        fn = 0.5 / loop.ts
+        f = np.unique(np.r_[np.logspace(-3.0, math.log10(fn), n_log), np.linspace(fn / n_lin, fn, n_lin)])
+        r = loop.responses(f)
+        self.H = loop.plant_H(r)                    # [nf, 2, 2], gain-independent
+        self.zi = np.exp(-2j * np.pi * f * loop.ts)
+        self.integ = 1.0 / (1.0 - self.zi)
+        self.s0, self.s1, self.mode = loop.s0, loop.s1, loop.mode
+
+    def __call__(self, kp, ki, beta_f, dp, di) -> np.ndarray:
+        """Margins float[n] for gain arrays [n] (Kp, Dp V/µm; Ki, Di V/µm per tick; β_f 1)."""
+        kp, ki, bf, dp, di = (np.atleast_1d(np.asarray(x, float))[:, None] for x in (kp, ki, beta_f, dp, di))
+        cf = (kp + ki * self.integ) * (1.0 - bf) / (1.0 - bf * self.zi)
+        D = (dp + di * self.integ) if self.mode != "off" else np.zeros_like(cf)
+        H = self.H
+        k00, k01, k10, k11 = cf + self.s0 * D, -self.s0 * D, cf - self.s1 * D, self.s1 * D
+        l00, l01 = k00 * H[:, 0, 0] + k01 * H[:, 1, 0], k00 * H[:, 0, 1] + k01 * H[:, 1, 1]
+        l10, l11 = k10 * H[:, 0, 0] + k11 * H[:, 1, 0], k10 * H[:, 0, 1] + k11 * H[:, 1, 1]
+        a00, a11 = 1.0 + l00, 1.0 + l11
+        det = a00 * a11 - l01 * l10
+        t00, t01 = (a11 * l00 - l01 * l10) / det, (a11 * l01 - l01 * l11) / det
+        t10, t11 = (a00 * l10 - l10 * l00) / det, (a00 * l11 - l10 * l01) / det
+        fro = sum(t.real ** 2 + t.imag ** 2 for t in (t00, t01, t10, t11))
+        dt = np.abs(t00 * t11 - t01 * t10)
+        sig = np.sqrt(0.5 * (fro + np.sqrt(np.maximum(fro * fro - 4.0 * dt * dt, 0.0))))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = 1.0 / np.max(sig, axis=1)
+        return np.where(np.isfinite(out), out, 0.0)
+
+
+def _env_config(env_id: str, env_kwargs: dict | None):
+    """The env's ``EnvConfig`` (action map, base gains) for ``env_kwargs``, without building a simulator."""
+    env = make_env(env_id, env_kwargs)
+    try:
+        return env.unwrapped.cfg
+    finally:
+        env.close()
+
+
+class ActionMap:
+    """Policy action → env action, and the robust-margin penalty of the resulting gains.
+
+    * **Residual prior** (``prior="thesis"``): the env action is
+      ``clip(a₀(f) + residual_scale · a, −1, 1)`` (``residual_map="add"``) or the piecewise-linear
+      map −1 → −1, 0 → a₀(f), +1 → +1 (``"stretch"``: the whole box, and no probability mass piled
+      up on the box's edges by the clip, which the ``add`` map puts there: measured, it drove the
+      policy to K_A1 = 2, β1 = 0.995, Dp = 0, the edges nearest the thesis's values), a₀(f) the env action of the thesis's Table 7-1
+      gains at the observed frequency (``tuners/data/thesis_table_7_1.json``, PCHIP in ln f,
+      clamped outside 30-100 Hz; the stair: its lowest row, the 30 Hz row, as the thesis runs
+      it). A zero policy output is then the hand-tuned schedule, and SAC's exploration starts
+      around a stable, good policy ("RL refines the thesis's schedule"). ``prior=None``: the
+      env action is the policy's.
+    * **Margin penalty** (``min_margin > 0``): the reward is lowered by
+      ``margin_penalty · max(0, 1 − m / (min_margin + margin_slack))`` with m the
+      :class:`FastMargin` of the env action's gains (the margin depends on Kp, Ki, β_f, Dp, Di
+      only). ``margin_slack`` keeps the soft optimum above ``min_margin`` itself.
+    """
+
+    def __init__(self, cfg, prior: str | None = None, residual_scale: float = 1.0, min_margin: float = 0.0,
+                 margin_penalty: float = 5.0, margin_slack: float = 0.01, params=None, residual_map: str = "add"):
+        if prior is not None and prior not in PRIORS:
+            raise RLError(f"prior = {prior!r}: one of {sorted(PRIORS)} or None")
+        if residual_map not in RESIDUAL_MAPS:
+            raise RLError(f"residual_map = {residual_map!r}: one of {RESIDUAL_MAPS}")
+        self.residual_map = residual_map
+        for name, v, ok in (("residual_scale", residual_scale, lambda x: x > 0),
+                            ("min_margin", min_margin, lambda x: 0 <= x < 1),
+                            ("margin_penalty", margin_penalty, lambda x: x >= 0),
+                            ("margin_slack", margin_slack, lambda x: 0 <= x < 1)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and ok(v)):
+                raise RLError(f"{name} = {v!r}: out of range (residual_scale > 0, 0 <= min_margin < 1, "
+                              "margin_penalty >= 0, 0 <= margin_slack < 1)")
+        self.cfg, self.prior, self.scale = cfg, prior, float(residual_scale)
+        self.min_margin, self.penalty_w, self.slack = float(min_margin), float(margin_penalty), float(margin_slack)
+        self.base = cfg.base_vector()
+        names = ("kp", "ki", "beta_f", "sync_kp", "sync_ki")
+        from piezo_env.envs.core import GAIN_SPECS
+
+        self._m_idx = [GAIN_SPECS[n][0] for n in names]
+        self.fast = FastMargin(params, cfg.base_gains.sync_mode) if self.min_margin > 0 else None
+        if prior is not None:
+            self.prior_table = self.prior_gaintable(prior)
+            self._a0_stair = np.clip(cfg.values_to_action(self.prior_table.gains_at(0.0).vector()[cfg.idx]), -1, 1)
+
+    @staticmethod
+    def prior_gaintable(name: str):
+        from pathlib import Path
+
+        from tuners.gaintable import GainTable
+
+        return GainTable.load(Path(__file__).resolve().parent / "data" / PRIORS[name])
+
+    def prior_action(self, obs: np.ndarray) -> np.ndarray:
+        """a₀ for observations [n, n_obs] (float64 [n, n_act])."""
+        o = np.atleast_2d(np.asarray(obs, np.float64))
+        a0 = np.empty((o.shape[0], len(self.cfg.action_gains)))
+        for i, x in enumerate(o):
+            if x[1] > 0.5:          # the stair flag
+                a0[i] = self._a0_stair
+            else:                   # obs[0] = log10(f / 10 Hz) / log10(20)
+                g = self.prior_table.gains_at(10.0 * 20.0 ** float(x[0])).vector()[self.cfg.idx]
+                a0[i] = np.clip(self.cfg.values_to_action(g), -1.0, 1.0)
+        return a0
+
+    def env_action(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        a = np.atleast_2d(np.asarray(action, np.float64))
+        if self.prior is None:
+            return a
+        a0, a = self.prior_action(obs), np.clip(a, -1.0, 1.0)
+        if self.residual_map == "stretch":    # piecewise linear: -1 -> -1, 0 -> a0, +1 -> +1 (no clipping)
+            return np.where(a >= 0, a0 + a * (1.0 - a0), a0 + a * (1.0 + a0))
+        return np.clip(a0 + self.scale * a, -1.0, 1.0)
+
+    def margins(self, env_action: np.ndarray) -> np.ndarray:
+        a = np.clip(np.atleast_2d(env_action), -1.0, 1.0)
+        v = np.repeat(self.base[None], a.shape[0], axis=0)
+        v[:, self.cfg.idx] = self.cfg.action_to_values(a)
+        return self.fast(*(v[:, i] for i in self._m_idx))
+
+    def penalty(self, env_action: np.ndarray) -> np.ndarray:
+        if self.fast is None or self.penalty_w == 0:
+            return np.zeros(np.atleast_2d(env_action).shape[0])
+        m = self.margins(env_action)
+        return self.penalty_w * np.maximum(0.0, 1.0 - m / (self.min_margin + self.slack))
+
+    @property
+    def active(self) -> bool:
+        return self.prior is not None or (self.fast is not None and self.penalty_w > 0)
+
+    def settings(self) -> dict:
+        return {"prior": self.prior, "prior_file": PRIORS.get(self.prior) if self.prior else None,
+                "residual_map": self.residual_map if self.prior else None,
+                "residual_scale": self.scale if self.prior and self.residual_map == "add" else None,
+                "min_margin": self.min_margin,
+                "margin_penalty": self.penalty_w if self.min_margin > 0 else None,
+                "margin_slack": self.slack if self.min_margin > 0 else None}
+
+
+def _ActionMapWrapper(venv, amap: ActionMap):
+    """``VecEnvWrapper``: the env gets ``amap.env_action(obs, a)``; the learner's reward is lowered by
+    ``amap.penalty``. It sits above the VecMonitor, so the logged episode rewards are the env's own."""
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class ActionMapWrapper(VecEnvWrapper):
+        def reset(self):
+            self._obs = self.venv.reset()
+            return self._obs
+
+        def step_async(self, actions):
+            a = amap.env_action(self._obs, actions)
+            self._pen = amap.penalty(a)
+            self.venv.step_async(a.astype(np.float32))
+
+        def step_wait(self):
+            obs, rew, done, infos = self.venv.step_wait()
+            self._obs = obs
+            return obs, (rew - self._pen).astype(np.float32), done, infos
+
+    return ActionMapWrapper(venv)
 
 
 def make_env(env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None):
@@ -186,6 +381,11 @@ class TrainResult:
     vec: str
     history: list = field(default_factory=list)  # (timesteps, mean episode reward of the last 100 episodes)
     algo_kwargs: dict = field(default_factory=dict)  # the settings used (defaults filled in)
+    action_map: object = None  # the ActionMap (residual prior, margin penalty) or None
+
+    def predictor(self) -> Callable:
+        """``obs -> env action`` of the deterministic policy (through the action map, if any)."""
+        return model_predictor(self.model, self.action_map)
 
     @property
     def steps_per_s(self) -> float:
@@ -218,7 +418,8 @@ def _progress_callback(progress: Callable[[dict], None] | None, every: int, hist
 def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int = DEFAULT_N_ENVS, vec: str = "auto",
           env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None, algo_kwargs: dict | None = None,
           progress: Callable[[dict], None] | None = None, progress_every: int = 500,
-          torch_threads: int = 1, reward_scale: float = 1.0) -> TrainResult:
+          torch_threads: int = 1, reward_scale: float = 1.0, action_map: dict | None = None,
+          policy_kwargs: dict | None = None) -> TrainResult:
     """Train an SB3 agent on the piezo-stage env.
 
     :param algo: ``sac`` (default; off-policy, sample-efficient on the bandit) or ``ppo``.
@@ -232,6 +433,10 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
     :param progress: called with a dict every ``progress_every`` timesteps.
     :param torch_threads: ``torch.set_num_threads`` (1: deterministic and fastest for these small nets).
     :param reward_scale: the learner sees ``reward_scale · r`` (the logged episode rewards stay unscaled).
+    :param action_map: keyword arguments of :class:`ActionMap` (``prior``, ``residual_scale``,
+        ``min_margin``, ``margin_penalty``, ``margin_slack``): a residual action space around a prior
+        schedule and/or the robust-margin penalty in the learner's reward. None: neither (as before).
+    :param policy_kwargs: SB3 ``policy_kwargs`` (e.g. ``{"net_arch": [256, 256]}``).
     """
     if algo not in ALGOS:
         raise RLError(f"algo = {algo!r}: one of {ALGOS}")
@@ -250,10 +455,23 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
     mode = choose_vec(n_envs, env_id) if vec == "auto" else vec
     if not (math.isfinite(reward_scale) and reward_scale > 0):
         raise RLError(f"reward_scale = {reward_scale!r}: a finite number > 0")
+    amap = None
+    if action_map:
+        tp = (env_kwargs or {}).get("params")
+        if isinstance(tp, str):
+            from piezo_env.params import TwinParams
+
+            tp = TwinParams.load(tp)
+        amap = ActionMap(_env_config(env_id, env_kwargs), params=tp, **dict(action_map))
+        amap = amap if amap.active else None
     venv = make_vec_env(env_id, n_envs, seed, mode, env_kwargs)
+    if amap is not None:
+        venv = _ActionMapWrapper(venv, amap)
     if reward_scale != 1.0:
         venv = _ScaleReward(venv, reward_scale)
     kw = dict(algo_kwargs or {})
+    if policy_kwargs:
+        kw["policy_kwargs"] = dict(policy_kwargs)
     if algo == "sac":
         # measured settings (docs/RL.md): SB3's lr 3e-4 barely moved the policy in 20k bandit steps;
         # one gradient step per vector step of n_envs envs; gamma 0 = the bandit's one-step episodes
@@ -275,7 +493,7 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
         venv.close()
     wall = time.perf_counter() - t0
     return TrainResult(model, algo, seed, int(timesteps), wall, env_id, dict(env_kwargs or {}), n_envs, mode, history,
-                       {k: v for k, v in kw.items() if _jsonable(v)})
+                       {k: v for k, v in kw.items() if _jsonable(v)}, amap)
 
 
 def _jsonable(v) -> bool:
@@ -289,8 +507,9 @@ def _jsonable(v) -> bool:
 
 
 def policy_gains(predict: Callable, freq_hz: float, env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None,
-                 amplitude_um: float = 1.2, noise_seed: int = 0):
-    """Gains the deterministic policy chooses for a sine of ``freq_hz`` [Hz].
+                 amplitude_um: float = 1.2, noise_seed: int = 0, reference: str | None = None):
+    """Gains the deterministic policy chooses for a sine of ``freq_hz`` [Hz] (or for ``reference``,
+    e.g. ``"stair"``: the observation then carries the stair flag).
 
     ``predict(obs) -> action``. In a multi-step env the policy runs one episode and the
     gains are the per-gain median over the second half of its steps.
@@ -299,8 +518,9 @@ def policy_gains(predict: Callable, freq_hz: float, env_id: str = DEFAULT_ENV, e
 
     env = make_env(env_id, env_kwargs)
     try:
-        obs, info = env.reset(seed=noise_seed, options={"frequency_hz": float(freq_hz), "amplitude_um": amplitude_um,
-                                                        "noise_seed": noise_seed})
+        opts = ({"reference": reference, "noise_seed": noise_seed} if reference is not None else
+                {"frequency_hz": float(freq_hz), "amplitude_um": amplitude_um, "noise_seed": noise_seed})
+        obs, info = env.reset(seed=noise_seed, options=opts)
         rows = []
         while True:
             obs, _, te, tr, info = env.step(predict(obs))
@@ -316,27 +536,95 @@ def policy_gains(predict: Callable, freq_hz: float, env_id: str = DEFAULT_ENV, e
     return Gains.from_dict(out)
 
 
-def model_predictor(model) -> Callable:
-    """``obs -> deterministic action`` of an SB3 model."""
-    return lambda obs: model.predict(obs, deterministic=True)[0]
+def model_predictor(model, action_map: ActionMap | None = None) -> Callable:
+    """``obs -> deterministic env action`` of an SB3 model (mapped by ``action_map``'s residual prior, if any)."""
+    if action_map is None:
+        return lambda obs: model.predict(obs, deterministic=True)[0]
+    return lambda obs: action_map.env_action(obs, model.predict(obs, deterministic=True)[0])[0]
+
+
+MARGIN_GAINS = ("kp", "ki", "beta_f", "sync_kp", "sync_ki")  # the gains the robust margin depends on
+
+
+def project_to_margin(row, toward, min_margin: float, params=None, iters: int = 14):
+    """The point nearest ``row`` on the segment row → ``toward`` (in the margin's gains Kp, Ki, β_f,
+    Dp, Di; K_A and β1 kept) whose exact margin (``compute_margins``) is ≥ ``min_margin``.
+
+    :returns: (gains, t, margin) with t ∈ [0, 1] the fraction of the way to ``toward``
+        (bisection to 2⁻¹⁴, rounded up, so the result is feasible).
+    """
+    from piezo_env.control.gains import Gains
+    from tuners.gaintable import compute_margins
+
+    a, b = row.as_dict(), toward.as_dict()
+
+    def at(t):
+        d = dict(a)
+        for k in MARGIN_GAINS:
+            d[k] = (1.0 - t) * a[k] + t * b[k]
+        return Gains.from_dict(d)
+
+    def m(t):
+        return compute_margins([at(t)], params, with_hinf=False)[0][0]
+
+    if m(1.0) < min_margin:
+        raise RLError(f"cannot project: the fallback gains {toward} have margin {m(1.0):.4f} < {min_margin}")
+    lo, hi = 0.0, 1.0
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        if m(mid) >= min_margin:
+            hi = mid
+        else:
+            lo = mid
+    return at(hi), hi, m(hi)
 
 
 def export_table(predict: Callable, breakpoints_hz: Sequence[float] = DEFAULT_BREAKPOINTS, env_id: str = DEFAULT_ENV,
-                 env_kwargs: dict | None = None, provenance: dict | None = None, params=None):
+                 env_kwargs: dict | None = None, provenance: dict | None = None, params=None,
+                 min_margin: float = 0.0, fallback: Callable[[float], object] | None = None,
+                 stair_hz: float | None = None):
     """The policy's gains at each breakpoint as a ``GainTable``.
 
     Rows that the small-gain test finds nominally unstable (margin 0) cannot be in a gain
     table (``tuners.gaintable``); they are left out and listed in
     ``provenance["dropped_unstable_hz"]``. If every row is unstable, :class:`RLError`.
+
+    With ``min_margin > 0`` a row whose exact margin is below it is **projected** (before the
+    stability filter) onto the constraint along the segment to ``fallback(f)`` (default: the
+    thesis's Table 7-1 gains at f, margin 0.236; :func:`project_to_margin`) and listed in
+    ``provenance["projected"]`` with its margin before and the fraction t moved.
+
+    ``stair_hz`` (e.g. 1.0, below the lowest breakpoint): an extra row at that frequency holds the
+    gains the policy picks for the thesis stair (stair flag in the observation), as the BO's
+    ``--stair-hz`` row; ``gains_at(0)``, which ``piezo-lab compare`` uses for the stair, is then that row.
     """
     from tuners.gaintable import GainTable, compute_margins
 
     bps = [float(f) for f in breakpoints_hz]
     rows = [policy_gains(predict, f, env_id, env_kwargs) for f in bps]
-    margins, hinf = compute_margins(rows, params)
-    keep = [i for i, m in enumerate(margins) if m > 0]
     prov = dict(provenance or {})
+    if stair_hz is not None:
+        if not (0 < stair_hz < bps[0]):
+            raise RLError(f"stair_hz = {stair_hz}: must be in (0, {bps[0]}) Hz, below the lowest breakpoint")
+        bps = [float(stair_hz)] + bps
+        rows = [policy_gains(predict, 0.0, env_id, env_kwargs, reference="stair")] + rows
+        prov["stair_row"] = f"the {stair_hz:g} Hz row is the policy's gains for the thesis stair (stair flag set)"
+    margins, hinf = compute_margins(rows, params)
     prov.setdefault("tuner", "rl")
+    if min_margin > 0:
+        if fallback is None:
+            fallback = ActionMap.prior_gaintable("thesis").gains_at
+        projected = {}
+        for i, f in enumerate(bps):
+            if margins[i] < min_margin:
+                g, t, m = project_to_margin(rows[i], fallback(f), min_margin, params)
+                projected[f"{f:g}"] = {"margin_before": round(margins[i], 5), "t": t, "margin_after": round(m, 5)}
+                rows[i] = g
+        if projected:
+            margins, hinf = compute_margins(rows, params)
+        prov["min_margin"] = min_margin
+        prov["projected"] = projected
+    keep = [i for i, m in enumerate(margins) if m > 0]
     prov["dropped_unstable_hz"] = [bps[i] for i in range(len(bps)) if i not in keep]
     if params is not None:
         prov.setdefault("params_digest", params.digest())

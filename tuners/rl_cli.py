@@ -40,10 +40,41 @@ def _unit_float(text: str) -> float:
     return v
 
 
+def _gain_range(text: str):
+    try:
+        name, rng = text.split("=", 1)
+        lo, hi = (float(x) for x in rng.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=LO:HI, e.g. sync_ki=0:0.4") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+        raise argparse.ArgumentTypeError(f"{text!r}: need finite LO < HI")
+    return name.strip(), lo, hi
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number >= 0")
+    return v
+
+
+def _net_arch(text: str) -> list[int]:
+    try:
+        out = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected layer widths such as 256,256") from None
+    if not out or any(w < 1 for w in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: widths must be positive integers")
+    return out
+
+
 def cmd_train(a) -> int:
     from piezo_env.cli import CliError
 
-    from .rl import RLError, evaluate_gains, export_table, model_predictor, save_weights, train
+    from .rl import RLError, evaluate_gains, export_table, save_weights, train
 
     from piezo_env.envs.core import GAIN_SPECS
 
@@ -55,6 +86,15 @@ def cmd_train(a) -> int:
     if bad or not gains or len(set(gains)) != len(gains):
         raise CliError(f"--action-gains {a.action_gains!r}: unknown, repeated or no gains {bad}; known: {list(GAIN_SPECS)}")
     env_kwargs = default_env_kwargs(gains)
+    for spec in a.gain_range or []:
+        name, lo, hi = spec
+        if name not in gains:
+            raise CliError(f"--gain-range {name}: not in --action-gains {gains}")
+        env_kwargs["gain_ranges"][name] = [lo, hi]
+    action_map = {"prior": None if a.prior == "none" else a.prior, "residual_scale": a.residual_scale,
+                  "residual_map": a.residual_map,
+                  "min_margin": a.min_margin, "margin_penalty": a.margin_penalty, "margin_slack": a.margin_slack}
+    policy_kwargs = {"net_arch": a.net_arch} if a.net_arch else None
     if a.params:
         env_kwargs["params"] = a.params
     params = None
@@ -71,30 +111,38 @@ def cmd_train(a) -> int:
           file=sys.stderr, flush=True)
     algo_kwargs = {}
     for opt, key in (("learning_rate", "learning_rate"), ("batch_size", "batch_size"),
-                     ("gradient_steps", "gradient_steps"), ("learning_starts", "learning_starts"), ("gamma", "gamma")):
+                     ("gradient_steps", "gradient_steps"), ("learning_starts", "learning_starts"), ("gamma", "gamma"),
+                     ("target_entropy", "target_entropy")):
         v = getattr(a, opt)
         if v is not None:
             algo_kwargs[key] = v
-    if a.algo == "ppo" and any(k in algo_kwargs for k in ("gradient_steps", "learning_starts")):
-        raise CliError("--gradient-steps and --learning-starts are SAC options (off-policy); PPO has neither")
+    if a.algo == "ppo" and any(k in algo_kwargs for k in ("gradient_steps", "learning_starts", "target_entropy")):
+        raise CliError("--gradient-steps, --learning-starts and --target-entropy are SAC options (off-policy); "
+                       "PPO has none of them")
     try:
         res = train(a.algo, a.timesteps, a.seed, a.n_envs, a.vec, env_id, env_kwargs, algo_kwargs=algo_kwargs,
                     progress=None if a.quiet else progress, progress_every=a.progress_every,
-                    reward_scale=a.reward_scale)
+                    reward_scale=a.reward_scale, action_map=action_map, policy_kwargs=policy_kwargs)
     except RLError as e:
         raise CliError(str(e)) from None
     print(f"trained in {res.wall_s:.1f} s ({res.steps_per_s:.0f} steps/s, {res.vec} vec env)", file=sys.stderr)
     prov = {"tuner": f"rl-{a.algo}", "seed": a.seed, "study": None, "timesteps": a.timesteps, "env": env_id,
             "n_envs": a.n_envs, "vec": res.vec, "wall_s": round(res.wall_s, 2), "reward_scale": a.reward_scale,
             "algo_kwargs": res.algo_kwargs, "env_kwargs": env_kwargs,
+            "action_map": res.action_map.settings() if res.action_map is not None else None,
+            "gradient_steps_total": int(getattr(res.model, "_n_updates", 0)),
             "command": "piezo-lab " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None}
     t0 = time.perf_counter()
     try:
-        table = export_table(model_predictor(res.model), a.breakpoints, env_id, env_kwargs, prov, params)
+        table = export_table(res.predictor(), a.breakpoints, env_id, env_kwargs, prov, params,
+                             min_margin=a.min_margin, stair_hz=a.stair_hz)
     except RLError as e:
         raise CliError(str(e)) from None
     path = table.save(a.out)
-    print(f"gain table ({len(table)} rows) written to {path} in {time.perf_counter() - t0:.1f} s")
+    print(f"gain table ({len(table)} rows) written to {path} in {time.perf_counter() - t0:.1f} s; "
+          f"margins {', '.join(f'{m:.3f}' for m in table.margins)}")
+    if table.provenance.get("projected"):
+        print(f"  projected onto margin >= {a.min_margin:g} (toward the thesis gains): {table.provenance['projected']}")
     if table.provenance.get("dropped_unstable_hz"):
         print(f"  left out (nominally unstable): {table.provenance['dropped_unstable_hz']} Hz")
     if a.weights:
@@ -147,6 +195,10 @@ def register(sub) -> None:
                    help="SAC: gradient steps per vector-env step (default 1; i.e. one per n-envs env steps)")
     t.add_argument("--learning-starts", type=_pos_int, default=None,
                    help="SAC: env steps of uniform random actions before learning (default min(1000, timesteps/5))")
+    t.add_argument("--target-entropy", type=float, default=None,
+                   help="SAC: target entropy of the automatic entropy coefficient [nats, of the squashed Gaussian] "
+                        "(default SB3's -n_act, -8 for 8 gains: a pre-tanh std of ~0.09 per action; -24, i.e. -3 per "
+                        "gain, is a ~7x smaller exploration noise, std ~0.012)")
     t.add_argument("--gamma", type=_unit_float, default=None,
                    help="discount per decision (default 0 for the bandit, whose episode is one step; 0.9 for v0)")
     t.add_argument("--reward-scale", type=_pos_float, default=1.0,
@@ -164,6 +216,37 @@ def register(sub) -> None:
                         "): k_a0, k_a1 [1] in 2-40, beta_f1 [1] in 0.5-0.995, sync_kp [V/µm] in 0-1.2, "
                         "sync_ki [V/µm per tick] in 0-0.12, kp [V/µm] in 0.4-1.5, ki [V/µm per tick] in "
                         "0.15-0.35, beta_f [1] in 0.6-0.9 (the BO's box); the others stay at the thesis's values")
+    t.add_argument("--gain-range", type=_gain_range, action="append", metavar="NAME=LO:HI",
+                   help="change one action gain's box (repeatable), e.g. sync_ki=0:0.4 k_a0=2:100 (units as in "
+                        "--action-gains: V/µm, V/µm per tick or 1); the BO searches Di in 0-0.4 and K_A in 2-100")
+    t.add_argument("--prior", choices=("none", "thesis"), default="none",
+                   help="residual action space: thesis = the env gets clip(a0(f) + s*a, -1, 1), a0(f) the action of "
+                        "the thesis's Table 7-1 gains at the observed frequency f [Hz] (PCHIP in ln f, clamped "
+                        "outside 30-100 Hz; the stair gets the 30 Hz row): the RL refines the hand-tuned schedule "
+                        "(default none: the policy's action is the env's)")
+    t.add_argument("--residual-scale", type=_pos_float, default=1.0,
+                   help="s of --prior: the policy's action a in [-1, 1] moves the env action by up to s "
+                        "(in the env's normalised units, 2 = the whole box; default 1)")
+    t.add_argument("--residual-map", choices=("add", "stretch"), default="add",
+                   help="how --prior combines: add = clip(a0 + s*a, -1, 1) (default); stretch = piecewise linear "
+                        "a = -1 -> box low end, 0 -> a0(f), +1 -> box high end (whole box, no clipping; "
+                        "--residual-scale unused)")
+    t.add_argument("--min-margin", type=_unit_float, default=0.0,
+                   help="robust-stability constraint [1, certified relative residue 1/||T_I||inf, as the BO's "
+                        "--min-margin; thesis gains 0.236, BO 0.2]: > 0 adds the margin penalty to the learner's "
+                        "reward and projects exported rows below it toward the thesis gains (default 0: off)")
+    t.add_argument("--margin-penalty", type=_nonneg_float, default=5.0,
+                   help="reward units subtracted per unit of relative margin shortfall "
+                        "max(0, 1 - m/(min_margin + slack)) (default 5; the reward is ~ -1 to -4 per episode)")
+    t.add_argument("--margin-slack", type=_unit_float, default=0.01,
+                   help="the penalty aims at min_margin + this [1] so that the policy lands above the constraint "
+                        "(default 0.01)")
+    t.add_argument("--net-arch", type=_net_arch, default=None,
+                   help="hidden layer widths of actor and critic, comma-separated (default SB3's 256,256)")
+    t.add_argument("--stair-hz", type=_pos_float, default=None,
+                   help="add a row at this frequency [Hz] (below the lowest breakpoint, e.g. 1) holding the policy's "
+                        "gains for the thesis stair, as the BO's --stair-hz; compare runs the stair with the lowest "
+                        "row (default: no stair row)")
     t.add_argument("--breakpoints", type=_freqs, default=list(DEFAULT_BREAKPOINTS),
                    help="breakpoint frequencies of the exported table [Hz] (default "
                         + ",".join(f"{f:g}" for f in DEFAULT_BREAKPOINTS) + ")")
