@@ -24,7 +24,7 @@ from ..loop import layout as L
 from ..loop.kernel import actuator_step, delay_outputs, path_coefficients
 from ..plant.charge import charge_solve_leak
 from ..plant.effects import effects_read, leak_write, mode_write
-from ..plant.mechanics import siso_fold
+from ..plant.mechanics import folded_first_state, siso_fold
 from ..plant.sensing import daq_convert, laser_read
 from .backend import SAMPLE_RATE_HZ, Backend, ChannelConfig, SampleRateError
 from .pacing import wait_until
@@ -106,21 +106,21 @@ def plant_write(p, B, A, hkind, hcoef, htable, fs, stk, pre, meta, u0_cmd, u1_cm
     up1 = u_p1 * L.INV_REF_GAIN
     if fx:  # the kernel's effects variant: the leak term in the folded first state
         kl = L.INV_REF_GAIN * np.divide(k2, c_p2)
-        s00 = siso_fold(s00, c00, up0, ((kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
+        s00 = siso_fold(s00, c00, up0, folded_first_state(s00, c00, v_amp0, y0, dh0, kw00, ky00, kh00)
                         + (c00[0] * kl) * lk0)
-        s10 = siso_fold(s10, c10, up1, ((kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
+        s10 = siso_fold(s10, c10, up1, folded_first_state(s10, c10, v_amp1, y1, dh1, kw10, ky10, kh10)
                         + (c10[0] * kl) * lk1)
-        s01 = siso_fold(s01, c01, up0, ((kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
+        s01 = siso_fold(s01, c01, up0, folded_first_state(s01, c01, v_amp0, y0, dh0, kw01, ky01, kh01)
                         + (c01[0] * kl) * lk0)
-        s11 = siso_fold(s11, c11, up1, ((kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
+        s11 = siso_fold(s11, c11, up1, folded_first_state(s11, c11, v_amp1, y1, dh1, kw11, ky11, kh11)
                         + (c11[0] * kl) * lk1)
         mode_write(p, fs, up0, up1)
         leak_write(p, fs, v_e0, v_e1)
     else:
-        s00 = siso_fold(s00, c00, up0, (kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
-        s10 = siso_fold(s10, c10, up1, (kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
-        s01 = siso_fold(s01, c01, up0, (kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
-        s11 = siso_fold(s11, c11, up1, (kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
+        s00 = siso_fold(s00, c00, up0, folded_first_state(s00, c00, v_amp0, y0, dh0, kw00, ky00, kh00))
+        s10 = siso_fold(s10, c10, up1, folded_first_state(s10, c10, v_amp1, y1, dh1, kw10, ky10, kh10))
+        s01 = siso_fold(s01, c01, up0, folded_first_state(s01, c01, v_amp0, y0, dh0, kw01, ky01, kh01))
+        s11 = siso_fold(s11, c11, up1, folded_first_state(s11, c11, v_amp1, y1, dh1, kw11, ky11, kh11))
     fs[L.FS_MECH + 0], fs[L.FS_MECH + 1], fs[L.FS_MECH + 2] = s00
     fs[L.FS_MECH + 3], fs[L.FS_MECH + 4], fs[L.FS_MECH + 5] = s10
     fs[L.FS_MECH + 6], fs[L.FS_MECH + 7], fs[L.FS_MECH + 8] = s01

@@ -17,7 +17,7 @@ from ..hysteresis.preisach import preisach_step, relax_step
 from ..plant.amplifier import amplifier_step
 from ..plant.charge import charge_solve, charge_solve_leak
 from ..plant.effects import effects_read, leak_write, mode_write
-from ..plant.mechanics import siso_fold
+from ..plant.mechanics import folded_first_state, siso_fold
 from ..plant.sensing import daq_clipped, daq_convert, laser_read
 from .layout import *  # noqa: F403  (index constants)
 
@@ -196,21 +196,21 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
         # charge circuit substituted, b1·ũ = kw·v_amp − ky·y − kh·(hv − h0), so only one
         # multiply and one subtract follow the Preisach output (the other states use ũ).
         if fx:
-            s00 = siso_fold(s00, c00, up0, ((kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
+            s00 = siso_fold(s00, c00, up0, folded_first_state(s00, c00, v_amp0, y0, dh0, kw00, ky00, kh00)
                             + kl00 * lk0)
-            s10 = siso_fold(s10, c10, up1, ((kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
+            s10 = siso_fold(s10, c10, up1, folded_first_state(s10, c10, v_amp1, y1, dh1, kw10, ky10, kh10)
                             + kl10 * lk1)
-            s01 = siso_fold(s01, c01, up0, ((kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
+            s01 = siso_fold(s01, c01, up0, folded_first_state(s01, c01, v_amp0, y0, dh0, kw01, ky01, kh01)
                             + kl01 * lk0)
-            s11 = siso_fold(s11, c11, up1, ((kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
+            s11 = siso_fold(s11, c11, up1, folded_first_state(s11, c11, v_amp1, y1, dh1, kw11, ky11, kh11)
                             + kl11 * lk1)
             mode_write(p, fs, up0, up1)
             leak_write(p, fs, v_e0, v_e1)
         else:
-            s00 = siso_fold(s00, c00, up0, (kw00 * v_amp0 + ((s00[1] - c00[3] * s00[0]) - ky00 * y0)) - kh00 * dh0)
-            s10 = siso_fold(s10, c10, up1, (kw10 * v_amp1 + ((s10[1] - c10[3] * s10[0]) - ky10 * y1)) - kh10 * dh1)
-            s01 = siso_fold(s01, c01, up0, (kw01 * v_amp0 + ((s01[1] - c01[3] * s01[0]) - ky01 * y0)) - kh01 * dh0)
-            s11 = siso_fold(s11, c11, up1, (kw11 * v_amp1 + ((s11[1] - c11[3] * s11[0]) - ky11 * y1)) - kh11 * dh1)
+            s00 = siso_fold(s00, c00, up0, folded_first_state(s00, c00, v_amp0, y0, dh0, kw00, ky00, kh00))
+            s10 = siso_fold(s10, c10, up1, folded_first_state(s10, c10, v_amp1, y1, dh1, kw10, ky10, kh10))
+            s01 = siso_fold(s01, c01, up0, folded_first_state(s01, c01, v_amp0, y0, dh0, kw01, ky01, kh01))
+            s11 = siso_fold(s11, c11, up1, folded_first_state(s11, c11, v_amp1, y1, dh1, kw11, ky11, kh11))
         amp_hit += 0.0 + hit0 + hit1
         ticks += 1.0
         if abs(yt0) > trav or abs(yt1) > trav:

@@ -82,6 +82,15 @@ def siso_step(s, c, u):
 
 
 @nb.njit(cache=True, inline="always")
+def folded_first_state(s, c, v_amp, y, dh, kw, ky, kh):
+    """New first state of a path with the charge circuit substituted (the kernel's folded form):
+    ``b1·ũ + s1 − a1·s0 = kw·v_amp + ((s1 − a1·s0) − ky·y) − kh·dh`` with ``kw = b1·k_q``,
+    ``ky = b1·k_y``, ``kh = kw·REF_GAIN·scale`` (``loop/kernel.py``) and ``dh`` the Preisach
+    output minus its rest value; only one multiply and one subtract follow ``dh``."""
+    return (kw * v_amp + ((s[1] - c[3] * s[0]) - ky * y)) - kh * dh
+
+
+@nb.njit(cache=True, inline="always")
 def siso_fold(s, c, u, s0):
     """:func:`siso_step` with the new first state ``s0`` computed by the caller (the
     kernel folds the charge circuit's constants into it, see ``loop/kernel.py``)."""
