@@ -305,7 +305,12 @@ def test_compare_thesis_matches_reproduce_and_targets():
     t = report["targets"]["copy"]
     assert all(c["ratio_a"] == 1.0 and c["ratio_b"] == 1.0 for c in t["per_reference"].values())
     assert t["per_reference"]["stair"]["met"] and not t["per_reference"]["sine30"]["met"] and not t["all_met"]
-    assert "sine45" in compare.format_table(report)
+    text = compare.format_table(report)
+    assert "sine45" in text
+    # the margin line: the thesis's interpolated 45 Hz gains, certified by small_gain directly
+    from piezo_env.stability import small_gain
+    m45 = small_gain(th.gains_at(45.0), with_margins=False)["max_relative_uncertainty"]
+    assert f"sine45={m45:.3f}" in text
 
 
 def test_compare_plots(tmp_path):

@@ -121,6 +121,14 @@ def format_table(report: dict) -> str:
             flag = "!" if r["diverged"] else " "
             cells.append(f" | {'':{w - 10}s}{r['std_a_nm']:6.2f} {r['std_b_nm']:5.2f} {r['sync_std_nm']:5.2f}{flag}")
         lines.append(f"{ref:10s}" + "".join(cells))
+    lines.append("")
+    lines.append("robust margin 1/||T_I||inf of the gains each table gives at these references "
+                 "(breakpoint rows are tuned to >= their own constraint; between rows it is not enforced):")
+    for n in names:
+        rows = [by[(n, ref)] for ref in refs]
+        low = min(rows, key=lambda r: r["margin"])
+        lines.append(f"  {n:{w}s} min {low['margin']:.3f} at {low['reference']}  "
+                     + " ".join(f"{r['reference']}={r['margin']:.3f}" for r in rows))
     for n, t in report["targets"].items():
         lines.append("")
         lines.append(f"{n} against {t['against']} (issue 4 §6 targets):")
