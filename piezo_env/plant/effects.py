@@ -58,9 +58,6 @@ __all__ = ["CREEP_TAUS_S", "CREEP_KEYS", "mode_biquad", "pack_effects", "effects
 CREEP_TAUS_S = (0.05, 0.5, 5.0)
 """Time constants [s] of the creep chain (Kelvin-Voigt elements one decade apart)."""
 CREEP_KEYS = ("effects.creep_w_50ms", "effects.creep_w_500ms", "effects.creep_w_5s")
-#: the ``effects.*`` keys this module turns into kernel coefficients
-KERNEL_EFFECT_KEYS = CREEP_KEYS + ("effects.creep_per_decade", "effects.drift_nm_per_s", "effects.drift_nm_per_s2",
-                                   "effects.cyclic_error_nm", "effects.resonance_hz", "effects.leak_tau_s")
 
 
 def mode_biquad(f_hz: float, zeta: float, fs_hz: float) -> tuple[np.ndarray, np.ndarray]:
