@@ -269,11 +269,17 @@ def test_export_projects_low_margin_rows():
     act = cfg.gains_to_action(bad)
     t0 = export_table(lambda obs: act, (60.0,), env_kwargs=ek)
     assert t0.margins[0] < 0.2
-    t = export_table(lambda obs: act, (60.0,), env_kwargs=ek, min_margin=0.2)
+    t = export_table(lambda obs: act, (60.0,), env_kwargs=ek, min_margin=0.2, projection="thesis")
     assert 0.2 <= t.margins[0] < 0.21
     pr = t.provenance["projected"]["60"]
+    assert pr["method"] == "thesis" and t.provenance["projection"] == "thesis"
     assert 0 < pr["t"] < 1 and pr["margin_before"] == pytest.approx(t0.margins[0], abs=1e-5)
     assert t.gains[0].k_a0 == pytest.approx(bad.k_a0)  # K_A does not enter the margin: kept
+    tn = export_table(lambda obs: act, (60.0,), env_kwargs=ek, min_margin=0.2)     # default: nearest
+    pn = tn.provenance["projected"]["60"]
+    assert pn["method"] == "nearest" and 0 < pn["distance"] < 2 and 0.2 <= tn.margins[0] < 0.21
+    with pytest.raises(RLError, match="projection"):
+        export_table(lambda obs: act, (60.0,), env_kwargs=ek, min_margin=0.2, projection="closest")
 
 
 def test_cli_train_constrained_residual(tmp_path):
@@ -298,3 +304,215 @@ def test_cli_train_constrained_residual(tmp_path):
     assert p["min_margin"] == 0.2 and p["env_kwargs"]["gain_ranges"]["sync_ki"] == [0.0, 0.4]
     assert p["algo_kwargs"]["target_entropy"] == -24.0
     assert main(["train", "--timesteps", "8", "--gain-range", "kq=0:1", "--no-eval", "--quiet"]) == 2
+
+
+def _bo_box_env_config(ki_range=(0.05, 0.7)):
+    from tuners.rl import _env_config
+
+    ek = default_env_kwargs()
+    ek["gain_ranges"].update({"sync_ki": [0.0, 0.4], "k_a0": [2.0, 100.0], "k_a1": [2.0, 100.0], "ki": list(ki_range)})
+    return _env_config("piezo_env/PiezoStageBandit-v0", ek), ek
+
+
+def test_ki_gamma_coordinate_and_squash():
+    """ki_gamma=(lo, hi): the policy's Ki slot is γ = Ki·β_f/(1 − β_f), so the env gets Ki = γ(1 − β_f)/β_f
+    (checked by hand for a few actions); with the thesis prior a zero action is still Table 7-1 (γ = 0.86);
+    squash: the learner acts in Box(−3, 3) and tanh maps it; a too-narrow ki range is refused by name."""
+    from tuners.rl import ActionMap
+
+    cfg, ek = _bo_box_env_config()
+    amap = ActionMap(cfg, ki_gamma=(0.75, 0.95))
+    ki_j, bf_j = cfg.action_gains.index("ki"), cfg.action_gains.index("beta_f")
+    rng = np.random.default_rng(4)
+    p = rng.uniform(-1, 1, (5, len(cfg.action_gains)))
+    v = cfg.action_to_values(amap.env_action(None, p))
+    bf = 0.6 + (p[:, bf_j] + 1) / 2 * 0.3                 # beta_f in [0.6, 0.9]
+    gam = 0.75 + (p[:, ki_j] + 1) / 2 * 0.2
+    assert np.allclose(v[:, bf_j], bf) and np.allclose(v[:, ki_j], gam * (1 - bf) / bf)
+    others = [j for j in range(len(cfg.action_gains)) if j != ki_j]
+    assert np.allclose(amap.env_action(None, p)[:, others], p[:, others])
+    assert np.allclose(amap.values_to_policy(v), p)        # the inverse map
+    # thesis prior in the gamma coordinate: zero action -> the thesis's gains
+    th = ActionMap(cfg, prior="thesis", residual_map="stretch", ki_gamma=(0.75, 0.95), squash=True)
+    env = make_env(env_kwargs=ek)
+    obs, _ = env.reset(options={"frequency_hz": 30.0})
+    env.close()
+    g = cfg.action_to_values(th.env_action(obs[None], np.zeros((1, len(cfg.action_gains))))[0])
+    want = GainTable.from_thesis().gains_at(30.0).vector()[cfg.idx]
+    assert np.allclose(g, want, rtol=1e-6)
+    assert want[ki_j] * want[bf_j] / (1 - want[bf_j]) == pytest.approx(0.86)
+    # squash: the learner's box and tanh
+    box = th.learner_action_space(env.action_space)
+    assert box.low.min() == -3.0 and box.high.max() == 3.0
+    big = th.env_action(obs[None], np.full((1, len(cfg.action_gains)), 3.0))
+    assert np.all(big <= 1.0) and np.all(big[0, others] > 0.99)    # Ki: from γ = 0.95 at β_f = 0.9
+    assert cfg.action_to_values(big[0])[ki_j] == pytest.approx(0.95 * (1 - 0.9) / 0.9, rel=0.02)
+    assert th.settings()["ki_gamma"] == [0.75, 0.95] and th.settings()["squash"] is True
+    narrow, _ = _bo_box_env_config((0.15, 0.35))
+    with pytest.raises(RLError, match="widen"):
+        ActionMap(narrow, ki_gamma=(0.75, 0.95))
+    with pytest.raises(RLError, match="lo < hi"):
+        ActionMap(cfg, ki_gamma=(0.9, 0.8))
+
+
+def test_outer_valley_lies_along_gamma():
+    """The claim behind ki_gamma (docs/RL.md): on the twin at 30 Hz the Ki that minimises the error moves with
+    β_f so that γ = Ki·β_f/(1 − β_f) stays put. Two β_f 0.10 apart: the best Ki differ by > 30 %, their γ by < 3 %,
+    and 5 % off γ* the error is more than twice the valley's."""
+    from piezo_env import Simulator, references
+    from piezo_env.control.gains import Gains
+
+    bo = GainTable.load("tuners/data/bo_table.json").gains_at(30.0).as_dict()
+    sim, ref = Simulator(), references.sine(30.0, 0.6)
+    best = {}
+    for bf in (0.72, 0.82):
+        kis = np.linspace(0.10, 0.40, 61)
+        gs = [Gains.from_dict({**bo, "beta_f": bf, "ki": k}) for k in kis]
+        e = np.array([max(r.metrics["error_std_nm"].values()) for r in sim.run_batch([ref] * len(gs), gs, [0] * len(gs))])
+        i = int(np.argmin(e))
+        assert 0 < i < len(kis) - 1
+        best[bf] = (kis[i], kis[i] * bf / (1 - bf), e[i])
+    (k1, g1, e1), (k2, g2, _) = best[0.72], best[0.82]
+    assert abs(k1 - k2) / min(k1, k2) > 0.3
+    assert abs(g1 - g2) / min(g1, g2) < 0.03
+    g_off = [Gains.from_dict({**bo, "beta_f": 0.72, "ki": f * g1 * 0.28 / 0.72}) for f in (0.95, 1.05)]
+    e_off = [max(r.metrics["error_std_nm"].values()) for r in sim.run_batch([ref] * 2, g_off, [0, 0])]
+    assert min(e_off) > 2 * e1
+
+
+def test_cli_ppo_options(tmp_path):
+    """--ki-gamma widens the ki range to hold its image; PPO's --n-steps/--log-std-init and the task options
+    reach the provenance; SAC refuses PPO options and unknown reward weights exit 2."""
+    from piezo_env.cli import main
+
+    out = tmp_path / "p.json"
+    rc = main(["train", "--algo", "ppo", "--timesteps", "128", "--n-envs", "4", "--n-steps", "16", "--batch-size", "32",
+               "--n-epochs", "2", "--log-std-init", "-0.5", "--squash", "--ki-gamma", "0.75:0.95", "--amplitude",
+               "1.2:1.2", "--reward-weight", "sync=0.1", "--stair-prob", "0", "--breakpoints", "30,100",
+               "--out", str(out), "--no-eval", "--quiet"])
+    assert rc == 0
+    p = GainTable.load(out).provenance
+    assert p["env_kwargs"]["gain_ranges"]["ki"] == pytest.approx([0.75 * 0.1 / 0.9, 0.95 * 0.4 / 0.6])
+    assert p["env_kwargs"]["reference_dist"] == {"amplitude_um": [1.2, 1.2], "stair_prob": 0.0}
+    assert p["env_kwargs"]["reward_weights"] == {"sync": 0.1}
+    assert p["algo_kwargs"]["n_steps"] == 16 and p["algo_kwargs"]["policy_kwargs"]["log_std_init"] == -0.5
+    assert p["action_map"]["ki_gamma"] == [0.75, 0.95] and p["action_map"]["squash"] is True
+    for bad in (["--n-steps", "8"], ["--log-std-init", "-1"], ["--reward-weight", "speed=1"]):
+        assert main(["train", "--timesteps", "8", "--no-eval", "--quiet", *bad]) == 2
+
+
+def test_project_nearest_moves_less_than_the_thesis_segment():
+    """project_nearest: the exact margin reaches the constraint, K_A and β1 stay, every gain stays in its box,
+    and the move (normalised coordinates) is no longer than the thesis-segment projection's in the same
+    coordinates; with ki_gamma the distance is measured with Ki as γ."""
+    from piezo_env.control.gains import Gains
+    from tuners.gaintable import compute_margins
+    from tuners.rl import MARGIN_GAINS, project_nearest, project_to_margin
+
+    cfg, _ = _bo_box_env_config()
+    bad = Gains(kp=0.60, ki=0.294, beta_f=0.7414, k_a0=98.3, k_a1=74.0, beta_f1=0.9714, sync_kp=0.001,
+                sync_ki=0.213)                            # an RL row at 30 Hz: margin 0.189
+    assert compute_margins([bad])[0][0] < 0.195
+    thesis = GainTable.from_thesis().gains_at(30.0)
+
+    def dist(g, gamma=None):
+        x = []
+        for k in MARGIN_GAINS:
+            lo, hi = gamma if (gamma and k == "ki") else cfg.ranges[k]
+            v, v0 = getattr(g, k), getattr(bad, k)
+            if gamma and k == "ki":
+                v, v0 = v * g.beta_f / (1 - g.beta_f), v0 * bad.beta_f / (1 - bad.beta_f)
+            x.append(2 * (v - v0) / (hi - lo))
+        return float(np.linalg.norm(x))
+
+    seg, _, _ = project_to_margin(bad, thesis, 0.2)
+    for gamma in (None, (0.75, 0.95)):
+        g, d, m = project_nearest(bad, 0.2, cfg.ranges, ki_gamma=gamma)
+        assert 0.2 <= compute_margins([g])[0][0] < 0.2005 and m >= 0.2
+        assert (g.k_a0, g.k_a1, g.beta_f1) == (bad.k_a0, bad.k_a1, bad.beta_f1)
+        for k in MARGIN_GAINS:
+            lo, hi = cfg.ranges[k]
+            assert lo - 1e-12 <= getattr(g, k) <= hi + 1e-12
+        assert d == pytest.approx(dist(g, gamma), rel=1e-6)
+        assert d < dist(seg, gamma)
+
+
+def test_load_policy_and_rl_export_reproduce_the_table(tmp_path):
+    """A PPO policy with squash + ki_gamma + the thesis prior, saved as a state_dict, rebuilt by load_policy from its
+    table's provenance, gives the same rows; ``piezo-lab rl-export`` writes them at other breakpoints and the
+    validation reward of a schedule equals the mean of the env's own rewards for the same seeds."""
+    from piezo_env.cli import main
+    from baselines.policy import thesis_gains_at
+    from tuners.rl import load_policy, validation_reward
+
+    out, w = tmp_path / "t.json", tmp_path / "w.pt"
+    rc = main(["train", "--algo", "ppo", "--timesteps", "128", "--n-envs", "4", "--n-steps", "16", "--batch-size", "32",
+               "--n-epochs", "2", "--squash", "--ki-gamma", "0.75:0.95", "--prior", "thesis", "--residual-map", "stretch",
+               "--min-margin", "0.2", "--breakpoints", "30,100", "--out", str(out), "--weights", str(w),
+               "--no-eval", "--quiet"])
+    assert rc == 0
+    t = GainTable.load(out)
+    predict, amap = load_policy(w, t.provenance)
+    assert amap.ki_gamma == (0.75, 0.95) and amap.squash
+    back = export_table(predict, (30.0, 100.0), env_kwargs=t.provenance["env_kwargs"], min_margin=0.2,
+                        ki_gamma=amap.ki_gamma)
+    for g0, g1 in zip(t.gains, back.gains):
+        assert np.allclose(g0.vector(), g1.vector(), rtol=1e-6)
+    out2 = tmp_path / "t2.json"
+    assert main(["rl-export", str(w), "--like", str(out), "--breakpoints", "20,30,60,100", "--out", str(out2),
+                 "--no-eval"]) == 0
+    t2 = GainTable.load(out2)
+    assert t2.breakpoints_hz == [20.0, 30.0, 60.0, 100.0] and min(t2.margins) >= 0.2
+    assert np.allclose(t2.gains_at(30.0).vector(), t.gains_at(30.0).vector(), rtol=1e-6)
+    assert main(["rl-export", str(w), "--like", "tuners/data/bo_table.json", "--out", str(out2)]) == 2
+    # validation_reward against the env stepped by hand
+    ek = t.provenance["env_kwargs"]
+    env = make_env(env_kwargs=ek)
+    pol = ThesisPolicy(env)
+    rs = []
+    for i in range(6):
+        obs, _ = env.reset(seed=50 + i)
+        rs.append(env.step(pol(obs))[1])
+    env.close()
+    assert validation_reward(thesis_gains_at, env_kwargs=ek, n_episodes=6, seed=50) == pytest.approx(np.mean(rs), rel=1e-9)
+
+
+# ---- the shipped constrained PPO table (docs/RL.md "The shipped table") ----
+DATA = __import__("pathlib").Path(__file__).resolve().parents[1] / "tuners" / "data"
+
+
+def test_shipped_ppo_table_meets_the_rl_target():
+    """tuners/data/rl_ppo_table.json against tuners/data/bo_table.json, run here (1 s, seeds 0-2, as `piezo-lab
+    compare`): within 15 % of BO on both paths at the stair, 30, 60 and 100 Hz; >= 30 % below the thesis at
+    30/60/100 Hz and no worse at the stair; robust margin >= 0.2 at the references and between rows."""
+    from tuners import compare
+
+    rl, bo = GainTable.load(DATA / "rl_ppo_table.json"), GainTable.load(DATA / "bo_table.json")
+    p = rl.provenance
+    assert p["tuner"] == "rl-ppo" and p["seed"] == 2 and p["timesteps"] == 1800000 and p["min_margin"] == 0.2
+    assert p["command"].startswith("piezo-lab train --algo ppo --timesteps 1800000")
+    rep = compare.evaluate({"thesis": GainTable.from_thesis(), "bo": bo, "rl": rl}, between_hz=[45.0, 150.0])
+    by = {(r["table"], r["reference"]): r for r in rep["results"]}
+    for ref in compare.THESIS_REFS:
+        for path in ("a", "b"):
+            ratio = by[("rl", ref)][f"std_{path}_nm"] / by[("bo", ref)][f"std_{path}_nm"]
+            assert ratio <= 1.15, (ref, path, ratio)
+    assert rep["rl_vs_bo"]["rl vs bo"]["all_met"] and rep["targets"]["rl"]["all_met"]
+    assert min(r["margin"] for r in rep["results"] if r["table"] == "rl") >= 0.2
+    # the BO table between its rows (150 Hz) is far worse than the thesis; the RL table is not
+    assert by[("bo", "sine150")]["std_a_nm"] > by[("thesis", "sine150")]["std_a_nm"] > by[("rl", "sine150")]["std_a_nm"]
+
+
+def test_shipped_ppo_weights_reproduce_the_table():
+    """tuners/data/rl_ppo_policy.pt is the policy behind the shipped table: rebuilt from the table's provenance
+    (load_policy), its deterministic gains at the table's breakpoints and for the stair are the rows."""
+    from tuners.rl import load_policy
+
+    t = GainTable.load(DATA / "rl_ppo_table.json")
+    predict, amap = load_policy(DATA / "rl_ppo_policy.pt", t.provenance)
+    assert amap.ki_gamma == (0.75, 0.95) and amap.squash and amap.prior == "thesis"
+    back = export_table(predict, t.breakpoints_hz[1:], env_kwargs=t.provenance["env_kwargs"], min_margin=0.2,
+                        ki_gamma=amap.ki_gamma, stair_hz=t.breakpoints_hz[0])
+    assert back.breakpoints_hz == t.breakpoints_hz and back.provenance["projected"] == {}
+    for g0, g1 in zip(t.gains, back.gains):
+        assert np.allclose(g0.vector(), g1.vector(), rtol=1e-6)

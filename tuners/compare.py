@@ -10,7 +10,8 @@ sync error std, in nm. The robust margin of the interpolated gains is reported t
 
 Targets of issue 4 (§6), checked for every table against the first one (normally the
 thesis): ≥ 30 % lower error std on both paths at 30, 60 and 100 Hz, and no worse at the
-stair.
+stair. And for every RL table (provenance ``tuner`` rl-…) against every BO table (optuna-…)
+in the same run: within 15 % (ratio ≤ 1.15) on both paths at the stair, 30, 60 and 100 Hz.
 """
 
 from __future__ import annotations
@@ -25,6 +26,8 @@ import numpy as np
 THESIS_REFS = ("stair", "sine30", "sine60", "sine100")
 BETWEEN_HZ = (20.0, 45.0, 80.0, 150.0)
 TARGET_REDUCTION = 0.30
+#: issue 4 §6: "the RL table comes within 15 % of BO"
+RL_WITHIN = 0.15
 
 
 def load_table(spec: str, params=None):
@@ -77,6 +80,7 @@ def evaluate(tables: dict, between_hz: Sequence[float] = BETWEEN_HZ, seeds=(0, 1
             if progress:
                 progress(row)
     return {"tables": names, "results": results, "targets": targets(results, names),
+            "rl_vs_bo": rl_vs_bo(results, {n: tables[n].provenance for n in names}),
             "settings": {"seeds": seeds, "duration_s": duration_s, "between_hz": [float(f) for f in between_hz],
                          "params_digest": sim.params.digest(),
                          "provenance": {n: tables[n].provenance for n in names}}}
@@ -102,6 +106,25 @@ def targets(results: list[dict], names: list[str]) -> dict:
             rows[ref] = {"ratio_a": ra, "ratio_b": rb, "met": bool(good), "target": need}
             ok &= good
         out[n] = {"against": base, "per_reference": rows, "all_met": bool(ok)}
+    return out
+
+
+def rl_vs_bo(results: list[dict], provenance: dict) -> dict:
+    """Issue 4 §6's RL target: every RL table (``tuner`` rl-…) against every BO table (``tuner`` optuna-…),
+    ratio RL/BO per path at the thesis's references, met when ≤ 1 + :data:`RL_WITHIN` on both paths everywhere."""
+    by = {(r["table"], r["reference"]): r for r in results}
+    kind = {n: str((p or {}).get("tuner", "")) for n, p in provenance.items()}
+    out = {}
+    for rl in (n for n, k in kind.items() if k.startswith("rl")):
+        for bo in (n for n, k in kind.items() if k.startswith("optuna")):
+            rows, ok = {}, True
+            for ref in THESIS_REFS:
+                t, b = by[(rl, ref)], by[(bo, ref)]
+                ra, rb = t["std_a_nm"] / b["std_a_nm"], t["std_b_nm"] / b["std_b_nm"]
+                good = ra <= 1 + RL_WITHIN and rb <= 1 + RL_WITHIN and not t["diverged"]
+                rows[ref] = {"ratio_a": ra, "ratio_b": rb, "met": bool(good)}
+                ok &= good
+            out[f"{rl} vs {bo}"] = {"rl": rl, "bo": bo, "per_reference": rows, "all_met": bool(ok)}
     return out
 
 
@@ -136,6 +159,13 @@ def format_table(report: dict) -> str:
             lines.append(f"  {ref:8s} ratio A {c['ratio_a']:.3f}  B {c['ratio_b']:.3f}  target {c['target']}: "
                          f"{'met' if c['met'] else 'NOT met'}")
         lines.append(f"  all targets {'met' if t['all_met'] else 'NOT met'}")
+    for key, t in report.get("rl_vs_bo", {}).items():
+        lines.append("")
+        lines.append(f"{t['rl']} against {t['bo']} (issue 4 §6: RL within {RL_WITHIN:.0%} of BO, ratio <= "
+                     f"{1 + RL_WITHIN:.2f} on both paths):")
+        for ref, c in t["per_reference"].items():
+            lines.append(f"  {ref:8s} ratio A {c['ratio_a']:.3f}  B {c['ratio_b']:.3f}: {'met' if c['met'] else 'NOT met'}")
+        lines.append(f"  RL target {'met' if t['all_met'] else 'NOT met'}")
     return "\n".join(lines)
 
 

@@ -140,10 +140,20 @@ class ActionMap:
       ``margin_penalty · max(0, 1 − m / (min_margin + margin_slack))`` with m the
       :class:`FastMargin` of the env action's gains (the margin depends on Kp, Ki, β_f, Dp, Di
       only). ``margin_slack`` keeps the soft optimum above ``min_margin`` itself.
+    * **Valley coordinate of the outer integrator** (``ki_gamma=(lo, hi)``): the policy's Ki
+      slot holds γ = Ki·β_f/(1 − β_f) [V/µm per tick] in [lo, hi] instead of Ki; the env gets
+      Ki = γ(1 − β_f)/β_f. γ is the low-frequency gain of C(z)(1 − F(z)), the part of the
+      controller that sees the reference but not the filtered feedback: the first-order
+      tracking error at a reference frequency f ≪ (1 − β_f)·5 kHz/2π vanishes when γ·P₀ = 1
+      (P₀ the loop's DC gain), so the error has a narrow V-shaped valley along γ ≈ const
+      that is diagonal in (Ki, β_f) (measured on the twin: γ* = 0.835-0.87 at 30-100 Hz for
+      any β_f, K_A, β1, Kp; docs/RL.md "The valley"). In γ the valley is one axis and moving
+      β_f no longer leaves it. The prior's a₀ is mapped into the same coordinate.
     """
 
     def __init__(self, cfg, prior: str | None = None, residual_scale: float = 1.0, min_margin: float = 0.0,
-                 margin_penalty: float = 5.0, margin_slack: float = 0.01, params=None, residual_map: str = "add"):
+                 margin_penalty: float = 5.0, margin_slack: float = 0.01, params=None, residual_map: str = "add",
+                 ki_gamma: Sequence[float] | None = None, squash: bool = False):
         if prior is not None and prior not in PRIORS:
             raise RLError(f"prior = {prior!r}: one of {sorted(PRIORS)} or None")
         if residual_map not in RESIDUAL_MAPS:
@@ -164,9 +174,57 @@ class ActionMap:
 
         self._m_idx = [GAIN_SPECS[n][0] for n in names]
         self.fast = FastMargin(params, cfg.base_gains.sync_mode) if self.min_margin > 0 else None
+        self.squash = bool(squash)
+        self.ki_gamma = None
+        if ki_gamma is not None:
+            self._init_ki_gamma(ki_gamma)
         if prior is not None:
             self.prior_table = self.prior_gaintable(prior)
-            self._a0_stair = np.clip(cfg.values_to_action(self.prior_table.gains_at(0.0).vector()[cfg.idx]), -1, 1)
+            self._a0_stair = np.clip(self.values_to_policy(self.prior_table.gains_at(0.0).vector()[cfg.idx]), -1, 1)
+
+    def _init_ki_gamma(self, ki_gamma) -> None:
+        cfg = self.cfg
+        try:
+            lo, hi = (float(v) for v in ki_gamma)
+        except (TypeError, ValueError):
+            raise RLError(f"ki_gamma = {ki_gamma!r}: a pair (lo, hi) of γ = Ki·β_f/(1 − β_f) [V/µm per tick]") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+            raise RLError(f"ki_gamma = ({lo}, {hi}): need finite 0 < lo < hi [V/µm per tick]")
+        missing = [g for g in ("ki", "beta_f") if g not in cfg.action_gains]
+        if missing:
+            raise RLError(f"ki_gamma needs ki and beta_f in the action gains; missing {missing}")
+        self._ki_j, self._bf_j = cfg.action_gains.index("ki"), cfg.action_gains.index("beta_f")
+        b_lo, b_hi = cfg.ranges["beta_f"]
+        if b_lo <= 0:
+            raise RLError(f"ki_gamma: the beta_f range {cfg.ranges['beta_f']} must be > 0 (Ki = γ(1 − β_f)/β_f)")
+        need = (lo * (1 - b_hi) / b_hi, hi * (1 - b_lo) / b_lo)
+        k_lo, k_hi = cfg.ranges["ki"]
+        if need[0] < k_lo - 1e-12 or need[1] > k_hi + 1e-12:
+            raise RLError(f"ki_gamma = ({lo}, {hi}) with beta_f in {cfg.ranges['beta_f']} gives Ki in "
+                          f"[{need[0]:.4g}, {need[1]:.4g}] V/µm per tick, outside the env's ki range "
+                          f"{cfg.ranges['ki']}: widen it (gain_ranges['ki'], --gain-range ki=LO:HI)")
+        self.ki_gamma = (lo, hi)
+
+    def values_to_policy(self, values: np.ndarray) -> np.ndarray:
+        """Policy coordinates (before the prior) of gain values [.., n_act]: the env's linear map, with
+        the Ki slot as γ (``ki_gamma``)."""
+        a = self.cfg.values_to_action(values)
+        if self.ki_gamma is not None:
+            v = np.asarray(values, np.float64)
+            lo, hi = self.ki_gamma
+            gam = v[..., self._ki_j] * v[..., self._bf_j] / (1.0 - v[..., self._bf_j])
+            a[..., self._ki_j] = 2.0 * (gam - lo) / (hi - lo) - 1.0
+        return a
+
+    def policy_to_env(self, p: np.ndarray) -> np.ndarray:
+        """Env action of policy coordinates ``p`` [n, n_act] in [-1, 1] (identity without ``ki_gamma``)."""
+        if self.ki_gamma is None:
+            return p
+        cfg, (lo, hi) = self.cfg, self.ki_gamma
+        v = cfg.action_to_values(p)
+        bf = v[:, self._bf_j]
+        v[:, self._ki_j] = (lo + (p[:, self._ki_j] + 1.0) * 0.5 * (hi - lo)) * (1.0 - bf) / bf
+        return np.clip(cfg.values_to_action(v), -1.0, 1.0)   # inside by construction (checked ranges)
 
     @staticmethod
     def prior_gaintable(name: str):
@@ -185,17 +243,29 @@ class ActionMap:
                 a0[i] = self._a0_stair
             else:                   # obs[0] = log10(f / 10 Hz) / log10(20)
                 g = self.prior_table.gains_at(10.0 * 20.0 ** float(x[0])).vector()[self.cfg.idx]
-                a0[i] = np.clip(self.cfg.values_to_action(g), -1.0, 1.0)
+                a0[i] = np.clip(self.values_to_policy(g), -1.0, 1.0)
         return a0
+
+    #: half-width of the learner's action box with ``squash`` (tanh(3) = 0.995)
+    SQUASH_BOUND = 3.0
+
+    def learner_action_space(self, env_space):
+        """The action space the learner sees: the env's, or Box(−3, 3) with ``squash``."""
+        if not self.squash:
+            return env_space
+        from gymnasium import spaces
+
+        return spaces.Box(-self.SQUASH_BOUND, self.SQUASH_BOUND, env_space.shape, np.float32)
 
     def env_action(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         a = np.atleast_2d(np.asarray(action, np.float64))
+        a = np.tanh(a) if self.squash else a
         if self.prior is None:
-            return a
+            return self.policy_to_env(np.clip(a, -1.0, 1.0)) if (self.ki_gamma is not None or self.squash) else a
         a0, a = self.prior_action(obs), np.clip(a, -1.0, 1.0)
         if self.residual_map == "stretch":    # piecewise linear: -1 -> -1, 0 -> a0, +1 -> +1 (no clipping)
-            return np.where(a >= 0, a0 + a * (1.0 - a0), a0 + a * (1.0 + a0))
-        return np.clip(a0 + self.scale * a, -1.0, 1.0)
+            return self.policy_to_env(np.where(a >= 0, a0 + a * (1.0 - a0), a0 + a * (1.0 + a0)))
+        return self.policy_to_env(np.clip(a0 + self.scale * a, -1.0, 1.0))
 
     def margins(self, env_action: np.ndarray) -> np.ndarray:
         a = np.clip(np.atleast_2d(env_action), -1.0, 1.0)
@@ -211,7 +281,7 @@ class ActionMap:
 
     @property
     def active(self) -> bool:
-        return self.prior is not None or (self.fast is not None and self.penalty_w > 0)
+        return self.prior is not None or self.ki_gamma is not None or self.squash or (self.fast is not None and self.penalty_w > 0)
 
     def settings(self) -> dict:
         return {"prior": self.prior, "prior_file": PRIORS.get(self.prior) if self.prior else None,
@@ -219,7 +289,9 @@ class ActionMap:
                 "residual_scale": self.scale if self.prior and self.residual_map == "add" else None,
                 "min_margin": self.min_margin,
                 "margin_penalty": self.penalty_w if self.min_margin > 0 else None,
-                "margin_slack": self.slack if self.min_margin > 0 else None}
+                "margin_slack": self.slack if self.min_margin > 0 else None,
+                "ki_gamma": list(self.ki_gamma) if self.ki_gamma is not None else None,
+                "squash": self.squash}
 
 
 def _ActionMapWrapper(venv, amap: ActionMap):
@@ -228,6 +300,9 @@ def _ActionMapWrapper(venv, amap: ActionMap):
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
     class ActionMapWrapper(VecEnvWrapper):
+        def __init__(self):
+            super().__init__(venv, action_space=amap.learner_action_space(venv.action_space))
+
         def reset(self):
             self._obs = self.venv.reset()
             return self._obs
@@ -242,7 +317,7 @@ def _ActionMapWrapper(venv, amap: ActionMap):
             self._obs = obs
             return obs, (rew - self._pen).astype(np.float32), done, infos
 
-    return ActionMapWrapper(venv)
+    return ActionMapWrapper()
 
 
 def make_env(env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None):
@@ -496,6 +571,53 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
                        {k: v for k, v in kw.items() if _jsonable(v)}, amap)
 
 
+#: keys of ``ActionMap.settings()`` that are not constructor arguments
+_SETTINGS_ONLY = ("prior_file",)
+
+
+def load_policy(weights, provenance: dict):
+    """Rebuild a trained policy from its ``state_dict`` (``--weights``) and the ``provenance`` of the table
+    ``piezo-lab train`` wrote with it (``tuner`` rl-sac/rl-ppo, ``env``, ``env_kwargs``, ``algo_kwargs``,
+    ``action_map``, ``n_envs``): the same network in a fresh SB3 model, the weights loaded with
+    ``torch.load(weights_only=True)`` (no pickle). Returns ``(predict, action_map)`` with ``predict`` =
+    ``obs -> deterministic env action`` (as :meth:`TrainResult.predictor`), e.g. to export the policy at
+    other breakpoints (``piezo-lab rl-export``).
+    """
+    import torch
+    from stable_baselines3 import PPO, SAC
+
+    tuner = str(provenance.get("tuner", ""))
+    algo = tuner.removeprefix("rl-")
+    if algo not in ALGOS:
+        raise RLError(f"provenance tuner = {tuner!r}: not a table of piezo-lab train (rl-sac or rl-ppo)")
+    env_id = provenance.get("env") or DEFAULT_ENV
+    env_kwargs = dict(provenance.get("env_kwargs") or {})
+    am = {k: v for k, v in (provenance.get("action_map") or {}).items() if k not in _SETTINGS_ONLY and v is not None}
+    amap = None
+    if am:
+        tp = env_kwargs.get("params")
+        if isinstance(tp, str):
+            from piezo_env.params import TwinParams
+
+            tp = TwinParams.load(tp)
+        amap = ActionMap(_env_config(env_id, env_kwargs), params=tp, **am)
+        amap = amap if amap.active else None
+    venv = make_vec_env(env_id, 1, 0, "dummy", env_kwargs)
+    if amap is not None:
+        venv = _ActionMapWrapper(venv, amap)
+    kw = {k: v for k, v in (provenance.get("algo_kwargs") or {}).items() if k == "policy_kwargs"}
+    cls = SAC if algo == "sac" else PPO
+    try:
+        model = cls("MlpPolicy", venv, device="cpu", verbose=0, **kw)
+        state = torch.load(weights, map_location="cpu", weights_only=True)
+        model.policy.load_state_dict(state)
+    except (RuntimeError, KeyError) as e:
+        raise RLError(f"{weights}: these weights do not fit the network the provenance describes ({e})") from None
+    finally:
+        venv.close()
+    return model_predictor(model, amap), amap
+
+
 def _jsonable(v) -> bool:
     import json
 
@@ -579,10 +701,81 @@ def project_to_margin(row, toward, min_margin: float, params=None, iters: int = 
     return at(hi), hi, m(hi)
 
 
+PROJECTIONS = ("nearest", "thesis")
+
+
+def project_nearest(row, min_margin: float, ranges: dict, params=None, max_rounds: int = 4, iters: int = 14,
+                    ki_gamma: Sequence[float] | None = None):
+    """The smallest move of ``row`` (in normalised coordinates of the margin's gains) that reaches the
+    exact margin ``min_margin``: along the gradient of the margin (central differences of
+    ``compute_margins``), the step found by bisection, repeated from the new point if the margin is
+    curved (at most ``max_rounds``). K_A and β1 are kept; each gain stays inside ``ranges``.
+
+    This is a safety layer's projection (the nearest feasible gains; it knows nothing of the
+    tracking error), the first-order solution of min ‖x − x₀‖ s.t. m(x) ≥ min_margin, with x a
+    gain's position in its box scaled to [−1, 1] (``ranges`` = {gain: (lo, hi)}; gains not in
+    ``ranges`` are not moved). With ``ki_gamma=(lo, hi)`` the Ki coordinate is γ = Ki·β_f/(1 − β_f) in
+    [lo, hi], as the policy of ``ActionMap(ki_gamma=...)`` sees it: the move is then the smallest in the
+    agent's own action coordinates.
+
+    :returns: (gains, distance moved in normalised units, margin), or None if no step up to the box's
+        size reaches the constraint (the caller falls back to :func:`project_to_margin`).
+    """
+    from piezo_env.control.gains import Gains
+    from tuners.gaintable import compute_margins
+
+    names = [k for k in MARGIN_GAINS if k in ranges]
+    gam = ki_gamma is not None and "ki" in names
+    rng = {k: (tuple(ki_gamma) if (gam and k == "ki") else tuple(ranges[k])) for k in names}
+    lo = np.array([rng[k][0] for k in names], float)
+    hi = np.array([rng[k][1] for k in names], float)
+    base = row.as_dict()
+    coord = dict(base)
+    if gam:
+        coord["ki"] = base["ki"] * base["beta_f"] / (1.0 - base["beta_f"])
+
+    def gains(x):
+        d = dict(base)
+        d.update({k: float(v) for k, v in zip(names, lo + (np.clip(x, -1.0, 1.0) + 1.0) * 0.5 * (hi - lo))})
+        if gam:                                  # the Ki slot holds γ
+            d["ki"] = d["ki"] * (1.0 - d["beta_f"]) / d["beta_f"]
+        return Gains.from_dict(d)
+
+    def m(x):
+        return compute_margins([gains(x)], params, with_hinf=False)[0][0]
+
+    x0 = 2.0 * (np.array([coord[k] for k in names], float) - lo) / (hi - lo) - 1.0
+    x, h = x0.copy(), 1e-3
+    for _ in range(max_rounds):
+        mx = m(x)
+        if mx >= min_margin:
+            break
+        grad = np.array([(m(x + h * e) - m(x - h * e)) / (2 * h) for e in np.eye(len(names))])
+        if not np.all(np.isfinite(grad)) or np.linalg.norm(grad) == 0:
+            return None
+        d = grad / np.linalg.norm(grad)
+        step = 0.05                       # expand until feasible, then bisect
+        while m(x + step * d) < min_margin:
+            step *= 2.0
+            if step > 4.0:
+                return None
+        a, b = 0.0, step
+        for _ in range(iters):
+            mid = 0.5 * (a + b)
+            if m(x + mid * d) >= min_margin:
+                b = mid
+            else:
+                a = mid
+        x = np.clip(x + b * d, -1.0, 1.0)
+    if m(x) < min_margin:
+        return None
+    return gains(x), float(np.linalg.norm(x - x0)), m(x)
+
+
 def export_table(predict: Callable, breakpoints_hz: Sequence[float] = DEFAULT_BREAKPOINTS, env_id: str = DEFAULT_ENV,
                  env_kwargs: dict | None = None, provenance: dict | None = None, params=None,
                  min_margin: float = 0.0, fallback: Callable[[float], object] | None = None,
-                 stair_hz: float | None = None):
+                 stair_hz: float | None = None, projection: str = "nearest", ki_gamma: Sequence[float] | None = None):
     """The policy's gains at each breakpoint as a ``GainTable``.
 
     Rows that the small-gain test finds nominally unstable (margin 0) cannot be in a gain
@@ -590,9 +783,13 @@ def export_table(predict: Callable, breakpoints_hz: Sequence[float] = DEFAULT_BR
     ``provenance["dropped_unstable_hz"]``. If every row is unstable, :class:`RLError`.
 
     With ``min_margin > 0`` a row whose exact margin is below it is **projected** (before the
-    stability filter) onto the constraint along the segment to ``fallback(f)`` (default: the
-    thesis's Table 7-1 gains at f, margin 0.236; :func:`project_to_margin`) and listed in
-    ``provenance["projected"]`` with its margin before and the fraction t moved.
+    stability filter) onto the constraint and listed in ``provenance["projected"]`` with its
+    margin before: ``projection="nearest"`` (default) takes the smallest move in the env's
+    normalised action coordinates (:func:`project_nearest`, ``distance``), ``"thesis"`` the
+    segment to ``fallback(f)`` (default: the thesis's Table 7-1 gains at f, margin 0.236;
+    :func:`project_to_margin`, the fraction ``t`` moved), which is also the fallback when the
+    nearest step fails. ``ki_gamma``: the policy's γ coordinate of Ki (``ActionMap``), in which the
+    nearest move is measured.
 
     ``stair_hz`` (e.g. 1.0, below the lowest breakpoint): an extra row at that frequency holds the
     gains the policy picks for the thesis stair (stair flag in the observation), as the BO's
@@ -612,17 +809,29 @@ def export_table(predict: Callable, breakpoints_hz: Sequence[float] = DEFAULT_BR
     margins, hinf = compute_margins(rows, params)
     prov.setdefault("tuner", "rl")
     if min_margin > 0:
+        if projection not in PROJECTIONS:
+            raise RLError(f"projection = {projection!r}: one of {PROJECTIONS}")
         if fallback is None:
             fallback = ActionMap.prior_gaintable("thesis").gains_at
+        ranges = _env_config(env_id, env_kwargs).ranges if projection == "nearest" else None
         projected = {}
         for i, f in enumerate(bps):
             if margins[i] < min_margin:
-                g, t, m = project_to_margin(rows[i], fallback(f), min_margin, params)
-                projected[f"{f:g}"] = {"margin_before": round(margins[i], 5), "t": t, "margin_after": round(m, 5)}
+                near = (project_nearest(rows[i], min_margin, ranges, params, ki_gamma=ki_gamma)
+                        if ranges is not None else None)
+                if near is not None:
+                    g, dist, m = near
+                    projected[f"{f:g}"] = {"margin_before": round(margins[i], 5), "method": "nearest",
+                                           "distance": round(dist, 5), "margin_after": round(m, 5)}
+                else:
+                    g, t, m = project_to_margin(rows[i], fallback(f), min_margin, params)
+                    projected[f"{f:g}"] = {"margin_before": round(margins[i], 5), "method": "thesis", "t": t,
+                                           "margin_after": round(m, 5)}
                 rows[i] = g
         if projected:
             margins, hinf = compute_margins(rows, params)
         prov["min_margin"] = min_margin
+        prov["projection"] = projection
         prov["projected"] = projected
     keep = [i for i, m in enumerate(margins) if m > 0]
     prov["dropped_unstable_hz"] = [bps[i] for i in range(len(bps)) if i not in keep]
@@ -653,6 +862,64 @@ def evaluate_gains(gains_at: Callable[[float], object], freqs_hz: Sequence[float
                          "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in ms])),
                          "diverged": any(m["diverged"] for m in ms), "gains": g.as_dict()}
     return out
+
+
+def validation_reward(gains_at: Callable[[float], object], env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None,
+                      n_episodes: int = 400, seed: int = 1000) -> float:
+    """Mean bandit reward of a gain schedule on the env's own reference distribution (the training task).
+
+    Episode i is ``reset(seed=seed + i)`` (reference, amplitude and noise drawn by the env; seeds apart from
+    the training envs' 0..n_envs−1 and from the evaluation's noise seeds 0-2), the action is the gains
+    ``gains_at(f)`` of the drawn frequency (0 for the stair). A score to pick among training seeds
+    without looking at the comparison's references (docs/RL.md).
+    """
+    from piezo_env.control.gains import GainError
+
+    env = make_env(env_id, env_kwargs)
+    cfg = env.unwrapped.cfg
+    rewards = []
+    try:
+        for i in range(int(n_episodes)):
+            _, info = env.reset(seed=int(seed) + i)
+            try:
+                a = cfg.gains_to_action(gains_at(float(info["frequency_hz"])))
+            except GainError as e:
+                raise RLError(f"validation_reward: {e}") from None
+            rewards.append(float(env.step(a)[1]))
+    finally:
+        env.close()
+    return float(np.mean(rewards))
+
+
+#: the shipped BO table's objective settings (tuners/data/bo_table.json provenance): what :func:`bo_objective_score` uses
+BO_OBJECTIVE = {"seeds": [100, 101, 102, 103], "duration_s": 0.5, "warmup_s": 0.1, "alpha": 0.25, "w_sync": 0.1,
+                "paths": "rel"}
+
+
+def bo_objective_score(gains_at: Callable[[float], object], frequencies_hz: Sequence[float] = (30.0, 60.0, 100.0),
+                       stair_hz: float | None = 1.0, params_path: str | None = None) -> dict:
+    """The BO's own tuning objective (``tuners.bo.Objective`` with :data:`BO_OBJECTIVE`: CVaR_0.25 over noise
+    seeds 100-103 of max(std_A/std_A⁰, std_B/std_B⁰) + 0.1·sync/sync⁰, relative to the thesis on the same
+    seeds, 0.5 s sines; the stair on ``references.stair``) for the gains ``gains_at`` gives at the stair
+    (``gains_at(0)``) and at ``frequencies_hz``. Lower is better; 1 + 0.1 = the thesis.
+
+    The score that picks among RL training seeds the way the BO picks among its trials (same objective,
+    frequencies and noise seeds; not the comparison's noise seeds 0-2).
+
+    :returns: ``{"per_frequency": {f: risk}, "mean": mean risk}`` (the stair under key 0.0).
+    """
+    from piezo_env import Simulator
+    from tuners.bo import Objective, TuneConfig, _params
+
+    cfg = TuneConfig(frequencies_hz=[float(f) for f in frequencies_hz], stair_hz=stair_hz, tune_outer=True,
+                     params_path=params_path, **BO_OBJECTIVE).validate()
+    sim = Simulator(_params(params_path))
+    out = {}
+    for f in cfg.breakpoints():
+        obj = Objective(cfg, f, sim=sim)
+        key = 0.0 if cfg.is_stair(f) else float(f)
+        out[key] = float(obj.evaluate(gains_at(key))[0])
+    return {"per_frequency": out, "mean": float(np.mean(list(out.values())))}
 
 
 def save_weights(model, path) -> str:

@@ -15,6 +15,8 @@ from piezo_env.cli import _positive as _pos_float  # the argparse types the othe
 
 from .cli import _pos_int
 
+#: reward weights of the env (piezo_env.envs.core.EnvConfig; docs/ENV.md)
+REWARD_WEIGHTS = ("max", "a", "b", "sync", "effort")
 ENV_ALIASES = {"bandit": "piezo_env/PiezoStageBandit-v0", "v0": "piezo_env/PiezoStage-v0"}
 
 
@@ -61,6 +63,27 @@ def _nonneg_float(text: str) -> float:
     return v
 
 
+def _range_pair(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected LO:HI, two numbers") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise argparse.ArgumentTypeError(f"{text!r}: need finite 0 < LO <= HI")
+    return lo, hi
+
+
+def _reward_weight(text: str) -> tuple[str, float]:
+    name, _, w = text.partition("=")
+    try:
+        v = float(w)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=W, e.g. sync=0.1") from None
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: the weight must be a finite number >= 0")
+    return name.strip(), v
+
+
 def _net_arch(text: str) -> list[int]:
     try:
         out = [int(x) for x in text.split(",") if x.strip()]
@@ -71,14 +94,70 @@ def _net_arch(text: str) -> list[int]:
     return out
 
 
+def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None, history=None, wall_s=None) -> None:
+    """Export the deterministic policy as a gain table (projected onto --min-margin), print it, save the
+    weights (train) and evaluate it beside the thesis (``piezo-lab train`` and ``rl-export``)."""
+    from piezo_env.cli import CliError
+
+    from .rl import RLError, evaluate_gains, export_table, save_weights
+
+    t0 = time.perf_counter()
+    try:
+        table = export_table(predict, a.breakpoints, env_id, env_kwargs, prov, params,
+                             min_margin=a.min_margin, stair_hz=a.stair_hz, projection=a.projection,
+                             ki_gamma=a.ki_gamma)
+    except RLError as e:
+        raise CliError(str(e)) from None
+    path = table.save(a.out)
+    print(f"gain table ({len(table)} rows) written to {path} in {time.perf_counter() - t0:.1f} s; "
+          f"margins {', '.join(f'{m:.3f}' for m in table.margins)}")
+    if table.provenance.get("projected"):
+        print(f"  projected onto margin >= {a.min_margin:g} ({table.provenance['projection']}): "
+              f"{table.provenance['projected']}")
+    if table.provenance.get("dropped_unstable_hz"):
+        print(f"  left out (nominally unstable): {table.provenance['dropped_unstable_hz']} Hz")
+    if model is not None and a.weights:
+        print(f"policy state_dict written to {save_weights(model, a.weights)} (plain tensors; "
+              "an SB3 model zip would be pickle: load only your own)")
+    if not a.no_eval:
+        from baselines.policy import thesis_gains_at
+
+        from .rl import validation_reward
+
+        try:
+            v_rl = validation_reward(table.gains_at, env_id, env_kwargs)
+            v_th = validation_reward(thesis_gains_at, env_id, env_kwargs)
+            print(f"validation: mean bandit reward on the training distribution (400 episodes, seeds 1000-1399; "
+                  f"higher is better): table {v_rl:.4f}, thesis {v_th:.4f}")
+            table.provenance["validation_reward"] = round(v_rl, 5)
+            table.save(a.out)
+        except RLError as e:
+            print(f"validation skipped: {e}")
+
+        rl = evaluate_gains(table.gains_at, a.breakpoints, duration_s=1.0, params=params)
+        th = evaluate_gains(thesis_gains_at, a.breakpoints, duration_s=1.0, params=params)
+        print(f"\n{'f [Hz]':>7s} {'RL std A':>9s} {'RL std B':>9s} {'thesis A':>9s} {'thesis B':>9s}  [nm, seeds 0,1,2, 1 s]")
+        for f in a.breakpoints:
+            r, t = rl[f]["error_std_nm"], th[f]["error_std_nm"]
+            print(f"{f:7g} {r['a']:9.2f} {r['b']:9.2f} {t['a']:9.2f} {t['b']:9.2f}{'  DIVERGED' if rl[f]['diverged'] else ''}")
+        if a.json:
+            from pathlib import Path
+
+            p = Path(a.json)
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_text(json.dumps({"rl": rl, "thesis": th, "train": {"wall_s": wall_s, "history": history,
+                                                                       "provenance": prov}}, indent=2) + "\n")
+            print(f"evaluation written to {p}")
+
+
 def cmd_train(a) -> int:
     from piezo_env.cli import CliError
 
-    from .rl import RLError, evaluate_gains, export_table, save_weights, train
+    from .rl import RLError, train
 
     from piezo_env.envs.core import GAIN_SPECS
 
-    from .rl import default_env_kwargs
+    from .rl import OUTER_RANGES, default_env_kwargs
 
     env_id = ENV_ALIASES[a.env]
     gains = [g.strip() for g in a.action_gains.split(",") if g.strip()]
@@ -91,10 +170,35 @@ def cmd_train(a) -> int:
         if name not in gains:
             raise CliError(f"--gain-range {name}: not in --action-gains {gains}")
         env_kwargs["gain_ranges"][name] = [lo, hi]
+    if a.ki_gamma is not None:
+        if "ki" not in gains or "beta_f" not in gains:
+            raise CliError("--ki-gamma needs ki and beta_f in --action-gains")
+        if not any(spec[0] == "ki" for spec in a.gain_range or []):
+            (g_lo, g_hi), (b_lo, b_hi) = a.ki_gamma, env_kwargs["gain_ranges"].get("beta_f", OUTER_RANGES["beta_f"])
+            env_kwargs["gain_ranges"]["ki"] = [g_lo * (1 - b_hi) / b_hi, g_hi * (1 - b_lo) / b_lo]
+    dist = {}
+    if a.amplitude is not None:
+        dist["amplitude_um"] = list(a.amplitude)
+    if a.stair_prob is not None:
+        dist["stair_prob"] = a.stair_prob
+    if a.frequency_range is not None:
+        dist["freq_hz"] = list(a.frequency_range)
+    if dist:
+        env_kwargs["reference_dist"] = dist
+    if a.reward_weight:
+        bad = [n for n, _ in a.reward_weight if n not in REWARD_WEIGHTS]
+        if bad:
+            raise CliError(f"--reward-weight {bad}: unknown; known: {', '.join(REWARD_WEIGHTS)}")
+        env_kwargs["reward_weights"] = dict(a.reward_weight)
     action_map = {"prior": None if a.prior == "none" else a.prior, "residual_scale": a.residual_scale,
-                  "residual_map": a.residual_map,
+                  "residual_map": a.residual_map, "ki_gamma": a.ki_gamma, "squash": a.squash,
                   "min_margin": a.min_margin, "margin_penalty": a.margin_penalty, "margin_slack": a.margin_slack}
-    policy_kwargs = {"net_arch": a.net_arch} if a.net_arch else None
+    policy_kwargs = {"net_arch": a.net_arch} if a.net_arch else {}
+    if a.log_std_init is not None:
+        if a.algo != "ppo":
+            raise CliError("--log-std-init is a PPO option (SAC's exploration is set by --target-entropy)")
+        policy_kwargs["log_std_init"] = a.log_std_init
+    policy_kwargs = policy_kwargs or None
     if a.params:
         env_kwargs["params"] = a.params
     params = None
@@ -112,13 +216,15 @@ def cmd_train(a) -> int:
     algo_kwargs = {}
     for opt, key in (("learning_rate", "learning_rate"), ("batch_size", "batch_size"),
                      ("gradient_steps", "gradient_steps"), ("learning_starts", "learning_starts"), ("gamma", "gamma"),
-                     ("target_entropy", "target_entropy")):
+                     ("target_entropy", "target_entropy"), ("n_steps", "n_steps"), ("n_epochs", "n_epochs")):
         v = getattr(a, opt)
         if v is not None:
             algo_kwargs[key] = v
     if a.algo == "ppo" and any(k in algo_kwargs for k in ("gradient_steps", "learning_starts", "target_entropy")):
         raise CliError("--gradient-steps, --learning-starts and --target-entropy are SAC options (off-policy); "
                        "PPO has none of them")
+    if a.algo == "sac" and any(k in algo_kwargs for k in ("n_steps", "n_epochs")):
+        raise CliError("--n-steps and --n-epochs are PPO options (rollout length, epochs per rollout)")
     try:
         res = train(a.algo, a.timesteps, a.seed, a.n_envs, a.vec, env_id, env_kwargs, algo_kwargs=algo_kwargs,
                     progress=None if a.quiet else progress, progress_every=a.progress_every,
@@ -132,39 +238,48 @@ def cmd_train(a) -> int:
             "action_map": res.action_map.settings() if res.action_map is not None else None,
             "gradient_steps_total": int(getattr(res.model, "_n_updates", 0)),
             "command": "piezo-lab " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None}
-    t0 = time.perf_counter()
+    _export_and_report(a, res.predictor(), env_id, env_kwargs, prov, params, model=res.model,
+                       history=res.history, wall_s=res.wall_s)
+    return 0
+
+
+def cmd_rl_export(a) -> int:
+    """``piezo-lab rl-export``: a trained policy (state_dict + its table's provenance) as a new gain table."""
+    from pathlib import Path
+
+    from piezo_env.cli import CliError
+
+    from tuners.gaintable import GainTable, GainTableError
+
+    from .rl import RLError, load_policy
+
+    for f in (a.weights, a.like):
+        if not Path(f).is_file():
+            raise CliError(f"{f}: no such file")
     try:
-        table = export_table(res.predictor(), a.breakpoints, env_id, env_kwargs, prov, params,
-                             min_margin=a.min_margin, stair_hz=a.stair_hz)
+        like = GainTable.load(a.like)
+    except (GainTableError, ValueError) as e:
+        raise CliError(f"--like {a.like}: {e}") from None
+    prov = dict(like.provenance)
+    try:
+        predict, amap = load_policy(a.weights, prov)
     except RLError as e:
         raise CliError(str(e)) from None
-    path = table.save(a.out)
-    print(f"gain table ({len(table)} rows) written to {path} in {time.perf_counter() - t0:.1f} s; "
-          f"margins {', '.join(f'{m:.3f}' for m in table.margins)}")
-    if table.provenance.get("projected"):
-        print(f"  projected onto margin >= {a.min_margin:g} (toward the thesis gains): {table.provenance['projected']}")
-    if table.provenance.get("dropped_unstable_hz"):
-        print(f"  left out (nominally unstable): {table.provenance['dropped_unstable_hz']} Hz")
-    if a.weights:
-        print(f"policy state_dict written to {save_weights(res.model, a.weights)} (plain tensors; "
-              "an SB3 model zip would be pickle: load only your own)")
-    if not a.no_eval:
-        from baselines.policy import thesis_gains_at
+    env_id, env_kwargs = prov.get("env"), dict(prov.get("env_kwargs") or {})
+    params = None
+    if env_kwargs.get("params"):
+        from piezo_env.params import TwinParams
 
-        rl = evaluate_gains(table.gains_at, a.breakpoints, duration_s=1.0, params=params)
-        th = evaluate_gains(thesis_gains_at, a.breakpoints, duration_s=1.0, params=params)
-        print(f"\n{'f [Hz]':>7s} {'RL std A':>9s} {'RL std B':>9s} {'thesis A':>9s} {'thesis B':>9s}  [nm, seeds 0,1,2, 1 s]")
-        for f in a.breakpoints:
-            r, t = rl[f]["error_std_nm"], th[f]["error_std_nm"]
-            print(f"{f:7g} {r['a']:9.2f} {r['b']:9.2f} {t['a']:9.2f} {t['b']:9.2f}{'  DIVERGED' if rl[f]['diverged'] else ''}")
-        if a.json:
-            from pathlib import Path
-
-            p = Path(a.json)
-            p.parent.mkdir(parents=True, exist_ok=True)
-            p.write_text(json.dumps({"rl": rl, "thesis": th, "train": {"wall_s": res.wall_s, "history": res.history,
-                                                                       "provenance": prov}}, indent=2) + "\n")
-            print(f"evaluation written to {p}")
+        params = TwinParams.load(env_kwargs["params"])
+    a.ki_gamma = amap.ki_gamma if amap is not None else None
+    if a.min_margin is None:
+        a.min_margin = float(prov.get("min_margin") or 0.0)
+    for k in ("projected", "projection", "dropped_unstable_hz", "stair_row", "min_margin"):
+        prov.pop(k, None)
+    prov["exported_from"] = {"weights": str(a.weights), "like": str(a.like),
+                             "command": "piezo-lab " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["rl-export"] else None}
+    print(f"policy of {a.weights} ({prov.get('tuner')}, {prov.get('timesteps')} steps) loaded", file=sys.stderr)
+    _export_and_report(a, predict, env_id, env_kwargs, prov, params)
     return 0
 
 
@@ -235,12 +350,40 @@ def register(sub) -> None:
                    help="robust-stability constraint [1, certified relative residue 1/||T_I||inf, as the BO's "
                         "--min-margin; thesis gains 0.236, BO 0.2]: > 0 adds the margin penalty to the learner's "
                         "reward and projects exported rows below it toward the thesis gains (default 0: off)")
+    t.add_argument("--projection", choices=("nearest", "thesis"), default="nearest",
+                   help="how an exported row below --min-margin is moved onto it: nearest = the smallest move in the "
+                        "env's normalised action coordinates (along the margin's gradient; default), thesis = along "
+                        "the segment to the thesis's gains at that frequency (the fallback of nearest)")
     t.add_argument("--margin-penalty", type=_nonneg_float, default=5.0,
                    help="reward units subtracted per unit of relative margin shortfall "
                         "max(0, 1 - m/(min_margin + slack)) (default 5; the reward is ~ -1 to -4 per episode)")
     t.add_argument("--margin-slack", type=_unit_float, default=0.01,
                    help="the penalty aims at min_margin + this [1] so that the policy lands above the constraint "
                         "(default 0.01)")
+    t.add_argument("--ki-gamma", type=_range_pair, default=None, metavar="LO:HI",
+                   help="the policy sets the outer integrator as gamma = Ki*beta_f/(1 - beta_f) [V/µm per tick] in "
+                        "LO:HI instead of Ki (the tracking error's narrow valley lies along gamma ~ 0.85, diagonal "
+                        "in Ki and beta_f; docs/RL.md). The ki range is widened to hold the image (unless "
+                        "--gain-range ki= is given). Default: off (the policy sets Ki)")
+    t.add_argument("--squash", action="store_true",
+                   help="the learner acts in Box(-3, 3) and the env gets tanh(a) (PPO: keeps the Gaussian's mean "
+                        "from drifting past the box edges, where SB3 would clip it; default off)")
+    t.add_argument("--n-steps", type=_pos_int, default=None,
+                   help="PPO: steps per env per rollout (default min(256, timesteps/n_envs))")
+    t.add_argument("--n-epochs", type=_pos_int, default=None, help="PPO: epochs per rollout (default SB3's 10)")
+    t.add_argument("--log-std-init", type=float, default=None,
+                   help="PPO: initial log standard deviation of the Gaussian policy (default SB3's 0)")
+    t.add_argument("--amplitude", type=_range_pair, default=None, metavar="LO:HI",
+                   help="training sine amplitudes [µm], uniform in LO:HI (default 0.6:1.8; the tables are "
+                        "evaluated at 1.2, where the BO tunes; 1.2:1.2 trains on that amplitude only)")
+    t.add_argument("--frequency-range", type=_range_pair, default=None, metavar="LO:HI",
+                   help="training sine frequencies [Hz], log-uniform in LO:HI (default 10:200; 30:30 trains at one "
+                        "frequency, e.g. with --breakpoints 30 --stair-prob 0)")
+    t.add_argument("--stair-prob", type=_unit_float, default=None,
+                   help="probability of the thesis stair as an episode's reference (default 0.1)")
+    t.add_argument("--reward-weight", type=_reward_weight, action="append", metavar="NAME=W",
+                   help="change a reward weight (repeatable): max, a, b, sync, effort (defaults 1, 0.25, 0.25, 0.25, "
+                        "0.001; docs/ENV.md). sync=0.1 weighs the sync error as the BO's objective (w_sync 0.1)")
     t.add_argument("--net-arch", type=_net_arch, default=None,
                    help="hidden layer widths of actor and critic, comma-separated (default SB3's 256,256)")
     t.add_argument("--stair-hz", type=_pos_float, default=None,
@@ -259,3 +402,24 @@ def register(sub) -> None:
                    help="print progress every this many steps (default 500)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser(
+        "rl-export", help="export a trained policy (state_dict) as a gain table at other breakpoints",
+        description="Rebuilds the policy that piezo-lab train saved with --weights (the network and action map "
+                    "from the provenance of the table written with it, --like), loads the weights "
+                    "(torch.load weights_only: no pickle) and exports its deterministic gains at --breakpoints, "
+                    "projected onto the robust-margin constraint as train does, then evaluates the table.")
+    e.add_argument("weights", help="the policy's state_dict (piezo-lab train --weights)")
+    e.add_argument("--like", required=True, help="the gain table piezo-lab train wrote with those weights (its provenance)")
+    e.add_argument("--out", required=True, help="gain table JSON to write")
+    e.add_argument("--breakpoints", type=_freqs, default=list(DEFAULT_BREAKPOINTS),
+                   help="breakpoint frequencies [Hz] (default " + ",".join(f"{f:g}" for f in DEFAULT_BREAKPOINTS) + ")")
+    e.add_argument("--stair-hz", type=_pos_float, default=None,
+                   help="add the policy's stair gains as a row at this frequency [Hz] (e.g. 1; default none)")
+    e.add_argument("--min-margin", type=_unit_float, default=None,
+                   help="robust-margin constraint [1] of the exported rows (default: the --like table's)")
+    e.add_argument("--projection", choices=("nearest", "thesis"), default="nearest",
+                   help="how rows below --min-margin are moved onto it (as piezo-lab train; default nearest)")
+    e.add_argument("--json", help="write the evaluation as JSON")
+    e.add_argument("--no-eval", action="store_true", help="skip the evaluation against the thesis table")
+    e.set_defaults(func=cmd_rl_export)
