@@ -76,12 +76,10 @@ def _range_pair(text: str) -> tuple[float, float]:
 def _reward_weight(text: str) -> tuple[str, float]:
     name, _, w = text.partition("=")
     try:
-        v = float(w)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=W, e.g. sync=0.1") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: the weight must be a finite number >= 0")
-    return name.strip(), v
+        return name.strip(), _nonneg_float(w)
+    except argparse.ArgumentTypeError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected NAME=W with W a finite number >= 0, e.g. sync=0.1 "
+                                         f"({e})") from None
 
 
 def _net_arch(text: str) -> list[int]:
