@@ -784,7 +784,7 @@ def export_table(predict: Callable, breakpoints_hz: Sequence[float] = DEFAULT_BR
 
     With ``min_margin > 0`` a row whose exact margin is below it is **projected** (before the
     stability filter) onto the constraint and listed in ``provenance["projected"]`` with its
-    margin before: ``projection="nearest"`` (default) takes the smallest move in the env's
+    margin before: ``projection="nearest"`` (default) takes the smallest move in the policy's
     normalised action coordinates (:func:`project_nearest`, ``distance``), ``"thesis"`` the
     segment to ``fallback(f)`` (default: the thesis's Table 7-1 gains at f, margin 0.236;
     :func:`project_to_margin`, the fraction ``t`` moved), which is also the fallback when the

@@ -347,11 +347,12 @@ def register(sub) -> None:
     t.add_argument("--min-margin", type=_unit_float, default=0.0,
                    help="robust-stability constraint [1, certified relative residue 1/||T_I||inf, as the BO's "
                         "--min-margin; thesis gains 0.236, BO 0.2]: > 0 adds the margin penalty to the learner's "
-                        "reward and projects exported rows below it toward the thesis gains (default 0: off)")
+                        "reward and moves exported rows below it onto it (--projection) (default 0: off)")
     t.add_argument("--projection", choices=("nearest", "thesis"), default="nearest",
                    help="how an exported row below --min-margin is moved onto it: nearest = the smallest move in the "
-                        "env's normalised action coordinates (along the margin's gradient; default), thesis = along "
-                        "the segment to the thesis's gains at that frequency (the fallback of nearest)")
+                        "policy's normalised action coordinates (each gain's box scaled to [-1, 1], Ki as gamma with "
+                        "--ki-gamma; along the margin's gradient; default), thesis = along the segment to the "
+                        "thesis's gains at that frequency (also the fallback of nearest)")
     t.add_argument("--margin-penalty", type=_nonneg_float, default=5.0,
                    help="reward units subtracted per unit of relative margin shortfall "
                         "max(0, 1 - m/(min_margin + slack)) (default 5; the reward is ~ -1 to -4 per episode)")
