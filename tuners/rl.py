@@ -294,6 +294,20 @@ class ActionMap:
                 "squash": self.squash}
 
 
+def _action_map(env_id: str, env_kwargs: dict | None, kwargs: dict | None) -> ActionMap | None:
+    """The :class:`ActionMap` of ``kwargs`` for the env (its twin parameters loaded from
+    ``env_kwargs["params"]`` if that is a path), or None when ``kwargs`` is empty or sets nothing."""
+    if not kwargs:
+        return None
+    tp = (env_kwargs or {}).get("params")
+    if isinstance(tp, str):
+        from piezo_env.params import TwinParams
+
+        tp = TwinParams.load(tp)
+    amap = ActionMap(_env_config(env_id, env_kwargs), params=tp, **dict(kwargs))
+    return amap if amap.active else None
+
+
 def _ActionMapWrapper(venv, amap: ActionMap):
     """``VecEnvWrapper``: the env gets ``amap.env_action(obs, a)``; the learner's reward is lowered by
     ``amap.penalty``. It sits above the VecMonitor, so the logged episode rewards are the env's own."""
@@ -530,15 +544,7 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
     mode = choose_vec(n_envs, env_id) if vec == "auto" else vec
     if not (math.isfinite(reward_scale) and reward_scale > 0):
         raise RLError(f"reward_scale = {reward_scale!r}: a finite number > 0")
-    amap = None
-    if action_map:
-        tp = (env_kwargs or {}).get("params")
-        if isinstance(tp, str):
-            from piezo_env.params import TwinParams
-
-            tp = TwinParams.load(tp)
-        amap = ActionMap(_env_config(env_id, env_kwargs), params=tp, **dict(action_map))
-        amap = amap if amap.active else None
+    amap = _action_map(env_id, env_kwargs, action_map)
     venv = make_vec_env(env_id, n_envs, seed, mode, env_kwargs)
     if amap is not None:
         venv = _ActionMapWrapper(venv, amap)
@@ -593,15 +599,7 @@ def load_policy(weights, provenance: dict):
     env_id = provenance.get("env") or DEFAULT_ENV
     env_kwargs = dict(provenance.get("env_kwargs") or {})
     am = {k: v for k, v in (provenance.get("action_map") or {}).items() if k not in _SETTINGS_ONLY and v is not None}
-    amap = None
-    if am:
-        tp = env_kwargs.get("params")
-        if isinstance(tp, str):
-            from piezo_env.params import TwinParams
-
-            tp = TwinParams.load(tp)
-        amap = ActionMap(_env_config(env_id, env_kwargs), params=tp, **am)
-        amap = amap if amap.active else None
+    amap = _action_map(env_id, env_kwargs, am)
     venv = make_vec_env(env_id, 1, 0, "dummy", env_kwargs)
     if amap is not None:
         venv = _ActionMapWrapper(venv, amap)

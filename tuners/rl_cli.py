@@ -106,8 +106,21 @@ def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None,
                              ki_gamma=a.ki_gamma)
     except RLError as e:
         raise CliError(str(e)) from None
+    export_s = time.perf_counter() - t0
+    validation = None
+    if not a.no_eval:
+        from baselines.policy import thesis_gains_at
+
+        from .rl import validation_reward
+
+        try:
+            validation = (validation_reward(table.gains_at, env_id, env_kwargs),
+                          validation_reward(thesis_gains_at, env_id, env_kwargs))
+            table.provenance["validation_reward"] = round(validation[0], 5)
+        except RLError as e:
+            print(f"validation skipped: {e}")
     path = table.save(a.out)
-    print(f"gain table ({len(table)} rows) written to {path} in {time.perf_counter() - t0:.1f} s; "
+    print(f"gain table ({len(table)} rows) written to {path} (export {export_s:.1f} s); "
           f"margins {', '.join(f'{m:.3f}' for m in table.margins)}")
     if table.provenance.get("projected"):
         print(f"  projected onto margin >= {a.min_margin:g} ({table.provenance['projection']}): "
@@ -120,17 +133,9 @@ def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None,
     if not a.no_eval:
         from baselines.policy import thesis_gains_at
 
-        from .rl import validation_reward
-
-        try:
-            v_rl = validation_reward(table.gains_at, env_id, env_kwargs)
-            v_th = validation_reward(thesis_gains_at, env_id, env_kwargs)
+        if validation is not None:
             print(f"validation: mean bandit reward on the training distribution (400 episodes, seeds 1000-1399; "
-                  f"higher is better): table {v_rl:.4f}, thesis {v_th:.4f}")
-            table.provenance["validation_reward"] = round(v_rl, 5)
-            table.save(a.out)
-        except RLError as e:
-            print(f"validation skipped: {e}")
+                  f"higher is better): table {validation[0]:.4f}, thesis {validation[1]:.4f}")
 
         rl = evaluate_gains(table.gains_at, a.breakpoints, duration_s=1.0, params=params)
         th = evaluate_gains(thesis_gains_at, a.breakpoints, duration_s=1.0, params=params)
@@ -281,8 +286,27 @@ def cmd_rl_export(a) -> int:
     return 0
 
 
+def _add_export_options(t) -> None:
+    """The options of the table export that ``train`` and ``rl-export`` share."""
+    from .rl import DEFAULT_BREAKPOINTS
+
+    t.add_argument("--stair-hz", type=_pos_float, default=None,
+                   help="add a row at this frequency [Hz] (below the lowest breakpoint, e.g. 1) holding the policy's "
+                        "gains for the thesis stair, as the BO's --stair-hz; compare runs the stair with the lowest "
+                        "row (default: no stair row)")
+    t.add_argument("--breakpoints", type=_freqs, default=list(DEFAULT_BREAKPOINTS),
+                   help="breakpoint frequencies of the exported table [Hz] (default "
+                        + ",".join(f"{f:g}" for f in DEFAULT_BREAKPOINTS) + ")")
+    t.add_argument("--projection", choices=("nearest", "thesis"), default="nearest",
+                   help="how an exported row below --min-margin is moved onto it: nearest = the smallest move in the "
+                        "policy's normalised action coordinates (each gain's box scaled to [-1, 1], Ki as gamma with "
+                        "--ki-gamma; along the margin's gradient; default), thesis = along the segment to the "
+                        "thesis's gains at that frequency (also the fallback of nearest)")
+    t.add_argument("--no-eval", action="store_true", help="skip the evaluation against the thesis table")
+
+
 def register(sub) -> None:
-    from .rl import DEFAULT_ACTION_GAINS, DEFAULT_BREAKPOINTS, DEFAULT_N_ENVS
+    from .rl import DEFAULT_ACTION_GAINS, DEFAULT_N_ENVS
 
     t = sub.add_parser(
         "train", help="reinforcement learning (SB3 SAC/PPO) of the gains -> gain table + state_dict",
@@ -348,11 +372,6 @@ def register(sub) -> None:
                    help="robust-stability constraint [1, certified relative residue 1/||T_I||inf, as the BO's "
                         "--min-margin; thesis gains 0.236, BO 0.2]: > 0 adds the margin penalty to the learner's "
                         "reward and moves exported rows below it onto it (--projection) (default 0: off)")
-    t.add_argument("--projection", choices=("nearest", "thesis"), default="nearest",
-                   help="how an exported row below --min-margin is moved onto it: nearest = the smallest move in the "
-                        "policy's normalised action coordinates (each gain's box scaled to [-1, 1], Ki as gamma with "
-                        "--ki-gamma; along the margin's gradient; default), thesis = along the segment to the "
-                        "thesis's gains at that frequency (also the fallback of nearest)")
     t.add_argument("--margin-penalty", type=_nonneg_float, default=5.0,
                    help="reward units subtracted per unit of relative margin shortfall "
                         "max(0, 1 - m/(min_margin + slack)) (default 5; the reward is ~ -1 to -4 per episode)")
@@ -385,18 +404,11 @@ def register(sub) -> None:
                         "0.001; docs/ENV.md). sync=0.1 weighs the sync error as the BO's objective (w_sync 0.1)")
     t.add_argument("--net-arch", type=_net_arch, default=None,
                    help="hidden layer widths of actor and critic, comma-separated (default SB3's 256,256)")
-    t.add_argument("--stair-hz", type=_pos_float, default=None,
-                   help="add a row at this frequency [Hz] (below the lowest breakpoint, e.g. 1) holding the policy's "
-                        "gains for the thesis stair, as the BO's --stair-hz; compare runs the stair with the lowest "
-                        "row (default: no stair row)")
-    t.add_argument("--breakpoints", type=_freqs, default=list(DEFAULT_BREAKPOINTS),
-                   help="breakpoint frequencies of the exported table [Hz] (default "
-                        + ",".join(f"{f:g}" for f in DEFAULT_BREAKPOINTS) + ")")
     t.add_argument("--params", help="twin parameter file (.toml/.json; default: the embedded twin)")
     t.add_argument("--out", default="out/rl_table.json", help="gain table JSON to write (default out/rl_table.json)")
     t.add_argument("--weights", help="write the policy's state_dict here (torch.save, e.g. policy.pt)")
     t.add_argument("--json", help="write the evaluation and the training history as JSON")
-    t.add_argument("--no-eval", action="store_true", help="skip the evaluation against the thesis table")
+    _add_export_options(t)
     t.add_argument("--progress-every", type=_pos_int, default=500,
                    help="print progress every this many steps (default 500)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -411,14 +423,8 @@ def register(sub) -> None:
     e.add_argument("weights", help="the policy's state_dict (piezo-lab train --weights)")
     e.add_argument("--like", required=True, help="the gain table piezo-lab train wrote with those weights (its provenance)")
     e.add_argument("--out", required=True, help="gain table JSON to write")
-    e.add_argument("--breakpoints", type=_freqs, default=list(DEFAULT_BREAKPOINTS),
-                   help="breakpoint frequencies [Hz] (default " + ",".join(f"{f:g}" for f in DEFAULT_BREAKPOINTS) + ")")
-    e.add_argument("--stair-hz", type=_pos_float, default=None,
-                   help="add the policy's stair gains as a row at this frequency [Hz] (e.g. 1; default none)")
     e.add_argument("--min-margin", type=_unit_float, default=None,
                    help="robust-margin constraint [1] of the exported rows (default: the --like table's)")
-    e.add_argument("--projection", choices=("nearest", "thesis"), default="nearest",
-                   help="how rows below --min-margin are moved onto it (as piezo-lab train; default nearest)")
     e.add_argument("--json", help="write the evaluation as JSON")
-    e.add_argument("--no-eval", action="store_true", help="skip the evaluation against the thesis table")
+    _add_export_options(e)
     e.set_defaults(func=cmd_rl_export)
