@@ -230,6 +230,51 @@ def test_two_workers_postgres(tmp_path):
     assert table.margins[0] >= cfg.min_margin
 
 
+# ---------------------------------------------------------------- a waiting trial is popped once
+# Optuna pops an enqueued trial by reading its state and then writing WAITING -> RUNNING; on
+# SQLite that is atomic only because make_storage opens every transaction with BEGIN IMMEDIATE
+# (SQLite ignores SELECT ... FOR UPDATE). Without it two workers popped the same trial: one
+# ran it twice or crashed with "Trial#N has already finished" (CI, test_two_workers_sqlite).
+POP_WORKER = textwrap.dedent("""
+    import sys, json
+    from tuners import bo
+    import optuna
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    url, name, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    study = optuna.load_study(study_name=name, storage=bo.make_storage(url, None))
+    seen = []
+    def obj(trial):
+        seen.append(trial.number)
+        return trial.suggest_float("x", 0, 1000)
+    study.optimize(obj, n_trials=n)
+    print(json.dumps(seen), flush=True)
+""")
+
+
+def test_sqlite_enqueued_trial_is_popped_once(tmp_path):
+    script = tmp_path / "pop.py"
+    script.write_text(POP_WORKER)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    n_enqueued, per_worker = 60, 30
+    for rnd in range(3):                  # the unguarded race showed up in 3 of 5 such rounds
+        url = f"sqlite:///{tmp_path}/pop{rnd}.db"
+        study = optuna.create_study(storage=bo.make_storage(url, None), study_name="pop")
+        for i in range(n_enqueued):
+            study.enqueue_trial({"x": float(i)})
+        procs = [subprocess.Popen([sys.executable, str(script), url, "pop", str(per_worker)], cwd=ROOT, env=env,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+        seen = []
+        for p in procs:
+            out, err = p.communicate(timeout=300)
+            assert p.returncode == 0, err[-2000:]
+            seen += json.loads(out.splitlines()[-1])
+        assert sorted(seen) == list(range(n_enqueued))           # each enqueued trial ran once, by one worker
+        trials = study.get_trials()
+        assert len(trials) == n_enqueued
+        assert all(t.state == TrialState.COMPLETE for t in trials)
+        assert sorted(t.params["x"] for t in trials) == [float(i) for i in range(n_enqueued)]
+
+
 # ---------------------------------------------------------------- a killed worker, restarted, resumes
 SLOW_WORKER = textwrap.dedent("""
     import sys, time

@@ -35,6 +35,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -416,16 +417,18 @@ def make_storage(url: str, heartbeat_s: int | None = 10):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         try:
+            file_db = url.startswith("sqlite:///") and ":memory:" not in url
+            cls = _sqlite_storage_class() if file_db else optuna.storages.RDBStorage
             for attempt in range(6):
                 try:
-                    st = optuna.storages.RDBStorage(url, engine_kwargs=kw, **hb)
+                    st = cls(url, engine_kwargs=kw, **hb)
                     break
                 except Exception as e:  # two processes creating the tables at once: one loses the race
                     race = any(k in type(e).__name__ + str(e) for k in ("IntegrityError", "already exists", "locked"))
                     if not race or attempt == 5:
                         raise
                     time.sleep(0.5 * (attempt + 1))
-            if url.startswith("sqlite:///") and ":memory:" not in url:
+            if file_db:
                 _sqlite_wal(st)
             return st
         except ImportError as e:
@@ -439,7 +442,8 @@ def make_storage(url: str, heartbeat_s: int | None = 10):
 def _sqlite_wal(storage) -> None:
     """WAL journal + synchronous=NORMAL on every connection: ~3x fewer ms per trial than the
     default rollback journal with a full fsync per commit (measured 290 -> 105 ms/trial here);
-    a crash can lose the last commits but not corrupt the file."""
+    a crash can lose the last commits but not corrupt the file. Plus ``BEGIN IMMEDIATE`` for the
+    transactions that :class:`_SQLiteStorage` marks."""
     from sqlalchemy import event
 
     @event.listens_for(storage.engine, "connect")
@@ -449,7 +453,42 @@ def _sqlite_wal(storage) -> None:
         cur.execute("PRAGMA synchronous=NORMAL")
         cur.close()
 
-    storage.engine.dispose()     # connections opened before the listener get replaced
+    @event.listens_for(storage.engine, "begin")
+    def _begin(conn):
+        if getattr(_IMMEDIATE, "on", False):
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+    storage.engine.dispose()     # connections opened before the listeners get replaced
+
+
+#: per thread (Optuna's heartbeat runs in its own): the next transaction begins IMMEDIATE
+_IMMEDIATE = threading.local()
+
+
+def _sqlite_storage_class():
+    """RDBStorage whose trial state changes are atomic on SQLite.
+
+    Optuna pops a waiting (enqueued or re-queued) trial with ``set_trial_state_values(RUNNING)``:
+    a read of the state, then a write ``WAITING -> RUNNING``, made atomic by
+    ``SELECT ... FOR UPDATE``. SQLite ignores FOR UPDATE and Python's sqlite3 runs the read
+    outside any transaction, so two workers could both pop the same trial: both ran it and the
+    second crashed with "Trial#N has already finished" (CI, test_two_workers_sqlite; reproduced
+    as 2 crashes and 1 double run in 5 rounds of two workers over 40 enqueued trials). Here that
+    one transaction begins with ``BEGIN IMMEDIATE`` (the write lock first, the other worker
+    waits up to the 60 s timeout). Only that one: the same for every transaction halved the
+    throughput of a two-worker demo tune (54 s against 30 s).
+    """
+    import optuna
+
+    class _SQLiteStorage(optuna.storages.RDBStorage):
+        def set_trial_state_values(self, trial_id, state, values=None):
+            _IMMEDIATE.on = True
+            try:
+                return super().set_trial_state_values(trial_id, state, values)
+            finally:
+                _IMMEDIATE.on = False
+
+    return _SQLiteStorage
 
 
 def redact(url: str) -> str:
