@@ -22,6 +22,10 @@ recommends):
   through :meth:`Simulator.run` (NumPy allocations; the kernel itself allocates nothing
   per tick).
 * ``realtime_factor`` — closed-loop ticks/s ÷ the 5 kHz loop rate.
+* ``small_gain_ms`` — one robust-stability check of the same gains,
+  :func:`piezo_env.stability.small_gain` with ``with_margins=False`` (what every BO trial
+  calls as its constraint), and ``small_gain_vs_episode``: that time ÷ one episode through the
+  kernel (so the check's share of a trial can be read off).
 
 Targets: ``closed_loop_ticks_per_s ≥ 2e7`` and ``speedup ≥ 200``. ``quick=True`` runs
 shorter episodes (a smoke test; numbers less precise): 1 s episodes, 500 reference ticks,
@@ -135,6 +139,7 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, r
     from .loop.reference import reference_run
     from .metrics import summarize
     from .simulator import Simulator
+    from .stability import small_gain
 
     episode_s = 1.0 if quick else 10.0
     n_ref = 500 if quick else 2000
@@ -165,6 +170,7 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, r
     no_table = np.zeros((1, 1))
     preisach_run(u_walk[:100], KIND_POLY, coeffs, no_table, sim.u_lo, sim.u_hi, 1.0)
     reference_run(sim, short, gains, seed=0, n_ticks=50)
+    small_gain(gains, sim.params, with_margins=False)
     warmup_s = time.perf_counter() - t0
     stale = numba_cache_stale_sources()
 
@@ -212,6 +218,14 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, r
 
     batch_rate = n_batch * nt / _best_of(batch_once, repeat)
 
+    # ---- the robust-stability constraint of a BO trial ----
+    def small_gain_once():
+        t = time.perf_counter()
+        small_gain(gains, sim.params, with_margins=False)
+        return time.perf_counter() - t
+
+    small_gain_s = _best_of(small_gain_once, repeat)
+
     # ---- memory of one recorded episode ----
     tracemalloc.start()
     tracemalloc.reset_peak()
@@ -230,6 +244,8 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, r
         "batch64_ticks_per_s": batch_rate,          # quick: 8 stages × 1 s (see setup)
         "peak_memory_mb_10s_episode": peak / 1e6,   # quick: a 1 s episode (see setup)
         "realtime_factor": closed / fs_hz,
+        "small_gain_ms": small_gain_s * 1e3,
+        "small_gain_vs_episode": small_gain_s / (nt / closed),
         "targets": dict(TARGETS),
         "pass": {"closed_loop_ticks_per_s": bool(closed >= TARGETS["closed_loop_ticks_per_s"]),
                  "speedup": bool(speedup >= TARGETS["speedup"])},
@@ -265,6 +281,8 @@ def _print_table(out: dict, n_batch: int, quick: bool) -> None:
         (f"batch of {n_batch} stages", f"{out['batch64_ticks_per_s']:.3e} ticks/s", "stage-ticks, Simulator.run_batch"),
         (f"peak memory, {s['episode_s']:g} s recorded", f"{out['peak_memory_mb_10s_episode']:.1f} MB", "tracemalloc"),
         ("real-time factor", f"{out['realtime_factor']:.0f} x", "vs the 5 kHz loop"),
+        ("robust-stability check", f"{out['small_gain_ms']:.2f} ms/call",
+         f"small_gain(with_margins=False), = {out['small_gain_vs_episode']:.2f} x one {s['episode_s']:g} s episode"),
     ]
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)

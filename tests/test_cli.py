@@ -1,6 +1,7 @@
 """The console entry point: subcommands, recordings, JSON, and clean errors."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -76,3 +77,18 @@ def test_simulate_identify_simulate_round_trip(tmp_path, capsys):
     assert p["hysteresis.coeffs"][0] == pytest.approx(truth["hysteresis.coeffs"][0], abs=0.02)
     assert main(["identify"]) == 2
     assert "at least one" in capsys.readouterr().err
+
+
+def test_bench_quick_reports_every_figure(tmp_path, capsys):
+    """A smoke run of `piezo-lab bench --quick`: every figure is measured and written (speed
+    itself is not asserted here: these machines are shared; the figures are in README)."""
+    assert main(["bench", "--quick", "--repeat", "1", "--no-fail", "--json", str(tmp_path / "b.json")]) == 0
+    out = json.loads((tmp_path / "b.json").read_text())
+    for key in ("closed_loop_ticks_per_s", "simulator_run_ticks_per_s", "reference_ticks_per_s", "speedup",
+                "preisach_samples_per_s", "batch64_ticks_per_s", "peak_memory_mb_10s_episode", "small_gain_ms",
+                "small_gain_vs_episode"):
+        assert math.isfinite(out[key]) and out[key] > 0, key
+    assert out["speedup"] == pytest.approx(out["closed_loop_ticks_per_s"] / out["reference_ticks_per_s"])
+    for key, target in out["targets"].items():
+        assert out["pass"][key] == (out[key] >= target)
+    assert "robust-stability check" in capsys.readouterr().out

@@ -86,7 +86,19 @@ def test_thesis_rows_exact():
 
 # ---------------------------------------------------------------- files
 def test_shipped_thesis_file_equals_from_thesis():
-    assert GainTable.load(THESIS_FILE) == GainTable.from_thesis()
+    """The shipped file is from_thesis(): gains, units and provenance exactly; the margins
+    to 1e-12: the file stores those computed when it was written, from_thesis() computes them
+    again (an SVD over a frequency grid), and LAPACK's last bit depends on the CPU kernel
+    OpenBLAS picks (the file holds 0.23615682644231317, another machine computes ...132)."""
+    shipped, built = GainTable.load(THESIS_FILE).to_dict(), GainTable.from_thesis().to_dict()
+    m_shipped, m_built = shipped.pop("margins"), built.pop("margins")
+    assert shipped == built
+    assert m_shipped.keys() == m_built.keys()
+    for k in m_shipped:
+        if k in ("values", "hinf"):
+            assert m_shipped[k] == pytest.approx(m_built[k], rel=1e-12, abs=0), k
+        else:
+            assert m_shipped[k] == m_built[k], k
 
 
 def test_round_trip(tmp_path):

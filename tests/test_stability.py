@@ -3,7 +3,6 @@ linearization, the nominal verdict agrees with time-domain runs, ‖M‖∞ and 
 with closed forms, and bad input fails with a named error."""
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -238,14 +237,3 @@ def test_bad_arguments_raise_stability_error(kwargs, match):
     with pytest.raises(st.StabilityError, match=match):
         st.small_gain(THESIS, **kwargs)
 
-
-def test_small_gain_is_cheap():
-    st.small_gain(THESIS)
-    best = min(_timed(lambda: st.small_gain(THESIS)) for _ in range(5))
-    assert best < 0.05
-
-
-def _timed(fn):
-    t = time.perf_counter()
-    fn()
-    return time.perf_counter() - t

@@ -292,33 +292,43 @@ SLOW_WORKER = textwrap.dedent("""
 """)
 
 
+def _kill_mid_trial(url, script, env, storage):
+    """Start the slow worker, SIGKILL it while a trial runs; return that (now stale) trial.
+
+    The trial RUNNING after the kill is the stale one (the one seen running just before may have
+    finished in between); a kill that landed between two trials is retried.
+    """
+    for _ in range(3):
+        p = subprocess.Popen([sys.executable, str(script), url, "s", "6"], cwd=ROOT, env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.time() + 120
+        seen_running = False
+        while time.time() < deadline and not seen_running:
+            time.sleep(0.1)
+            try:
+                ts = optuna.load_study(study_name="s", storage=storage).get_trials(deepcopy=False)
+            except KeyError:
+                continue
+            seen_running = sum(t.state == TrialState.COMPLETE for t in ts) >= 2 and \
+                any(t.state == TrialState.RUNNING for t in ts)
+        assert seen_running, "worker did not reach a running trial"
+        os.kill(p.pid, signal.SIGKILL)                         # killed mid-trial
+        p.communicate()
+        ts = optuna.load_study(study_name="s", storage=storage).get_trials()
+        stale = [t for t in ts if t.state == TrialState.RUNNING]
+        assert len(stale) <= 1
+        if stale:
+            return stale[0]
+    raise AssertionError("three kills in a row landed between trials")
+
+
 def test_killed_worker_resumes(tmp_path):
     url = f"sqlite:///{tmp_path}/kill.db"
     script = tmp_path / "slow.py"
     script.write_text(SLOW_WORKER)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen([sys.executable, str(script), url, "s", "6"], cwd=ROOT, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     storage = bo.make_storage(url, None)
-    deadline = time.time() + 120
-    running = None
-    while time.time() < deadline:
-        time.sleep(0.1)
-        try:
-            st = optuna.load_study(study_name="s", storage=storage)
-        except KeyError:
-            continue
-        ts = st.get_trials(deepcopy=False)
-        done = [t for t in ts if t.state == TrialState.COMPLETE]
-        run = [t for t in ts if t.state == TrialState.RUNNING]
-        if len(done) >= 2 and run:
-            running = run[0]
-            break
-    assert running is not None, "worker did not reach a running trial"
-    os.kill(p.pid, signal.SIGKILL)                             # killed mid-trial
-    p.communicate()
-    st = optuna.load_study(study_name="s", storage=storage)
-    assert st.get_trials()[running.number].state == TrialState.RUNNING   # stale, nobody finishes it
+    running = _kill_mid_trial(url, script, env, storage)      # RUNNING, and nobody will finish it
     time.sleep(2.5)                                            # beyond the grace period (2 heartbeats)
     r = subprocess.run([sys.executable, str(script), url, "s", "6"], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=120)
