@@ -13,10 +13,10 @@ import time
 
 #: presets of ``tune``: defaults that explicit options override
 PRESETS = {
-    "demo": {"frequencies": [30.0, 60.0, 100.0], "trials": 200, "sampler": "cmaes", "tune_outer": True,
+    "demo": {"frequencies": [30.0, 60.0, 100.0], "trials": 600, "sampler": "cmaes", "tune_outer": True,
              "paths": "rel", "w_sync": 0.1, "stair_hz": 1.0,
-             "help": "30, 60, 100 Hz (+ a 1 Hz stair row) x 200 trials, cmaes, --tune-outer, --paths rel, "
-                     "--w-sync 0.1, --stair-hz 1 (a few minutes here)"},
+             "help": "30, 60, 100 Hz (+ a 1 Hz stair row) x 600 trials, cmaes, --tune-outer, --paths rel, "
+                     "--w-sync 0.1, --stair-hz 1 (about 3 min here with one worker)"},
     "full": {"frequencies": [float(f) for f in range(10, 201, 10)], "trials": 400, "sampler": "cmaes",
              "tune_outer": True, "paths": "rel", "w_sync": 0.1, "stair_hz": 1.0,
              "help": "10, 20, ..., 200 Hz x 400 trials, otherwise as demo"},
