@@ -29,6 +29,7 @@ name (``load_if_exists=True``); each stops when the study has ``n_trials`` finis
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -465,6 +466,7 @@ def _sqlite_wal(storage) -> None:
 _IMMEDIATE = threading.local()
 
 
+@functools.cache
 def _sqlite_storage_class():
     """RDBStorage whose trial state changes are atomic on SQLite.
 
@@ -476,7 +478,8 @@ def _sqlite_storage_class():
     as 2 crashes and 1 double run in 5 rounds of two workers over 40 enqueued trials). Here that
     one transaction begins with ``BEGIN IMMEDIATE`` (the write lock first, the other worker
     waits up to the 60 s timeout). Only that one: the same for every transaction halved the
-    throughput of a two-worker demo tune (54 s against 30 s).
+    throughput of a two-worker demo tune (54 s against 30 s). Built once (optuna is imported
+    lazily).
     """
     import optuna
 
