@@ -232,9 +232,10 @@ def test_two_workers_postgres(tmp_path):
 
 # ---------------------------------------------------------------- a waiting trial is popped once
 # Optuna pops an enqueued trial by reading its state and then writing WAITING -> RUNNING; on
-# SQLite that is atomic only because make_storage opens every transaction with BEGIN IMMEDIATE
-# (SQLite ignores SELECT ... FOR UPDATE). Without it two workers popped the same trial: one
-# ran it twice or crashed with "Trial#N has already finished" (CI, test_two_workers_sqlite).
+# SQLite that is atomic only because make_storage's storage opens that state-change transaction
+# with BEGIN IMMEDIATE (bo._sqlite_storage_class; SQLite ignores SELECT ... FOR UPDATE). Without
+# it two workers popped the same trial: one ran it twice or crashed with "Trial#N has already
+# finished" (CI, test_two_workers_sqlite).
 POP_WORKER = textwrap.dedent("""
     import sys, json
     from tuners import bo
@@ -256,7 +257,7 @@ def test_sqlite_enqueued_trial_is_popped_once(tmp_path):
     script.write_text(POP_WORKER)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     n_enqueued, per_worker = 60, 30
-    for rnd in range(3):                  # the unguarded race showed up in 3 of 5 such rounds
+    for rnd in range(3):                  # unguarded, this test failed 3 of 3 runs
         url = f"sqlite:///{tmp_path}/pop{rnd}.db"
         study = optuna.create_study(storage=bo.make_storage(url, None), study_name="pop")
         for i in range(n_enqueued):
