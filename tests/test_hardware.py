@@ -582,11 +582,15 @@ def test_emulator_server_watchdog_ramps_a_silent_client_to_zero():
     b = EmulatorBackend(seed=0, mode="hold", watchdog_periods=50)
     try:
         b.reset()
-        for _ in range(750):
-            y_driven = b.exchange(2.0, 2.0)[0]
+        ys = [b.exchange(2.0, 2.0)[0] for _ in range(750)]
+        # the largest of the last samples: a client starved for a moment on a loaded machine lets
+        # the server's watchdog ramp for a few ticks, and the next command ends that ramp
+        y_driven = max(ys[-100:])
         t_end = time.monotonic() + 0.3
-        while time.monotonic() < t_end:  # read samples, send nothing
-            m = b._recv(1.0)
+        n_read = 0
+        while time.monotonic() < t_end or n_read < 500:  # read samples, send nothing (>= 100 ms of clock)
+            m = b._recv(10.0)
+            n_read += 1
         assert y_driven > 1.0 and abs(m[2]) < 0.2 * y_driven
     finally:
         b.close()
@@ -635,7 +639,8 @@ def test_sigkill_leaves_every_completed_chunk(tmp_path):
     assert rec.n >= 1500 and rec.n % 500 == 0  # whole chunks only
     assert np.all(np.isfinite(rec["y0"])) and rec.meta["backend_backend"] == "emulator"
     assert np.allclose(np.diff(rec["t"]), 2e-4)
-    for _ in range(100):  # the emulator process ends when its client dies
+    t_end = time.monotonic() + 60
+    while time.monotonic() < t_end:  # the emulator process ends when its client dies
         try:
             os.kill(server, 0)
         except ProcessLookupError:

@@ -263,7 +263,7 @@ def test_sigkill_leaves_a_readable_part_file(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     flushed = 0
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + 300  # left as soon as 2000 rows are flushed; long for a loaded machine
     try:
         while flushed < 2000 and time.monotonic() < deadline:
             line = proc.stdout.readline()

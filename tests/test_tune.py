@@ -277,50 +277,44 @@ def test_sqlite_enqueued_trial_is_popped_once(tmp_path):
 
 
 # ---------------------------------------------------------------- a killed worker, restarted, resumes
+# The kill is placed by the worker itself, not by polling the study: in trial BLOCK_AT the
+# worker writes the trial's parameters, prints IN-TRIAL and then waits until it is killed. A
+# polled kill depended on timing and failed on a loaded machine: the trial was seen RUNNING
+# before its parameters were written, and the retried copy sampled new ones
+# ({'x': 0.417} != {}).
 SLOW_WORKER = textwrap.dedent("""
     import sys, time
     from tuners import bo
     url, name, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    block_at = int(sys.argv[4]) if len(sys.argv) > 4 else -1
     import optuna
     storage = bo.make_storage(url, heartbeat_s=1)
     study = optuna.create_study(storage=storage, study_name=name, load_if_exists=True,
                                 sampler=optuna.samplers.RandomSampler(seed=1))
     def obj(trial):
-        x = trial.suggest_float("x", 0, 1)
-        time.sleep(0.4)
+        x = trial.suggest_float("x", 0, 1)          # the parameter is in the storage from here on
+        if trial.number == block_at:
+            print("IN-TRIAL", trial.number, flush=True)
+            while True:                              # until SIGKILL
+                time.sleep(1)
         return x
     print(bo.optimize_until(study, obj, n), flush=True)
 """)
 
 
-def _kill_mid_trial(url, script, env, storage):
-    """Start the slow worker, SIGKILL it while a trial runs; return that (now stale) trial.
-
-    The trial RUNNING after the kill is the stale one (the one seen running just before may have
-    finished in between); a kill that landed between two trials is retried.
-    """
-    for _ in range(3):
-        p = subprocess.Popen([sys.executable, str(script), url, "s", "6"], cwd=ROOT, env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.time() + 120
-        seen_running = False
-        while time.time() < deadline and not seen_running:
-            time.sleep(0.1)
-            try:
-                ts = optuna.load_study(study_name="s", storage=storage).get_trials(deepcopy=False)
-            except KeyError:
-                continue
-            seen_running = sum(t.state == TrialState.COMPLETE for t in ts) >= 2 and \
-                any(t.state == TrialState.RUNNING for t in ts)
-        assert seen_running, "worker did not reach a running trial"
-        os.kill(p.pid, signal.SIGKILL)                         # killed mid-trial
-        p.communicate()
-        ts = optuna.load_study(study_name="s", storage=storage).get_trials()
-        stale = [t for t in ts if t.state == TrialState.RUNNING]
-        assert len(stale) <= 1
-        if stale:
-            return stale[0]
-    raise AssertionError("three kills in a row landed between trials")
+def _kill_mid_trial(url, script, env, storage, block_at=2):
+    """Start the worker, SIGKILL it inside trial ``block_at`` (parameters written); return that trial."""
+    p = subprocess.Popen([sys.executable, str(script), url, "s", "6", str(block_at)], cwd=ROOT, env=env,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = p.stdout.readline()                                 # blocks until the worker is inside the trial
+    assert line.split() == ["IN-TRIAL", str(block_at)], (line, p.stderr.read()[-2000:] if p.poll() else "")
+    os.kill(p.pid, signal.SIGKILL)                             # killed mid-trial
+    p.communicate()
+    ts = optuna.load_study(study_name="s", storage=storage).get_trials()
+    running = [t for t in ts if t.state == TrialState.RUNNING]
+    assert [t.number for t in running] == [block_at]
+    assert sum(t.state == TrialState.COMPLETE for t in ts) == block_at
+    return running[0]
 
 
 def test_killed_worker_resumes(tmp_path):
@@ -330,9 +324,19 @@ def test_killed_worker_resumes(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     storage = bo.make_storage(url, None)
     running = _kill_mid_trial(url, script, env, storage)      # RUNNING, and nobody will finish it
-    time.sleep(2.5)                                            # beyond the grace period (2 heartbeats)
+    assert set(running.params) == {"x"}
+    # Wait until the storage itself calls the trial stale (its last heartbeat older than the grace
+    # period of 2 heartbeats): SQLite's timestamps have a resolution of one second, so a fixed
+    # sleep of 2.5 s was stale or not depending on where in the second the heartbeat fell, and
+    # the restarted worker's trials can all start within that margin.
+    hb_storage = bo.make_storage(url, heartbeat_s=1)
+    study_id = optuna.load_study(study_name="s", storage=hb_storage)._study_id
+    deadline = time.monotonic() + 120
+    while running._trial_id not in hb_storage._get_stale_trial_ids(study_id):
+        assert time.monotonic() < deadline, "the killed trial never became stale"
+        time.sleep(0.2)
     r = subprocess.run([sys.executable, str(script), url, "s", "6"], cwd=ROOT, env=env, capture_output=True,
-                       text=True, timeout=120)
+                       text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     st = optuna.load_study(study_name="s", storage=storage)
     ts = st.get_trials()
