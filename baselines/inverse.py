@@ -21,7 +21,7 @@ import numpy as np
 
 from piezo_env.hysteresis.everett import KIND_POLY
 from piezo_env.hysteresis.preisach import preisach_reset, preisach_step
-from piezo_env.loop import layout as L
+from piezo_env import layout as L
 from piezo_env.plant.mechanics import dc_gains
 
 

@@ -68,7 +68,7 @@ def _best_of(fn, repeat: int = 3, budget_s: float = 1.0, max_runs: int = 2000) -
 
 def _kernel_args(sim, ref, gains, seed: int):
     """The arrays Simulator.run_batch hands to the kernel for one stage (record=False)."""
-    from .loop import layout as L
+    from . import layout as L
     from .simulator import GainSchedule
 
     sched = gains if isinstance(gains, GainSchedule) else GainSchedule.constant(gains)

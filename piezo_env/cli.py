@@ -10,9 +10,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from .errors import PiezoLabError
 
 
-class CliError(Exception):
+class CliError(PiezoLabError):
     """A user error: printed without a traceback, exit code 2."""
 
 
@@ -445,13 +446,9 @@ def _register_extension(modname: str, sub) -> None:
 def main(argv=None) -> int:
     ap = build_parser()
     a = ap.parse_args(argv)
-    from .control.gains import GainError
-    from .params import ParameterError
-    from .references import ReferenceError_
-
     try:
         return a.func(a)
-    except (CliError, ParameterError, GainError, ReferenceError_, FileExistsError) as err:
+    except (PiezoLabError, FileExistsError) as err:  # every error the lab raises on purpose (errors.py)
         print(f"piezo-lab {a.cmd}: error: {err}", file=sys.stderr)
         return 2
 

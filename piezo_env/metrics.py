@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from .loop.layout import (M_AI_CLIP, M_AMP_HIT, M_AO_CLIP, M_MAXA, M_MAXB, M_MAXS, M_MINA, M_MINB, M_MINS, M_N,
+from .layout import (M_AI_CLIP, M_AMP_HIT, M_AO_CLIP, M_MAXA, M_MAXB, M_MAXS, M_MINA, M_MINB, M_MINS, M_N,
                           M_SA, M_SA2, M_SB, M_SB2, M_SS, M_SS2, M_STATUS, M_STOP_TICK, M_TICKS, M_TRAVEL, M_U0SQ,
                           M_U1SQ, NM, STATUS_OK)
 

@@ -20,11 +20,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from .errors import PiezoLabError
 
 __all__ = ["ParamSpec", "SPECS", "TwinParams", "ParameterError"]
 
 
-class ParameterError(ValueError):
+class ParameterError(PiezoLabError, ValueError):
     """A parameter file or value is invalid; the message names the parameter."""
 
 

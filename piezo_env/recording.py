@@ -53,6 +53,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import numpy as np
+from .errors import PiezoLabError
 
 FORMAT = "piezo-lab-recording/1"
 COLUMNS = ("t", "u0", "y0", "u1", "y1", "ve0", "ve1", "r")
@@ -82,7 +83,7 @@ _NA_TOKENS = {"na", "n/a", "nan", "null", "none", "-", "?"}
 _T_FMT = "%.15g"
 
 
-class RecordingError(ValueError):
+class RecordingError(PiezoLabError, ValueError):
     """A recording that breaks the format; the message names the file, the column and the row."""
 
 
@@ -173,7 +174,7 @@ class Recording:
     @classmethod
     def from_signals(cls, signals, reference, seed: int, *, params=None, source: str = "piezo-lab twin",
                      notes: str = "", extra_meta: dict | None = None) -> "Recording":
-        """Twin signals (the names of :data:`piezo_env.loop.layout.SIGNALS`) as a two-axis recording.
+        """Twin signals (the names of :data:`piezo_env.layout.SIGNALS`) as a two-axis recording.
 
         Serves :meth:`from_result` and the open-loop per-axis runs of ``identify.twin``
         (which have no ``r``: it is written as 0).

@@ -22,11 +22,12 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from .errors import PiezoLabError
 
 FS_DEFAULT = 5000.0
 
 
-class ReferenceError_(ValueError):
+class ReferenceError_(PiezoLabError, ValueError):
     """Invalid reference input; the message names the problem."""
 
 

@@ -18,7 +18,7 @@ from .control.controller import NCS, controller_reset
 from .control.gains import NG, SYNC_MODE, SYNC_OFF, Gains, GainError
 from .hysteresis.everett import KIND_POLY, KIND_TABLE, tabulate
 from .hysteresis.preisach import MAXD, preisach_reset, preisach_step
-from .loop import layout as L
+from . import layout as L
 from .loop.kernel import batch_kernel
 from .metrics import new_accumulators, summarize
 from .params import TwinParams

@@ -99,10 +99,11 @@ import numpy as np
 from scipy.optimize import brentq
 
 from .control.gains import GainError, Gains
-from .loop.layout import REF_GAIN
+from .layout import REF_GAIN
 from .params import TwinParams
 from .plant.amplifier import bandwidth_hz, lag_coefficient, load_capacitance_uF
 from .plant.mechanics import PATHS, plant_coefficients
+from .errors import PiezoLabError
 
 __all__ = ["StabilityError", "LinearLoop", "linear_loop", "small_gain", "margins", "closed_loop_poles",
            "simulate_linear", "growth_rate", "printed_m", "ss_freqresp", "literal_params", "thesis_table",
@@ -113,7 +114,7 @@ THESIS_HINF = 0.847
 PSI_THESIS = 0.66
 
 
-class StabilityError(ValueError):
+class StabilityError(PiezoLabError, ValueError):
     """Invalid input to the stability analysis; the message names the argument."""
 
 

@@ -17,7 +17,7 @@ from scipy.signal import lfilter
 
 from piezo_env import Gains, Simulator, references
 from piezo_env.identify.twin import open_loop
-from piezo_env.loop import layout as L
+from piezo_env import layout as L
 from piezo_env.loop.reference import reference_run
 from piezo_env.params import ParameterError, TwinParams
 from piezo_env.plant.effects import CREEP_TAUS_S, mode_biquad

@@ -17,7 +17,7 @@ from piezo_env.envs import VARIANTS
 from piezo_env.envs.core import GAIN_SPECS
 from piezo_env.envs.episode import StageBatch
 from piezo_env.envs.piezo_stage import PiezoStageEnv, PiezoStageVectorEnv
-from piezo_env.loop import layout as L
+from piezo_env import layout as L
 
 
 def test_registered_on_import():

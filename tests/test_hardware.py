@@ -119,7 +119,7 @@ def test_gain_schedule_and_run_chunk_equal_kernel(sim):
 
 def test_advance_kernel_matches_the_env_batch(sim):
     """The env's ``_advance`` contract: accumulators and signals equal the batch kernel's."""
-    from piezo_env.loop import layout as L
+    from piezo_env import layout as L
     from piezo_env.metrics import summarize
 
     ref = references.sine(30.0, 0.3)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from piezo_env import GainSchedule, Gains, Simulator, TwinParams, references
-from piezo_env.loop.layout import SIGNALS
+from piezo_env.layout import SIGNALS
 from piezo_env.loop.reference import quantize, reference_episode, reference_run
 from piezo_env.metrics import summarize
 

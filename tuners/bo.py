@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+from piezo_env.errors import PiezoLabError
 
 #: name -> (low, high, log scale, unit, description). The defaults of the tuned search.
 SEARCH_SPACE = {
@@ -66,7 +67,7 @@ FAILED_COST_NM = 1e4           # cost of a diverged run [nm]
 PENALTY_NM = 1e3               # penalty scale for samplers without a constraints API [nm]
 
 
-class TuneError(ValueError):
+class TuneError(PiezoLabError, ValueError):
     """A bad tuning setting or an impossible result; the message names the problem."""
 
 
@@ -243,7 +244,7 @@ class ChunkedBatch:
 
     def __init__(self, sim, reference, gains_list, seeds):
         from piezo_env.control.gains import NG
-        from piezo_env.loop import layout as L
+        from piezo_env import layout as L
 
         if reference.kind != "position":
             raise TuneError("ChunkedBatch runs closed-loop position references only")

@@ -37,6 +37,7 @@ from typing import Sequence
 import numpy as np
 
 from piezo_env.control.gains import GainError, Gains
+from piezo_env.errors import PiezoLabError
 
 FORMAT = "piezo-lab-gaintable/1"
 SAMPLE_RATE_HZ = 5000.0
@@ -63,7 +64,7 @@ TOP_KEYS = {"format", "sample_rate_hz", "sync_mode", "compensation", "interpolat
 REQUIRED_PROVENANCE = ("tuner", "seed", "study", "params_digest")
 
 
-class GainTableError(ValueError):
+class GainTableError(PiezoLabError, ValueError):
     """An invalid gain table (file or arguments); the message names the problem."""
 
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
+from piezo_env.errors import PiezoLabError
 
 DEFAULT_ENV = "piezo_env/PiezoStageBandit-v0"
 DEFAULT_BREAKPOINTS = (10.0, 20.0, 30.0, 50.0, 70.0, 100.0, 150.0, 200.0)
@@ -52,7 +53,7 @@ def default_env_kwargs(action_gains=DEFAULT_ACTION_GAINS) -> dict:
     return {"action_gains": list(ag), "gain_ranges": {k: list(v) for k, v in OUTER_RANGES.items() if k in ag}}
 
 
-class RLError(ValueError):
+class RLError(PiezoLabError, ValueError):
     """Bad RL settings; the message names the option."""
 
 

@@ -12,6 +12,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
+from ..errors import PiezoLabError
 
 # indices into a gain vector
 KP, KI, BETA_F, KA0, KA1, BETA_F1, SYNC_KP, SYNC_KI, COMP_ON, SYNC_MODE = range(10)
@@ -21,7 +22,7 @@ SYNC_OFF, SYNC_STAGE2, SYNC_BOTH, SYNC_MASTER_SLAVE = 0, 1, 2, 3
 SYNC_MODES = {"off": SYNC_OFF, "stage2": SYNC_STAGE2, "both": SYNC_BOTH, "master_slave": SYNC_MASTER_SLAVE}
 
 
-class GainError(ValueError):
+class GainError(PiezoLabError, ValueError):
     """A gain set is invalid; the message names the gain."""
 
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..hysteresis.everett import KIND_POLY, N_POLY, POLY_EXPONENTS
 from ..hysteresis.preisach import preisach_run
-from ..loop.layout import REF_GAIN
+from ..layout import REF_GAIN
 from ..plant.mechanics import plant_coefficients
 
 __all__ = ["front_end", "linear_response", "preisach_basis", "PlantConstants", "lowpass", "highpass",

@@ -15,7 +15,7 @@ import numpy as np
 from .. import references as R
 from ..control.gains import BETA_F, BETA_F1, KA0, KA1, KI, KP, SYNC_KI, SYNC_KP, Gains, GainError
 from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_SYNC
-from ..loop import layout as L
+from .. import layout as L
 
 #: gain name -> (index in the gain vector, default range (lo, hi), unit)
 GAIN_SPECS = {

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..control.gains import NG
-from ..loop import layout as L
+from .. import layout as L
 from ..loop.kernel import batch_kernel
 from ..metrics import new_accumulators
 from ..references import Reference

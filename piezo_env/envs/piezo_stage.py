@@ -17,7 +17,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from ..control.gains import Gains
-from ..loop import layout as L
+from .. import layout as L
 from ..metrics import new_accumulators, summarize
 from ..params import TwinParams
 from ..simulator import Simulator

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from ..errors import PiezoLabError
 
 __all__ = ["Backend", "ChannelConfig", "HardwareError", "ConfigurationError", "MissingChannelError",
            "SampleRateError", "DependencyMissingError", "VendorLibraryMissingError", "BackendClosedError",
@@ -38,7 +39,7 @@ SAMPLE_RATE_HZ = 5000.0
 """The thesis's loop rate [Hz] (ch. 2.3; 200 µs period)."""
 
 
-class HardwareError(RuntimeError):
+class HardwareError(PiezoLabError, RuntimeError):
     """A backend failed (device, driver, emulator process, socket)."""
 
 

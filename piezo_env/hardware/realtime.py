@@ -68,7 +68,7 @@ class RunResult:
 
 def _accumulate(m, rows):
     """Add scored rows (float[n, len(SIGNAL_NAMES)]) to a piezo_env.metrics accumulator row."""
-    from ..loop import layout as L
+    from .. import layout as L
 
     if not len(rows):
         return
@@ -384,8 +384,8 @@ class RealtimeSession:
 
     # -- the env's kernel-style interface ---------------------------------------
     def _kernel_acc(self, acc, counts, ticks, clamp0):
-        """This chunk's accumulators in the kernel's layout (``piezo_env.loop.layout`` M_*)."""
-        from ..loop import layout as L
+        """This chunk's accumulators in the kernel's layout (``piezo_env.layout`` M_*)."""
+        from .. import layout as L
 
         m = acc.copy()
         m[L.M_AO_CLIP] = counts["daq_out_clip"]
@@ -409,7 +409,7 @@ class RealtimeSession:
             Hardware does not measure the plant's internal signals: y0, y1 are the laser
             readings, v_amp, u_h, u_p and u_remain are NaN.
         """
-        from ..loop import layout as L
+        from .. import layout as L
 
         g = gains_from_vector(gain_vector)
         same = np.array_equal(np.asarray(g.vector()), self.stepper.g)

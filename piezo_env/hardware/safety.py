@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from enum import Enum
+from ..errors import PiezoLabError
 
 __all__ = ["StopReason", "SafetyConfig", "Guard", "GainCheck", "UnstableGainsError", "check_gains"]
 
@@ -57,7 +58,7 @@ class StopReason(str, Enum):
         return self.value
 
 
-class UnstableGainsError(ValueError):
+class UnstableGainsError(PiezoLabError, ValueError):
     """A gain set whose nominal closed loop is unstable (the message gives the spectral radius)."""
 
 

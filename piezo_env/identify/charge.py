@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..loop.layout import REF_GAIN
+from ..layout import REF_GAIN
 from ..plant.mechanics import dc_gains, plant_coefficients
 from .common import InputDataError, TemError, as_signal
 

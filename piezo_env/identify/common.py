@@ -22,13 +22,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..loop.layout import REF_GAIN
+from ..layout import REF_GAIN
+from ..errors import PiezoLabError
 
 __all__ = ["IdentificationError", "InputDataError", "RankDeficientError", "TemError",
            "as_signal", "effective_voltage", "aligned_effective_voltage", "voltage_loss", "signal_of", "REF_GAIN"]
 
 
-class IdentificationError(ValueError):
+class IdentificationError(PiezoLabError, ValueError):
     """Base class of the identification errors; the message says what is wrong."""
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..loop import layout as L
+from .. import layout as L
 from ..loop.kernel import actuator_step, delay_outputs, path_coefficients
 from ..plant.charge import charge_solve_leak
 from ..plant.effects import effects_read, leak_write, mode_write

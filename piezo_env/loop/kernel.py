@@ -19,7 +19,7 @@ from ..plant.charge import charge_solve, charge_solve_leak
 from ..plant.effects import effects_read, leak_write, mode_write
 from ..plant.mechanics import folded_first_state, siso_fold
 from ..plant.sensing import daq_clipped, daq_convert, laser_read
-from .layout import *  # noqa: F403  (index constants)
+from ..layout import *  # noqa: F403  (index constants)
 
 
 @nb.njit(cache=True, inline="always")

@@ -86,7 +86,7 @@ One tick k (Fig. 2-15: read, compute, write, then the plant runs to the next clo
        ``e_S = y0_meas − y1_meas`` enter sum, sum of squares, min and max, and
        ``u_i,DAQ²`` (before the delay) the effort.
 
-    Recorded (names of :data:`piezo_env.loop.layout.SIGNALS`): r, true and measured
+    Recorded (names of :data:`piezo_env.layout.SIGNALS`): r, true and measured
     y, u_ctrl, u0/u1 (controller outputs before DAQ quantisation), u_cmp, v_amp, u_h,
     u_p, the measured V_e and the observer's ``u_remain = ((c_e V_e − T_em y_meas)/c_p
     + V_e) / REF_GAIN`` (eq. 6.2, one stack's c_p and T_em).
@@ -111,7 +111,7 @@ import numpy as np
 
 from ..control.gains import Gains
 from ..hysteresis.preisach import MAXD
-from . import layout as L
+from .. import layout as L
 
 __all__ = ["reference_run", "reference_episode", "ReferenceRun", "TurningPointPreisach", "poly_everett",
            "table_everett", "quantize"]

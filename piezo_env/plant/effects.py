@@ -48,7 +48,7 @@ import math
 import numba as nb
 import numpy as np
 
-from ..loop.layout import (FS_CREEP, FS_LEAK, FS_MODE, FS_TICK, P_CREEP_A0, P_CREEP_W0,
+from ..layout import (FS_CREEP, FS_LEAK, FS_MODE, FS_TICK, P_CREEP_A0, P_CREEP_W0,
                            P_CYC_AMP, P_CYC_K, P_CYC_PHI, P_DRIFT1, P_DRIFT2, P_FX, P_LEAK_K,
                            P_MODE_A1, P_MODE_A2, P_MODE_G, P_MODE_GA, P_MODE_GB)
 
