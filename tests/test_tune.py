@@ -278,12 +278,14 @@ def test_sqlite_enqueued_trial_is_popped_once(tmp_path):
 
 # ---------------------------------------------------------------- a killed worker, restarted, resumes
 # The kill is placed by the worker itself, not by polling the study: in trial BLOCK_AT the
-# worker writes the trial's parameters, prints IN-TRIAL and then waits until it is killed. A
-# polled kill depended on timing and failed on a loaded machine: the trial was seen RUNNING
-# before its parameters were written, and the retried copy sampled new ones
-# ({'x': 0.417} != {}).
+# worker writes the trial's parameters, waits until its heartbeat thread has stored a first
+# heartbeat, prints IN-TRIAL and then waits until it is killed. A polled kill depended on
+# timing and failed on a loaded machine: the trial was seen RUNNING before its parameters were
+# written, and the retried copy sampled new ones ({'x': 0.417} != {}). And Optuna never calls a
+# trial stale that has no heartbeat at all (a kill in the first milliseconds of a trial, before
+# the heartbeat thread's first beat): that trial stays RUNNING for good, and it did once here.
 SLOW_WORKER = textwrap.dedent("""
-    import sys, time
+    import sqlite3, sys, time
     from tuners import bo
     url, name, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
     block_at = int(sys.argv[4]) if len(sys.argv) > 4 else -1
@@ -294,6 +296,11 @@ SLOW_WORKER = textwrap.dedent("""
     def obj(trial):
         x = trial.suggest_float("x", 0, 1)          # the parameter is in the storage from here on
         if trial.number == block_at:
+            con = sqlite3.connect(url[len("sqlite:///"):])
+            q = "select count(*) from trial_heartbeats where trial_id = ?"
+            while con.execute(q, (trial._trial_id,)).fetchone()[0] == 0:
+                time.sleep(0.05)                     # the heartbeat thread's first beat
+            con.close()
             print("IN-TRIAL", trial.number, flush=True)
             while True:                              # until SIGKILL
                 time.sleep(1)
