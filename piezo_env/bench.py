@@ -66,31 +66,19 @@ def _best_of(fn, repeat: int = 3, budget_s: float = 1.0, max_runs: int = 2000) -
     return best
 
 
-def _kernel_args(sim, ref, gains, seed: int):
-    """The arrays Simulator.run_batch hands to the kernel for one stage (record=False)."""
-    from . import layout as L
+def _kernel_batch(sim, ref, gains, seed: int):
+    """The kernel batch Simulator.run_batch builds for one stage (record=False), ready to advance."""
+    from .loop.batch import KernelBatch
     from .simulator import GainSchedule
 
     sched = gains if isinstance(gains, GainSchedule) else GainSchedule.constant(gains)
     starts, gv = sched.arrays(ref.n)
-    nt = ref.n
-    fs, cs, stk, pre, meta, m = sim.initial_state(1)
-    return dict(
-        k0=0, k1=nt, P=sim.P[None].copy(), B=sim.B[None].copy(), A=sim.A[None].copy(), hkind=sim.hkind,
-        hcoef=sim.plant_coeffs[None].copy(), htable=sim.htable, ccoef=sim.controller_coeffs[None].copy(),
-        ctable=np.zeros((1, 1)), r=ref.values[None].astype(float), uff=np.zeros((1, nt)),
-        noise=sim.noise(nt, seed)[None], seg_start=starts, seg_gains=gv[None].copy(),
-        mask=ref.mask[None].astype(np.uint8), fs=fs, cs=cs, stk=stk, pre=pre, meta=meta, m=m,
-        out=np.zeros((1, 1, L.NSIG)), record=False)
-
-
-def _run_kernel(args) -> None:
-    from .loop.kernel import run_batch
-
-    a = args
-    run_batch(a["k0"], a["k1"], a["P"], a["B"], a["A"], a["hkind"], a["hcoef"], a["htable"], a["ccoef"], a["ctable"],
-              a["r"], a["uff"], a["noise"], a["seg_start"], a["seg_gains"], a["mask"], a["fs"], a["cs"], a["stk"],
-              a["pre"], a["meta"], a["m"], a["out"], a["record"])
+    kb = KernelBatch(sim, 1, ref.n)
+    kb.r[0] = ref.values
+    kb.mask[0] = ref.mask
+    kb.set_noise(0, seed)
+    kb.set_schedule(starts, gv[None])
+    return kb
 
 
 def numba_cache_stale_sources() -> list[str]:
@@ -113,7 +101,7 @@ def numba_cache_stale_sources() -> list[str]:
         return []
     t_cache = index.stat().st_mtime
     root = Path(__file__).resolve().parent
-    deps = [root / "loop" / "kernel.py", root / "loop" / "layout.py"]
+    deps = [root / "loop" / "kernel.py", root / "layout.py"]
     for sub in ("control", "plant", "hysteresis"):
         deps += sorted(p for p in (root / sub).glob("*.py") if p.name != "relay_grid.py")
     return [str(p.relative_to(root.parent)) for p in deps if p.exists() and p.stat().st_mtime > t_cache]
@@ -161,10 +149,10 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, r
     short = references.sine(30.0, duration_s=0.05, warmup_s=0.0)
     sim.run(short, gains, seed=0, record=True)
     sim.run_batch([short, short], [gains, gains], [0, 1])
-    warm = _kernel_args(sim, short, gains, 0)
-    _run_kernel(warm)
-    if summarize(warm["m"][0]) != sim.run(short, gains, seed=0, record=False).metrics:
-        raise RuntimeError("bench: the kernel arguments no longer match Simulator.run_batch; update bench._kernel_args")
+    warm = _kernel_batch(sim, short, gains, 0)
+    warm.advance(0, short.n)
+    if summarize(warm.m[0]) != sim.run(short, gains, seed=0, record=False).metrics:
+        raise RuntimeError("bench: the kernel batch no longer matches Simulator.run_batch; update bench._kernel_batch")
     u_walk = _random_walk(n_preisach, sim.u_lo, sim.u_hi)
     coeffs = np.ascontiguousarray(sim.plant_coeffs[0])
     no_table = np.zeros((1, 1))
@@ -176,9 +164,9 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, r
 
     # ---- closed loop, one stage, kernel call ----
     def kernel_once():
-        args = _kernel_args(sim, ref, gains, 0)
+        kb = _kernel_batch(sim, ref, gains, 0)
         t = time.perf_counter()
-        _run_kernel(args)
+        kb.advance(0, nt)
         return time.perf_counter() - t
 
     closed = nt / _best_of(kernel_once, repeat)

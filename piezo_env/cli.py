@@ -98,13 +98,12 @@ def cmd_simulate(a) -> int:
 
 def _open_loop_axis(a, params, ref):
     """``simulate --drive-axis``: one actuator driven open loop, the other at 0 V (chirps of ch. 5.2)."""
-    from .identify.twin import single_axis
     from .recording import Recording, write_recording
     from .simulator import Simulator
 
     if ref.kind != "voltage":
         raise CliError("--drive-axis needs a voltage reference (chirp, zigzag, ramp or --kind voltage)")
-    sig = single_axis(Simulator(params), ref, int(a.drive_axis), seed=a.seed)
+    sig = Simulator(params).open_loop_axis(ref, int(a.drive_axis), seed=a.seed).signals
     print(f"{ref.name}: {ref.n} ticks open loop, actuator {a.drive_axis} driven, the other at 0 V")
     if a.out:
         rec = Recording.from_signals(sig, ref, a.seed, params=params, extra_meta={"driven_axis": a.drive_axis})

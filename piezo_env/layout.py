@@ -53,6 +53,9 @@ SIGNALS = ("r", "y0", "y1", "y0_meas", "y1_meas", "u_ctrl", "u0", "u1", "u_cmp0"
            "u_remain0", "u_remain1")
 NSIG = len(SIGNALS)
 SIG = {name: i for i, name in enumerate(SIGNALS)}
+(SIG_R, SIG_Y0, SIG_Y1, SIG_Y0_MEAS, SIG_Y1_MEAS, SIG_U_CTRL, SIG_U0, SIG_U1, SIG_U_CMP0, SIG_U_CMP1,
+ SIG_V_AMP0, SIG_V_AMP1, SIG_U_H0, SIG_U_H1, SIG_U_P0, SIG_U_P1, SIG_V_E0, SIG_V_E1,
+ SIG_U_REMAIN0, SIG_U_REMAIN1) = range(NSIG)
 
 # ---- metric accumulators (float64[NM]) ----
 (M_N, M_SA, M_SA2, M_MINA, M_MAXA, M_SB, M_SB2, M_MINB, M_MAXB,
@@ -60,3 +63,5 @@ SIG = {name: i for i, name in enumerate(SIGNALS)}
  M_TRAVEL, M_STATUS, M_STOP_TICK, M_TICKS) = range(22)
 NM = 22
 STATUS_OK, STATUS_DIVERGED = 0, 1
+#: a stage whose true |y| exceeds this [µm] (or is not finite) has diverged: the kernel stops it
+DIVERGE_UM = 1e6

@@ -176,8 +176,8 @@ class Recording:
                      notes: str = "", extra_meta: dict | None = None) -> "Recording":
         """Twin signals (the names of :data:`piezo_env.layout.SIGNALS`) as a two-axis recording.
 
-        Serves :meth:`from_result` and the open-loop per-axis runs of ``identify.twin``
-        (which have no ``r``: it is written as 0).
+        Serves :meth:`from_result` and the open-loop per-axis runs of
+        :meth:`piezo_env.Simulator.open_loop` (whose ``r`` is 0).
         """
         s = signals
         fs = reference.sample_rate_hz

@@ -15,11 +15,11 @@ from typing import Sequence
 import numpy as np
 
 from .control.controller import NCS, controller_reset
-from .control.gains import NG, SYNC_MODE, SYNC_OFF, Gains, GainError
+from .control.gains import KI, KP, NG, SYNC_MODE, SYNC_OFF, Gains, GainError
 from .hysteresis.everett import KIND_POLY, KIND_TABLE, tabulate
 from .hysteresis.preisach import MAXD, preisach_reset, preisach_step
 from . import layout as L
-from .loop.kernel import batch_kernel
+from .loop.batch import KernelBatch
 from .metrics import new_accumulators, summarize
 from .params import TwinParams
 from .plant.amplifier import bandwidth_hz, lag_coefficient, load_capacitance_uF
@@ -220,11 +220,40 @@ class Simulator:
             u_ff=None) -> Result:
         """Run one episode of the closed loop (or open loop for a voltage reference).
 
-        :param u_ff: optional feed-forward command [V] per tick, added to the PI output
-            (e.g. an inverse-hysteresis feed-forward, ``baselines.inverse``).
+        :param u_ff: optional feed-forward command [V] per tick, added to each axis's command
+            before its compensator: float[n_t] (both actuators) or float[n_t, 2] (per actuator),
+            e.g. an inverse-hysteresis feed-forward (``baselines.inverse``).
         """
         return self.run_batch([reference], [gains], [seed], record=record,
                               u_ff=None if u_ff is None else [u_ff])[0]
+
+    def open_loop(self, u0, u1, seed: int = 0, *, name: str = "open_loop") -> Result:
+        """The twin driven open loop with DAQ commands ``u0``, ``u1`` [V] per tick (one per actuator).
+
+        No outer PI and no sync; the compensation off (``Gains(compensation=False)``): the
+        thesis's identification runs (ch. 4.3, 5.2: one actuator at a time, the other at 0 V).
+        The signals are those of :meth:`run` (``layout.SIGNALS``; ``u0``, ``u1`` the commands
+        before the DAQ).
+        """
+        u0 = np.asarray(u0, dtype=float)
+        u1 = np.asarray(u1, dtype=float)
+        if u0.ndim != 1 or u0.shape != u1.shape or u0.size < 2:
+            raise ValueError(f"u0 and u1 must be 1-D arrays of one length >= 2 [V], got shapes {u0.shape} and {u1.shape}")
+        if not (np.all(np.isfinite(u0)) and np.all(np.isfinite(u1))):
+            raise ValueError("u0/u1 contain NaN or inf")
+        from .references import from_array
+
+        ref = from_array(np.zeros(u0.size), kind="voltage", name=name, fs=1.0 / self.ts)
+        return self.run(ref, Gains(compensation=False), seed=seed, u_ff=np.column_stack([u0, u1]))
+
+    def open_loop_axis(self, reference: Reference | np.ndarray, axis: int, seed: int = 0) -> Result:
+        """Open loop with ``reference`` [V] on actuator ``axis`` (0 or 1) and 0 V on the other."""
+        if axis not in (0, 1):
+            raise ValueError(f"axis = {axis!r}: must be 0 or 1")
+        u = np.asarray(reference.values if isinstance(reference, Reference) else reference, dtype=float)
+        z = np.zeros_like(u)
+        name = reference.name if isinstance(reference, Reference) else "open_loop"
+        return self.open_loop(u, z, seed, name=name) if axis == 0 else self.open_loop(z, u, seed, name=name)
 
     def run_batch(self, references: Sequence[Reference], gains: Sequence[Gains | GainSchedule],
                   seeds: Sequence[int], record: bool = False, u_ff=None) -> list[Result]:
@@ -246,35 +275,32 @@ class Simulator:
             if not np.array_equal(st, starts):
                 raise GainError("all stages of a batch must share the schedule's start ticks")
             seg_gains[s] = gv
-        r = np.zeros((n, nt))
-        uff = np.zeros((n, nt))
-        mask = np.empty((n, nt), np.uint8)
+        kb = KernelBatch(self, n, nt, record=record)
         for s, ref in enumerate(references):
-            mask[s] = ref.mask
+            kb.mask[s] = ref.mask
             if ref.kind == "voltage":
-                uff[s] = ref.values
+                kb.uff[s] = ref.values[:, None]
                 for j in range(seg_gains.shape[1]):  # open loop: the reference is the command,
-                    seg_gains[s, j, 0:2] = 0.0       # no outer PI and no sync (the compensator stays as set)
+                    seg_gains[s, j, KP] = 0.0        # no outer PI and no sync (the compensator stays as set)
+                    seg_gains[s, j, KI] = 0.0
                     seg_gains[s, j, SYNC_MODE] = SYNC_OFF
             else:
-                r[s] = ref.values
+                kb.r[s] = ref.values
             if u_ff is not None and u_ff[s] is not None:
                 ff = np.asarray(u_ff[s], dtype=float)
-                if ff.shape != (nt,) or not np.all(np.isfinite(ff)):
-                    raise ValueError(f"u_ff[{s}] must be {nt} finite voltages [V], got shape {ff.shape}")
-                uff[s] += ff
-        noise = np.stack([self.noise(nt, sd) for sd in seeds])
-        fs, cs, stk, pre, meta, m = self.initial_state(n)
-        out = np.zeros((n, nt if record else 1, L.NSIG))
-        P = np.repeat(self.P[None], n, axis=0)
-        B = np.repeat(self.B[None], n, axis=0)
-        A = np.repeat(self.A[None], n, axis=0)
-        hcoef = np.repeat(self.plant_coeffs[None], n, axis=0)
-        ccoef = np.repeat(self.controller_coeffs[None], n, axis=0)
-        batch_kernel(P)(0, nt, P, B, A, self.hkind, hcoef, self.htable, ccoef, np.zeros((1, 1)), r, uff, noise,
-                  starts, seg_gains, mask, fs, cs, stk, pre, meta, m, out, record)
+                if ff.shape == (nt,):
+                    ff = ff[:, None]
+                elif ff.shape != (nt, 2):
+                    raise ValueError(f"u_ff[{s}] must be {nt} voltages [V] (both actuators) or [{nt}, 2] (per "
+                                     f"actuator), got shape {ff.shape}")
+                if not np.all(np.isfinite(ff)):
+                    raise ValueError(f"u_ff[{s}] contains NaN or inf")
+                kb.uff[s] += ff
+            kb.set_noise(s, seeds[s])
+        kb.set_schedule(starts, seg_gains)
+        kb.advance(0, nt)
         results = []
         for s in range(n):
-            sig = {name: out[s, :, i] for i, name in enumerate(L.SIGNALS)} if record else None
-            results.append(Result(summarize(m[s]), sig, references[s], scheds[s], int(seeds[s])))
+            sig = kb.signals(s) if record else None
+            results.append(Result(summarize(kb.m[s]), sig, references[s], scheds[s], int(seeds[s])))
         return results

@@ -69,13 +69,12 @@ def test_prewhitened_xcorr_bound_holds_for_coloured_independent_signals():
 def test_nominal_simulator_equals_the_twin_kernel():
     from piezo_env.diagnosis.model import RecordingModel
     from piezo_env.diagnosis.synth import excitation
-    from piezo_env.identify.twin import open_loop
     from piezo_env.simulator import Simulator
 
     p = TwinParams({"sensing.laser_noise_nm": 0.0, "sensing.ai_noise_v": 0.0})
     u0 = excitation("chirp", 0.6, 5000.0, np.random.default_rng(0))
     u1 = excitation("stair", 0.6, 5000.0, np.random.default_rng(1))
-    sig = open_loop(Simulator(p), u0, u1, seed=0)
+    sig = Simulator(p).open_loop(u0, u1, seed=0).signals
     m = RecordingModel(np.column_stack([u0, u1]), [sig["y0"], sig["y1"]], None, np.arange(u0.size) / 5000, 5000.0,
                        p, 0.65)
     pred = m.predict_nominal()

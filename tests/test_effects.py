@@ -16,7 +16,6 @@ import pytest
 from scipy.signal import lfilter
 
 from piezo_env import Gains, Simulator, references
-from piezo_env.identify.twin import open_loop
 from piezo_env import layout as L
 from piezo_env.loop.reference import reference_run
 from piezo_env.params import ParameterError, TwinParams
@@ -68,7 +67,7 @@ def test_kernel_with_all_effects_equals_plain_python_reference():
 
 
 def _open(params, u):
-    return open_loop(Simulator(TwinParams(params)), u, np.zeros_like(u), seed=0)
+    return Simulator(TwinParams(params)).open_loop(u, np.zeros_like(u), seed=0).signals
 
 
 def test_creep_is_the_kelvin_voigt_chain_of_the_position_and_about_w_per_decade():
@@ -213,7 +212,7 @@ def test_diagnose_finds_a_kernel_effect_and_the_exported_twin_reproduces_the_hel
     def held_out_rms(params):
         # the recording's own noise draw (seed 0): in open loop the noise only enters the
         # readings, so the difference is the model error alone, not the sensor's noise floor
-        pred = open_loop(Simulator(params), u0, np.zeros_like(u0), seed=0)[key]
+        pred = Simulator(params).open_loop(u0, np.zeros_like(u0), seed=0).signals[key]
         return float(np.sqrt(np.mean((pred[test] - sig[key][test]) ** 2)))
 
     before, after = held_out_rms(TwinParams()), held_out_rms(improved)

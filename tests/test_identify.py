@@ -15,7 +15,6 @@ from piezo_env.hysteresis.everett import KIND_POLY, everett_py
 from piezo_env.identify import (IdentificationError, InputDataError, RankDeficientError, TemError, estimate_t_em,
                                 fit_preisach, identify, twin_equivalent_gamma)
 from piezo_env.identify.preisach_fit import _basis, _unscale, replay_loss
-from piezo_env.identify.twin import open_loop, single_axis
 from piezo_env.plant.mechanics import dc_gains, plant_coefficients
 
 OPEN = Gains(compensation=False, sync_mode="off")
@@ -42,19 +41,27 @@ def chirps(sim):
     return est, val
 
 
-# ---- the per-axis open-loop runner equals the Simulator when both commands are equal ----
-def test_open_loop_runner_matches_simulator(sim):
+# ---- the per-axis open loop is the kernel's: equal to the voltage-reference run and to the reference ----
+def single_axis(sim, ref, axis, seed):
+    return sim.open_loop_axis(ref, axis, seed=seed).signals
+
+
+def test_per_axis_open_loop_equals_the_kernel_and_the_plain_python_reference(sim):
+    from piezo_env.loop.reference import reference_run
+
     ref = references.zigzag(2.0, 4, 50.0)
-    a = sim.run(ref, OPEN, seed=1).signals
-    b = open_loop(sim, ref.values, ref.values, seed=1)
-    for k in b:  # the kernel folds the charge circuit into the mechanics: equal to rounding
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-12, atol=1e-12 * np.max(np.abs(b[k])), err_msg=k)
-
-
-def test_single_axis_leaves_the_other_actuator_at_rest(sim):
-    o = single_axis(sim, references.chirp(), 0, seed=0)
-    assert np.all(o["u1"] == 0) and np.all(o["u_h1"] == 0)
-    assert np.max(np.abs(o["y1"])) > 0.2  # coupling G01 moves path B
+    a = sim.run(ref, OPEN, seed=1).signals            # one command on both actuators (a voltage reference)
+    b = sim.open_loop(ref.values, ref.values, seed=1).signals
+    for k in b:  # the same kernel: bit for bit
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # different commands per actuator against the independent plain-Python tick
+    u1 = 0.5 * ref.values[::-1].copy()
+    c = sim.open_loop(ref.values, u1, seed=2).signals
+    zero = references.from_array(np.zeros(ref.n), kind="voltage")
+    want = reference_run(sim, zero, OPEN, seed=2, u_ff=np.column_stack([ref.values, u1]))
+    for k in want:
+        np.testing.assert_allclose(c[k], want[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    assert np.array_equal(c["u1"], u1) and np.array_equal(c["u0"], ref.values)  # the commands, exactly
 
 
 # ---- T_em (eqs. 4.6-4.12) ----

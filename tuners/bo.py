@@ -236,51 +236,36 @@ def episode_cost(metrics: dict, w_sync: float, paths: str = "max", base: dict | 
 
 # --------------------------------------------------------------------------- chunked batch
 class ChunkedBatch:
-    """Several stages of one Simulator advanced chunk by chunk (same packing as ``Simulator.run_batch``).
+    """Several stages of one Simulator advanced chunk by chunk (the kernel batch of ``Simulator.run_batch``).
 
     Position references only, one constant gain set per stage. ``advance(k1)`` runs to tick
     k1 and returns the metrics so far (accumulated over the scored ticks up to k1).
     """
 
     def __init__(self, sim, reference, gains_list, seeds):
-        from piezo_env.control.gains import NG
-        from piezo_env import layout as L
+        from piezo_env.loop.batch import KernelBatch
 
         if reference.kind != "position":
             raise TuneError("ChunkedBatch runs closed-loop position references only")
         n = len(gains_list)
         if n != len(seeds) or n == 0:
             raise TuneError("need one seed per gain set")
-        self.sim, self.n, self.nt, self.k = sim, n, reference.n, 0
-        self.r = np.repeat(reference.values[None].astype(float), n, axis=0)
-        self.uff = np.zeros((n, self.nt))
-        self.mask = np.repeat(reference.mask[None].astype(np.uint8), n, axis=0)
-        self.starts = np.zeros(1, np.int64)
-        self.seg = np.empty((n, 1, NG))
-        for s, g in enumerate(gains_list):
-            self.seg[s, 0] = g.vector()
-        self.noise = np.stack([sim.noise(self.nt, sd) for sd in seeds])
-        self.state = sim.initial_state(n)
-        self.out = np.zeros((n, 1, L.NSIG))
-        self.P = np.repeat(sim.P[None], n, axis=0)
-        self.B = np.repeat(sim.B[None], n, axis=0)
-        self.A = np.repeat(sim.A[None], n, axis=0)
-        self.hcoef = np.repeat(sim.plant_coeffs[None], n, axis=0)
-        self.ccoef = np.repeat(sim.controller_coeffs[None], n, axis=0)
+        self.n, self.nt, self.k = n, reference.n, 0
+        self.kb = KernelBatch(sim, n, self.nt)
+        self.kb.r[:] = reference.values[None]
+        self.kb.mask[:] = reference.mask[None]
+        self.kb.set_gains(np.stack([g.vector() for g in gains_list]))
+        for s, sd in enumerate(seeds):
+            self.kb.set_noise(s, sd)
 
     def advance(self, k1: int) -> list[dict]:
-        from piezo_env.loop.kernel import batch_kernel
         from piezo_env.metrics import summarize
 
         k1 = min(int(k1), self.nt)
         if k1 > self.k:
-            fs, cs, stk, pre, meta, m = self.state
-            s = self.sim
-            batch_kernel(self.P)(self.k, k1, self.P, self.B, self.A, s.hkind, self.hcoef, s.htable, self.ccoef,
-                      np.zeros((1, 1)), self.r, self.uff, self.noise, self.starts, self.seg, self.mask,
-                      fs, cs, stk, pre, meta, m, self.out, False)
+            self.kb.advance(self.k, k1)
             self.k = k1
-        return [summarize(self.state[5][i]) for i in range(self.n)]
+        return [summarize(self.kb.m[i]) for i in range(self.n)]
 
 
 # --------------------------------------------------------------------------- objective

@@ -196,11 +196,13 @@ def _candidates(model: RecordingModel, base: Spec, nominal_fit: Fit, quick: bool
 
 
 def _front_end_of(model, spec):
-    from .sim import front_end, lag_coef, relax_coef
+    from ..hysteresis.preisach import relax_coefficient
+    from ..plant.amplifier import lag_coefficient
+    from .sim import front_end
 
     lsb = 2.0 * model.daq_range / 2 ** spec.bits
-    return front_end(model.u, lsb, model.daq_range, int(spec.delay), model.pc.gain, lag_coef(spec.bw_hz, model.ts),
-                     spec.slew_v_per_ms * 1e3 * model.ts, model.v_min, spec.v_max, relax_coef(spec.relax_tau_ms, model.ts))
+    return front_end(model.u, lsb, model.daq_range, int(spec.delay), model.pc.gain, lag_coefficient(spec.bw_hz, model.ts),
+                     spec.slew_v_per_ms * 1e3 * model.ts, model.v_min, spec.v_max, relax_coefficient(spec.relax_tau_ms * 1e-3, model.ts))
 
 
 def _effect_parameters(effect, fit: Fit, model: RecordingModel):

@@ -15,8 +15,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ..hysteresis.preisach import relax_coefficient
+from ..layout import INV_REF_GAIN, REF_GAIN
+from ..plant.amplifier import lag_coefficient
 from ..plant.effects import CREEP_TAUS_S, mode_biquad  # the kernel's creep chain and extra mode
-from .sim import (PlantConstants, front_end, highpass, lag_coef, lowpass, preisach_basis, relax_coef,
+from .sim import (PlantConstants, front_end, highpass, lowpass, preisach_basis,
                   resonance_filter, volts_to_scaled)
 
 __all__ = ["DiagnosisError", "Spec", "Fit", "RecordingModel", "CREEP_TAUS_S", "LAMBDA_NM"]
@@ -134,9 +137,9 @@ class RecordingModel:
         if key in self._cache:
             return self._cache[key]
         lsb = 2.0 * self.daq_range / 2 ** spec.bits if spec.bits < 24 else 0.0
-        v, x = front_end(self.u, lsb, self.daq_range, int(spec.delay), self.pc.gain, lag_coef(spec.bw_hz, self.ts),
+        v, x = front_end(self.u, lsb, self.daq_range, int(spec.delay), self.pc.gain, lag_coefficient(spec.bw_hz, self.ts),
                          spec.slew_v_per_ms * 1e3 * self.ts, self.v_min, spec.v_max,
-                         relax_coef(spec.relax_tau_ms, self.ts))
+                         relax_coefficient(spec.relax_tau_ms * 1e-3, self.ts))
         cols_y = [[] for _ in self.ys]
         cols_ve = []
         tags = []
@@ -163,7 +166,7 @@ class RecordingModel:
         th = []
         for ax in self.active:
             s = 1.0 if ax == 0 else self.pc.scale_1
-            th += [1.0] + list(-10.0 * s * self.r_nom)
+            th += [1.0] + list(-REF_GAIN * s * self.r_nom)
         return np.array(th)
 
     def predict_nominal(self) -> np.ndarray:
@@ -224,13 +227,13 @@ class RecordingModel:
         if key not in self._cache:
             lsb = 2.0 * self.daq_range / 2 ** spec.bits if spec.bits < 24 else 0.0
             v, x = front_end(self.u, lsb, self.daq_range, int(spec.delay), self.pc.gain,
-                             lag_coef(spec.bw_hz, self.ts), spec.slew_v_per_ms * 1e3 * self.ts, self.v_min,
-                             spec.v_max, relax_coef(spec.relax_tau_ms, self.ts))
+                             lag_coefficient(spec.bw_hz, self.ts), spec.slew_v_per_ms * 1e3 * self.ts, self.v_min,
+                             spec.v_max, relax_coefficient(spec.relax_tau_ms * 1e-3, self.ts))
             out = {}
             for ax in self.active:
                 th = theta_base[tags == ax]
                 w = th[0] * v[:, ax] + preisach_basis(x[:, ax], self.u_lo, self.u_hi) @ th[1:]
-                out[ax] = (1.0 - self.pc.kk) * w / 10.0
+                out[ax] = (1.0 - self.pc.kk) * w * INV_REF_GAIN
             self._cache[key] = out
         return self._cache[key]
 

@@ -21,14 +21,14 @@ All numba hot loops use ``cache=True`` and take only arrays and floats.
 
 from __future__ import annotations
 
-import math
-
 import numba as nb
 import numpy as np
 
-from ..hysteresis.everett import KIND_POLY, N_POLY, POLY_EXPONENTS
-from ..hysteresis.preisach import preisach_run
-from ..layout import REF_GAIN
+from ..hysteresis.everett import KIND_POLY, N_POLY
+from ..hysteresis.preisach import preisach_run, relax_step
+from ..layout import INV_REF_GAIN
+from ..plant.amplifier import amplifier_step
+from ..plant.sensing import daq_convert
 from ..plant.mechanics import plant_coefficients
 
 __all__ = ["front_end", "linear_response", "preisach_basis", "PlantConstants", "lowpass", "highpass",
@@ -37,11 +37,15 @@ __all__ = ["front_end", "linear_response", "preisach_basis", "PlantConstants", "
 
 @nb.njit(cache=True)
 def front_end(u, lsb, range_v, delay, gain, a_bw, slew_step, v_min, v_max, relax_a):
-    """Quantiser, delay, amplifier and input relaxation of both actuators.
+    """Quantiser, delay, amplifier and input relaxation of both actuators: the twin's own
+    parts (``plant.sensing.daq_convert``, ``plant.amplifier.amplifier_step``,
+    ``hysteresis.preisach.relax_step``) in the order of ``plant.tick``.
 
     :param u: float64[n, 2] DAQ commands [V].
-    :param lsb: quantiser step [V] (0 = none); ``range_v`` the clip level [V].
+    :param lsb: quantiser step [V] (0 = none: clip only); ``range_v`` the clip level [V].
     :param delay: extra output delay [samples] (0 = none).
+    :param a_bw: amplifier lag coefficient (``plant.amplifier.lag_coefficient``).
+    :param relax_a: relaxation coefficient (``hysteresis.preisach.relax_coefficient``).
     :returns: (v_amp[n, 2] piezo-side V after each write, x[n, 2] relaxed DAQ-referred input).
     """
     n = u.shape[0]
@@ -49,40 +53,26 @@ def front_end(u, lsb, range_v, delay, gain, a_bw, slew_step, v_min, v_max, relax
     x = np.zeros((n, 2))
     d = max(delay, 0)
     buf = np.zeros((d + 1, 2))
-    pos = 0
     for i in range(2):
         vp = 0.0
         xp = 0.0
         pos = 0
-        for k in range(d + 1):
-            buf[k, i] = 0.0
         for k in range(n):
             q = u[k, i]
-            if q > range_v - lsb:
-                q = range_v - lsb
+            if lsb > 0.0:
+                q, _ = daq_convert(q, lsb, range_v)
+            elif q > range_v:
+                q = range_v
             elif q < -range_v:
                 q = -range_v
-            if lsb > 0.0:
-                q = np.round(q * (1.0 / lsb)) * lsb
             if d > 0:
                 o = buf[pos, i]
                 buf[pos, i] = q
                 pos = pos + 1 if pos + 1 < d else 0
                 q = o
-            vn = vp + a_bw * (gain * q - vp)
-            if slew_step > 0.0:
-                dv = vn - vp
-                if dv > slew_step:
-                    vn = vp + slew_step
-                elif dv < -slew_step:
-                    vn = vp - slew_step
-            if vn > v_max:
-                vn = v_max
-            elif vn < v_min:
-                vn = v_min
-            vp = vn
-            xp = xp + relax_a * (vn / 10.0 - xp)
-            v[k, i] = vn
+            vp, _ = amplifier_step(vp, q, gain, a_bw, slew_step, v_min, v_max)
+            xp = relax_step(xp, vp * INV_REF_GAIN, relax_a)
+            v[k, i] = vp
             x[k, i] = xp
     return v, x
 
@@ -115,8 +105,8 @@ def linear_response(W, axis_in, C, cp2, kk, tem2, y0o, y1o, ve0o, ve1o):
             w1 = W[k, j] if axis_in == 1 else 0.0
             ve0 = (w0 + tem2 * 0.5 * y0 / cp2) * kk
             ve1 = (w1 + tem2 * 0.5 * y1 / cp2) * kk
-            up0 = (w0 - ve0) * 0.1
-            up1 = (w1 - ve1) * 0.1
+            up0 = (w0 - ve0) * INV_REF_GAIN
+            up1 = (w1 - ve1) * INV_REF_GAIN
             for p in range(4):
                 uin = up0 if (p == 0 or p == 2) else up1
                 yp = s[p, 0]
@@ -283,15 +273,3 @@ class PlantConstants:
             out.append(oaconvolve(W, h[:m, None], axes=0)[:n])
         return out
 
-
-def lag_coef(bw_hz: float, ts: float) -> float:
-    """a = 1 − exp(−2π f Ts) (``plant.amplifier.lag_coefficient``)."""
-    return 1.0 - math.exp(-2.0 * math.pi * bw_hz * ts)
-
-
-def relax_coef(tau_ms: float, ts: float) -> float:
-    """a = 1 − exp(−Ts/τ), 1 for τ = 0 (``hysteresis.preisach.relax_coefficient``)."""
-    return 1.0 if tau_ms <= 0 else 1.0 - math.exp(-ts / (tau_ms * 1e-3))
-
-
-_ = (POLY_EXPONENTS, REF_GAIN)

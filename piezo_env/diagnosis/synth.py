@@ -1,7 +1,7 @@
 """Twin recordings with one hidden effect, for the proof (``scripts/prove_diagnosis.py``) and tests.
 
-The generator is the twin's own open-loop runner (:func:`piezo_env.identify.twin.open_loop`,
-the kernel's plant helpers), not the diagnosis's simulator. Effects the kernel models are set
+The generator is the twin's own kernel driven open loop (:meth:`piezo_env.Simulator.open_loop`,
+the one plant tick of ``plant/tick.py``), not the diagnosis's simulator. Effects the kernel models are set
 through its parameters (delay, amplifier bandwidth via ``r_out``, slew, saturation via
 ``v_max``, rate dependence via ``relax_tau_ms``, quantisation via ``daq_bits``, cross-coupling
 via ``g10_ratio``); the others are added to its signals with forms that differ from the
@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from ..layout import INV_REF_GAIN
 
 __all__ = ["excitation", "make_recording", "SYNTH_EFFECTS"]
 
@@ -90,10 +92,8 @@ def _perturbed(rng):
 def _run(over, u0, u1, seed):
     from ..params import TwinParams
     from ..simulator import Simulator
-    from ..identify.twin import open_loop
 
-    sim = Simulator(TwinParams(over))
-    return open_loop(sim, u0, u1, seed=seed)
+    return Simulator(TwinParams(over)).open_loop(u0, u1, seed=seed).signals
 
 
 def _lp(x, a):
@@ -132,7 +132,7 @@ def _apply_post(effect, mag, sig, fs, t, ce_uF):
         w = 2 * np.pi * f
         b, a = bilinear([w * w], [1.0, 2 * z * w, w * w], fs)
         for ax, yy in ((0, y0), (1, y1)):
-            up = np.r_[0.0, sig[f"u_p{ax}"][:-1]] / 10.0
+            up = np.r_[0.0, sig[f"u_p{ax}"][:-1]] * INV_REF_GAIN
             yy += 0.05 * mag * (lfilter(b, a, up) - up)
         return y0, y1, ve0
     if effect == "sensor_nonlinearity":

@@ -3,8 +3,8 @@
 :class:`StageBatch` holds the packed arrays of :class:`~piezo_env.simulator.Simulator`
 (parameters, plant coefficients, Everett coefficients) and the state of ``n`` stages, each
 with its own reference, noise and tick position. :meth:`StageBatch.advance` runs every
-stage for up to ``n_ticks`` ticks with one gain vector per stage through
-``run_batch(0, L, ...)`` on per-chunk copies of each stage's reference, noise and mask
+stage for up to ``n_ticks`` ticks with one gain vector per stage through a
+:class:`~piezo_env.loop.batch.KernelBatch` (ticks 0…L) on per-chunk copies of each stage's reference, noise and mask
 (so stages may be at different ticks of different episodes), with ``seg_start = [0]``
 and ``seg_gains[n, 1, NG]``. The metric accumulators are cleared before each chunk, so
 the returned accumulators are the statistics of that decision period; divergence status
@@ -20,7 +20,7 @@ import numpy as np
 
 from ..control.gains import NG
 from .. import layout as L
-from ..loop.kernel import batch_kernel
+from ..loop.batch import KernelBatch
 from ..metrics import new_accumulators
 from ..references import Reference
 from ..simulator import Simulator
@@ -41,21 +41,17 @@ class StageBatch:
             raise ValueError(f"n = {n}: need at least one stage")
         self.sim = sim
         self.n = n
-        self.P = np.repeat(sim.P[None], n, axis=0)
-        self.B = np.repeat(sim.B[None], n, axis=0)
-        self.A = np.repeat(sim.A[None], n, axis=0)
-        self.hcoef = np.repeat(sim.plant_coeffs[None], n, axis=0)
-        self.ccoef = np.repeat(sim.controller_coeffs[None], n, axis=0)
-        self.ctable = np.zeros((1, 1))
-        self.seg_start = np.zeros(1, np.int64)
-        self.fs, self.cs, self.stk, self.pre, self.meta, self.m = sim.initial_state(n)
-        # the state at rest is the same for every episode: computed once, copied at each start
-        self._rest = tuple(a[0].copy() for a in sim.initial_state(1))
+        self._kb = {False: KernelBatch(sim, n, 1), True: None}   # the recording batch is made on first use
+        self.kb = self._kb[False]
         self.refs: list[Reference | None] = [None] * n
         self.noise: list[np.ndarray | None] = [None] * n
         self.pos = np.zeros(n, np.int64)       # next tick of each stage's episode
         self.length = np.zeros(n, np.int64)    # ticks of each stage's reference
-        self._buf_len = -1
+
+    # the state (shared by the recording batch): accumulators, plant and controller state
+    m = property(lambda self: self.kb.m)
+    fs = property(lambda self: self.kb.fs)
+    cs = property(lambda self: self.kb.cs)
 
     # -- episodes -------------------------------------------------------
     def start(self, s: int, reference: Reference, noise_seed: int) -> None:
@@ -64,8 +60,7 @@ class StageBatch:
             raise ValueError(f"reference {reference.name!r} is a {reference.kind} reference; the env tracks positions (µm)")
         if abs(reference.sample_rate_hz - 1.0 / self.sim.ts) > 1e-9:
             raise ValueError(f"reference {reference.name} is sampled at {reference.sample_rate_hz} Hz, the twin at {1 / self.sim.ts} Hz")
-        fs, cs, stk, pre, meta, m = self._rest
-        self.fs[s], self.cs[s], self.stk[s], self.pre[s], self.meta[s], self.m[s] = fs, cs, stk, pre, meta, m
+        self.kb.reset(s)
         self.refs[s] = reference
         self.noise[s] = self.sim.noise(reference.n, noise_seed)
         self.pos[s] = 0
@@ -75,23 +70,18 @@ class StageBatch:
         return self.length - self.pos
 
     def diverged(self) -> np.ndarray:
-        return self.m[:, L.M_STATUS] != L.STATUS_OK
+        return self.kb.diverged()
 
-    def _buffers(self, nt: int, record: bool):
-        if nt != self._buf_len:
-            self._r = np.zeros((self.n, nt))
-            self._uff = np.zeros((self.n, nt))
-            self._nz = np.zeros((self.n, nt, L.NNOISE))
-            self._mask = np.zeros((self.n, nt), np.uint8)
-            self._buf_len = nt
-            self._out_rec = None
-        if record:
-            if getattr(self, "_out_rec", None) is None or self._out_rec.shape[1] != nt:
-                self._out_rec = np.zeros((self.n, nt, L.NSIG))
-            return self._out_rec
-        if getattr(self, "_out_dummy", None) is None:
-            self._out_dummy = np.zeros((self.n, 1, L.NSIG))
-        return self._out_dummy
+    def _batch(self, nt: int, record: bool) -> KernelBatch:
+        """The kernel batch of this chunk (the recording one shares the state arrays)."""
+        kb = self._kb[record]
+        if kb is None:
+            kb = self._kb[True] = KernelBatch(self.sim, self.n, nt, record=True)
+            plain = self._kb[False]
+            kb.fs, kb.cs, kb.stk, kb.pre, kb.meta, kb.m = plain.fs, plain.cs, plain.stk, plain.pre, plain.meta, plain.m
+        kb.resize(nt)
+        self.kb = kb
+        return kb
 
     def advance(self, gains: np.ndarray, n_ticks: int, record: bool = False):
         """Run every stage for ``min(n_ticks, its remaining ticks)`` ticks with ``gains[s]``.
@@ -108,8 +98,8 @@ class StageBatch:
         if gains.shape != (self.n, NG):
             raise ValueError(f"gains must be float64[{self.n}, {NG}], got shape {gains.shape}")
         nt = int(min(n_ticks, max(int(self.remaining().max()), 1)))
-        out = self._buffers(nt, record)
-        r, nz, mask = self._r, self._nz, self._mask
+        kb = self._batch(nt, record)
+        r, nz, mask = kb.r, kb.noise, kb.mask
         steps = np.minimum(self.remaining(), nt)
         for s in range(self.n):
             ref, k, q = self.refs[s], int(self.pos[s]), int(steps[s])
@@ -122,15 +112,13 @@ class StageBatch:
                 r[s, q:] = ref.values[-1]
                 nz[s, q:] = 0.0
                 mask[s, q:] = 0
-        self.m[:, _CHUNK_COLS] = new_accumulators(self.n)[:, _CHUNK_COLS]
-        seg_gains = np.ascontiguousarray(gains[:, None, :])
+        kb.m[:, _CHUNK_COLS] = new_accumulators(self.n)[:, _CHUNK_COLS]
+        kb.set_gains(gains)
         was_ok = ~self.diverged()
-        stop = batch_kernel(self.P)(0, nt, self.P, self.B, self.A, self.sim.hkind, self.hcoef, self.sim.htable, self.ccoef,
-                         self.ctable, r, self._uff, nz, self.seg_start, seg_gains, mask, self.fs, self.cs, self.stk,
-                         self.pre, self.meta, self.m, out, record)
+        stop = kb.advance(0, nt)
         # the kernel's stop tick is relative to the chunk: make it the episode's tick
         newly = was_ok & self.diverged()
-        self.m[newly, L.M_STOP_TICK] = self.pos[newly] + stop[newly]
+        kb.m[newly, L.M_STOP_TICK] = self.pos[newly] + stop[newly]
         adv = np.where(was_ok, np.minimum(stop, steps), 0)
         self.pos += np.where(was_ok, steps, 0)
-        return self.m.copy(), adv, (out.copy() if record else None)
+        return kb.m.copy(), adv, (kb.out.copy() if record else None)

@@ -1,12 +1,12 @@
 """The twin behind the backend interface, one sample clock at a time.
 
-:func:`plant_read` and :func:`plant_write` are the plant half of the kernel's tick
-(``piezo_env/loop/kernel.py``, ``run_stage``), split at the controller: the same helpers
-(``actuator_step``, ``charge_solve``, ``siso_fold`` with the kernel's folded constants, the
-DAQ and laser models) in the same order, so a run through :class:`SimBackend` with the
-recorded commands of a kernel run reproduces that run's positions bit for bit
-(``tests/test_hardware.py`` checks ≤ 1e-9 µm). The controller does not run here: the
-real-time loop runs it (:mod:`piezo_env.hardware.realtime`), exactly as on hardware.
+:func:`plant_read` and :func:`plant_write` run the one plant tick of ``plant/tick.py``
+(:func:`~piezo_env.plant.tick.plant_sense` and :func:`~piezo_env.plant.tick.plant_advance`),
+split at the controller, with the state loaded from and stored into the state vector around
+each call: the code the kernel runs, so a run through :class:`SimBackend` with the recorded
+commands of a kernel run reproduces that run's positions bit for bit
+(``tests/test_hardware.py``). The controller does not run here: the real-time loop runs it
+(:mod:`piezo_env.hardware.realtime`), exactly as on hardware.
 
 Noise: with ``n_ticks`` given, the first ``n_ticks`` samples use
 ``Simulator.noise(n_ticks, seed)``, the very draws of ``Simulator.run(..., seed)``; later
@@ -21,11 +21,8 @@ import numba as nb
 import numpy as np
 
 from .. import layout as L
-from ..loop.kernel import actuator_step, delay_outputs, path_coefficients
-from ..plant.charge import charge_solve_leak
-from ..plant.effects import effects_read, leak_write, mode_write
-from ..plant.mechanics import folded_first_state, siso_fold
-from ..plant.sensing import daq_convert, laser_read
+from ..plant.sensing import daq_convert
+from ..plant.tick import load_state, plant_advance, plant_constants, plant_position, plant_sense, store_state
 from .backend import SAMPLE_RATE_HZ, Backend, ChannelConfig, SampleRateError
 from .pacing import wait_until
 
@@ -36,101 +33,57 @@ O_Y0, O_Y1, O_Y0M, O_Y1M, O_VE0, O_VE1, O_AI_CLIP, O_VAMP0, O_VAMP1, O_AO_CLIP, 
 NOUT = 11
 
 
-@nb.njit(cache=True)
-def plant_read(p, fs, noise_row, out):
-    """Read one sample clock: true positions, laser readings [µm], V_e readings [V].
-
-    The kernel's "read" block: y = outputs of the strictly proper paths, the laser
-    quantum and noise, the 16-bit AI on V_e. Writes out[O_Y0..O_AI_CLIP].
-    """
-    lsb, daq_range, laser_res = p[L.P_DAQ_LSB], p[L.P_DAQ_RANGE], p[L.P_LASER_RES]
-    y0 = fs[L.FS_MECH + 0] + fs[L.FS_MECH + 3]
-    y1 = fs[L.FS_MECH + 6] + fs[L.FS_MECH + 9]
-    ys0, ys1 = y0, y1
-    if p[L.P_FX] != 0.0:  # output-side effects (plant/effects.py); advances their state: one read per clock
-        y0, y1, ys0, ys1 = effects_read(p, fs, y0, y1)
-    out[O_Y0] = y0
-    out[O_Y1] = y1
-    out[O_Y0M] = laser_read(ys0, noise_row[L.N_LASER0], laser_res)
-    out[O_Y1M] = laser_read(ys1, noise_row[L.N_LASER1], laser_res)
-    ve0, h0 = daq_convert(fs[L.FS_VE] + noise_row[L.N_AI0], lsb, daq_range)
-    ve1, h1 = daq_convert(fs[L.FS_VE + 1] + noise_row[L.N_AI1], lsb, daq_range)
+@nb.njit(cache=True, inline="always")
+def _sense(p, B, A, fs, noise, k, fx, out):
+    pc = plant_constants(p, B, A, fs)
+    st = load_state(fs)
+    y0, y1 = plant_position(st)
+    yt0, yt1, y0m, y1m, ai0, ai1, _clips = plant_sense(pc, p, fs, st, y0, y1, noise, k, fx)
+    ve0, h0 = daq_convert(ai0, pc.lsb, pc.daq_range)
+    ve1, h1 = daq_convert(ai1, pc.lsb, pc.daq_range)
+    out[O_Y0] = yt0
+    out[O_Y1] = yt1
+    out[O_Y0M] = y0m
+    out[O_Y1M] = y1m
     out[O_VE0] = ve0
     out[O_VE1] = ve1
     out[O_AI_CLIP] = h0 + h1
 
 
 @nb.njit(cache=True)
-def plant_write(p, B, A, hkind, hcoef, htable, fs, stk, pre, meta, u0_cmd, u1_cmd, out):
-    """Write the two DAQ outputs [V] and advance the plant to the next sample clock.
-
-    The kernel's "write" block and plant update, with its arithmetic (the folded first
-    mechanical state). ``stk, pre, meta`` are the plant's two actuator Preisach states.
-    """
-    amp_gain, v_min, v_max, a_bw, slew_step = p[L.P_AMP_GAIN], p[L.P_VMIN], p[L.P_VMAX], p[L.P_ABW], p[L.P_SLEW_STEP]
-    c_p2, c_e, t_em2 = p[L.P_CP2], p[L.P_CE], p[L.P_TEM2]
-    relax_a, hscale1, hu_lo, hu_hi, hh = p[L.P_RELAX_A], p[L.P_HSCALE1], p[L.P_HU_LO], p[L.P_HU_HI], p[L.P_HH]
-    lsb, daq_range = p[L.P_DAQ_LSB], p[L.P_DAQ_RANGE]
-    delay = int(p[L.P_DELAY])
-    c00, c10, c01, c11 = path_coefficients(B, A, 0), path_coefficients(B, A, 1), path_coefficients(B, A, 2), \
-        path_coefficients(B, A, 3)
-    h00, h01 = fs[L.FS_H0], fs[L.FS_H0 + 1]
-    k2 = np.divide(1.0, 1.0 + np.divide(c_e, c_p2))
-    kq = L.INV_REF_GAIN * (1.0 - k2)
-    ky = L.INV_REF_GAIN * (k2 * np.divide(t_em2 * 0.5, c_p2))
-    kw00, kw10, kw01, kw11 = c00[0] * kq, c10[0] * kq, c01[0] * kq, c11[0] * kq
-    ky00, ky10, ky01, ky11 = c00[0] * ky, c10[0] * ky, c01[0] * ky, c11[0] * ky
-    kh00, kh01 = kw00 * L.REF_GAIN, kw01 * L.REF_GAIN
-    kh10, kh11 = kw10 * (L.REF_GAIN * hscale1), kw11 * (L.REF_GAIN * hscale1)
-    s00 = (fs[L.FS_MECH + 0], fs[L.FS_MECH + 1], fs[L.FS_MECH + 2])
-    s10 = (fs[L.FS_MECH + 3], fs[L.FS_MECH + 4], fs[L.FS_MECH + 5])
-    s01 = (fs[L.FS_MECH + 6], fs[L.FS_MECH + 7], fs[L.FS_MECH + 8])
-    s11 = (fs[L.FS_MECH + 9], fs[L.FS_MECH + 10], fs[L.FS_MECH + 11])
-    v_amp0, v_amp1, x0, x1 = fs[L.FS_VAMP], fs[L.FS_VAMP + 1], fs[L.FS_RELAX], fs[L.FS_RELAX + 1]
-    y0 = s00[0] + s10[0]
-    y1 = s01[0] + s11[0]
-    u0, c0 = daq_convert(u0_cmd, lsb, daq_range)
-    u1, c1 = daq_convert(u1_cmd, lsb, daq_range)
-    d0, d1 = delay_outputs(fs, u0, u1, delay)
-    v_amp0, hit0, x0, dh0 = actuator_step(v_amp0, x0, d0, stk[0], pre[0], meta[0], hkind, hcoef[0], htable,
-                                           amp_gain, a_bw, slew_step, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h00)
-    v_amp1, hit1, x1, dh1 = actuator_step(v_amp1, x1, d1, stk[1], pre[1], meta[1], hkind, hcoef[1], htable,
-                                           amp_gain, a_bw, slew_step, v_min, v_max, relax_a, hu_lo, hu_hi, hh, h01)
-    u_h0 = L.REF_GAIN * dh0
-    u_h1 = L.REF_GAIN * dh1 * hscale1
-    fx = p[L.P_FX] != 0.0
-    lk0, lk1 = fs[L.FS_LEAK], fs[L.FS_LEAK + 1]  # 0 unless the leak of c_e is on (L = 0 is charge_solve)
-    v_e0, u_p0 = charge_solve_leak(v_amp0, u_h0, y0, c_p2, c_e, t_em2, lk0)
-    v_e1, u_p1 = charge_solve_leak(v_amp1, u_h1, y1, c_p2, c_e, t_em2, lk1)
-    up0 = u_p0 * L.INV_REF_GAIN
-    up1 = u_p1 * L.INV_REF_GAIN
-    if fx:  # the kernel's effects variant: the leak term in the folded first state
-        kl = L.INV_REF_GAIN * np.divide(k2, c_p2)
-        s00 = siso_fold(s00, c00, up0, folded_first_state(s00, c00, v_amp0, y0, dh0, kw00, ky00, kh00)
-                        + (c00[0] * kl) * lk0)
-        s10 = siso_fold(s10, c10, up1, folded_first_state(s10, c10, v_amp1, y1, dh1, kw10, ky10, kh10)
-                        + (c10[0] * kl) * lk1)
-        s01 = siso_fold(s01, c01, up0, folded_first_state(s01, c01, v_amp0, y0, dh0, kw01, ky01, kh01)
-                        + (c01[0] * kl) * lk0)
-        s11 = siso_fold(s11, c11, up1, folded_first_state(s11, c11, v_amp1, y1, dh1, kw11, ky11, kh11)
-                        + (c11[0] * kl) * lk1)
-        mode_write(p, fs, up0, up1)
-        leak_write(p, fs, v_e0, v_e1)
+def plant_read(p, B, A, fs, noise, k, out):
+    """Read one sample clock: true positions, laser readings [µm], V_e readings [V] into
+    out[O_Y0..O_AI_CLIP] (``noise`` float64[m, 4], row ``k``). With the effects on, this
+    advances their state: one read per clock."""
+    if p[L.P_FX] != 0.0:
+        _sense(p, B, A, fs, noise, k, True, out)
     else:
-        s00 = siso_fold(s00, c00, up0, folded_first_state(s00, c00, v_amp0, y0, dh0, kw00, ky00, kh00))
-        s10 = siso_fold(s10, c10, up1, folded_first_state(s10, c10, v_amp1, y1, dh1, kw10, ky10, kh10))
-        s01 = siso_fold(s01, c01, up0, folded_first_state(s01, c01, v_amp0, y0, dh0, kw01, ky01, kh01))
-        s11 = siso_fold(s11, c11, up1, folded_first_state(s11, c11, v_amp1, y1, dh1, kw11, ky11, kh11))
-    fs[L.FS_MECH + 0], fs[L.FS_MECH + 1], fs[L.FS_MECH + 2] = s00
-    fs[L.FS_MECH + 3], fs[L.FS_MECH + 4], fs[L.FS_MECH + 5] = s10
-    fs[L.FS_MECH + 6], fs[L.FS_MECH + 7], fs[L.FS_MECH + 8] = s01
-    fs[L.FS_MECH + 9], fs[L.FS_MECH + 10], fs[L.FS_MECH + 11] = s11
-    fs[L.FS_VAMP], fs[L.FS_VAMP + 1], fs[L.FS_RELAX], fs[L.FS_RELAX + 1] = v_amp0, v_amp1, x0, x1
-    fs[L.FS_VE], fs[L.FS_VE + 1], fs[L.FS_UP], fs[L.FS_UP + 1] = v_e0, v_e1, u_p0, u_p1
-    out[O_VAMP0] = v_amp0
-    out[O_VAMP1] = v_amp1
-    out[O_AO_CLIP] = c0 + c1
-    out[O_AMP_HIT] = hit0 + hit1
+        _sense(p, B, A, fs, noise, k, False, out)
+
+
+@nb.njit(cache=True, inline="always")
+def _advance(p, B, A, hkind, hcoef, htable, fs, stk, pre, meta, u0_cmd, u1_cmd, fx, out):
+    pc = plant_constants(p, B, A, fs)
+    st = load_state(fs)
+    y0, y1 = plant_position(st)
+    st, _u0, _u1, ao_c, amp_h, _uh0, _uh1 = plant_advance(pc, p, fs, st, y0, y1, u0_cmd, u1_cmd, stk[0], pre[0],
+                                                          meta[0], stk[1], pre[1], meta[1], hkind, hcoef[0], hcoef[1],
+                                                          htable, fx)
+    store_state(fs, st)
+    out[O_VAMP0] = st.v_amp0
+    out[O_VAMP1] = st.v_amp1
+    out[O_AO_CLIP] = ao_c
+    out[O_AMP_HIT] = amp_h
+
+
+@nb.njit(cache=True)
+def plant_write(p, B, A, hkind, hcoef, htable, fs, stk, pre, meta, u0_cmd, u1_cmd, out):
+    """Write the two DAQ outputs [V] and advance the plant to the next sample clock
+    (``stk, pre, meta``: the plant's two actuator Preisach states)."""
+    if p[L.P_FX] != 0.0:
+        _advance(p, B, A, hkind, hcoef, htable, fs, stk, pre, meta, u0_cmd, u1_cmd, True, out)
+    else:
+        _advance(p, B, A, hkind, hcoef, htable, fs, stk, pre, meta, u0_cmd, u1_cmd, False, out)
 
 
 class SimPlant:
@@ -183,7 +136,9 @@ class SimPlant:
 
     def read(self) -> tuple[float, float, float, float]:
         """The sample at the current clock: (y0_um, y1_um, v_e0_v, v_e1_v) as the sensors read them."""
-        plant_read(self.sim.P, self.fs, self._noise_row(self.k), self.out)
+        row = self._noise_row(self.k)
+        s = self.sim
+        plant_read(s.P, s.B, s.A, self.fs, row[None], 0, self.out)
         o = self.out
         return float(o[O_Y0M]), float(o[O_Y1M]), float(o[O_VE0]), float(o[O_VE1])
 

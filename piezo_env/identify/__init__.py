@@ -5,8 +5,6 @@
   zigzag with nested reversals (eqs. 5.2-5.6, with ``P(α, α) = 0`` built in).
 * :mod:`.linear` — the cross-coupled G of eq. 5.14 from one-axis chirps (eq. 5.17) by
   subspace identification (``nfoursid``, the thesis's N4SID), MATLAB-style fit %.
-* :mod:`.twin` — one-axis open-loop recordings from the twin (the Simulator drives both
-  axes with one command).
 * :mod:`.common` — named errors, input checks, the charge observer (eqs. 4.8-4.9).
 
 :func:`identify` chains them and returns parameter overrides for
@@ -15,7 +13,8 @@
     overrides = identify(ramp=rec_ramp, zigzag=rec_zigzag, chirps={0: rec_c0, 1: rec_c1})
     twin = TwinParams(overrides)
 
-Recordings are Simulator ``Result.signals`` dicts, :func:`.twin.open_loop` dicts or
+Recordings are Simulator ``Result.signals`` dicts (:meth:`piezo_env.Simulator.open_loop_axis`
+makes the one-axis runs on the twin) or
 :class:`piezo_env.recording.Recording` objects (:func:`.common.signal_of`).
 """
 

@@ -123,8 +123,8 @@ _ALIASES = {"u": ("u{i}",), "y": ("y{i}_meas", "y{i}"), "v_e": ("v_e{i}", "ve{i}
 def signal_of(rec, kind: str, axis: int) -> np.ndarray:
     """Signal ``kind`` (``"u"``, ``"y"`` or ``"v_e"``) of ``axis`` from a recording.
 
-    ``rec``: a Simulator ``Result.signals`` dict, an :func:`~piezo_env.identify.twin.open_loop`
-    dict, or a :class:`piezo_env.recording.Recording` (``u0, y0, ve0, …``).
+    ``rec``: a Simulator ``Result.signals`` dict (closed or open loop) or a
+    :class:`piezo_env.recording.Recording` (``u0, y0, ve0, …``).
     """
     names = [n.format(i=axis) for n in _ALIASES[kind]]
     for n in names:

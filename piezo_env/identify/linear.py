@@ -18,7 +18,7 @@ exponential chirp of eq. 5.17 (``references.chirp``). Here:
 One axis is excited at a time (ch. 5.2: the other actuator at 0 V), so each run yields
 one column of eq. 5.14: axis 0 driven gives G00 (→ y0) and G01 (→ y1), axis 1 gives G10
 and G11. :func:`chirp_recordings` makes such runs on the twin
-(:mod:`piezo_env.identify.twin`).
+(:meth:`piezo_env.Simulator.open_loop_axis`).
 
 Input noise: the observer's ũ_p carries the V_e reading noise (≈ 7·10⁻⁴ V DAQ-referred
 on the twin, 0.3 % of the signal), white up to Nyquist where the chirp has almost no
@@ -265,7 +265,6 @@ def chirp_recordings(sim, seed: int = 0, reference: Reference | None = None,
                      axes=(0, 1)) -> dict[int, dict[str, np.ndarray]]:
     """Twin recordings for :func:`identify_plant`: ``{axis: recording}``, chirp of eq. 5.17 on
     that axis and 0 V on the other (default ``references.chirp()``), seeded noise."""
-    from .twin import single_axis
 
     ref = reference if reference is not None else chirp()
-    return {ax: single_axis(sim, ref, ax, seed=seed + ax) for ax in axes}
+    return {ax: sim.open_loop_axis(ref, ax, seed=seed + ax).signals for ax in axes}

@@ -47,12 +47,13 @@ One tick k (Fig. 2-15: read, compute, write, then the plant runs to the next clo
 
            yf    = β_F yf + (1 − β_F) y0_meas                       feedback filter F(z)
            e     = r_k − yf
-           I     = I + Ki·e ;  u_ctrl = Kp·e + I + u_ff,k             PI, integrates Ki·e
+           I     = I + Ki·e ;  u_ctrl = Kp·e + I                        PI, integrates Ki·e
+           m_i   = u_ctrl + u_ff,i,k                                    per-axis feed-forward
            Δy    = y0_meas − y1_meas
-           sync off:    c0 = c1 = u_ctrl
-           sync stage2: D = D + Di·Δy ;  c0 = u_ctrl,  c1 = u_ctrl + (Dp·Δy + D)
-           sync both:   D = D + Di·Δy ;  c0 = u_ctrl − (Dp·Δy + D),  c1 = u_ctrl + (Dp·Δy + D)
-           master-slave: D = D + Di·Δy ; c0 = u_ctrl,  c1 = Dp·Δy + D
+           sync off:    c0 = m0, c1 = m1
+           sync stage2: D = D + Di·Δy ;  c0 = m0,  c1 = m1 + (Dp·Δy + D)
+           sync both:   D = D + Di·Δy ;  c0 = m0 − (Dp·Δy + D),  c1 = m1 + (Dp·Δy + D)
+           master-slave: D = D + Di·Δy ; c0 = m0,  c1 = (Dp·Δy + D) + u_ff,1,k
            (with charge feedback, y0m and y1m here are K_i·V_e,i + C_i instead of the laser)
            p_i   = Prsh_i(c_i)                                       controller's Preisach model
            f1_i  = β1 f1_i + (1 − β1)·K_Ai·(p_i − p_i,prev) ;  p_i,prev = p_i
@@ -99,7 +100,7 @@ and the bounded memory of ``MAXD − 1`` fixed turning points (a reversal on a f
 merges the innermost pair).
 
 Open-loop (``kind == "voltage"``) references are handled like :meth:`Simulator.run`:
-the reference is the feed-forward ``u_ff``, ``r = 0`` and Kp = Ki = 0.
+the reference is the feed-forward ``u_ff`` of both axes, ``r = 0`` and Kp = Ki = 0, sync off.
 """
 
 from __future__ import annotations
@@ -118,7 +119,7 @@ __all__ = ["reference_run", "reference_episode", "ReferenceRun", "TurningPointPr
 
 REF_GAIN = 10.0          # piezo-side → DAQ-referred volts (docs/MODEL.md)
 INV_REF_GAIN = 1.0 / REF_GAIN  # the kernel multiplies by it (no division on its dependency chain)
-DIVERGE_UM = 1e6         # |y| beyond this stops the stage
+DIVERGE_UM = L.DIVERGE_UM   # |y| beyond this stops the stage (layout.DIVERGE_UM)
 
 
 # --------------------------------------------------------------------------------------
@@ -323,8 +324,12 @@ def _effects(p, ts: float, c_p2: float, c_e: float):
 # --------------------------------------------------------------------------------------
 # the loop
 # --------------------------------------------------------------------------------------
-def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceRun:
-    """Run the first ``n_ticks`` ticks (default: all) of one stage in plain Python."""
+def reference_episode(sim, reference, gains, seed=0, n_ticks=None, u_ff=None) -> ReferenceRun:
+    """Run the first ``n_ticks`` ticks (default: all) of one stage in plain Python.
+
+    :param u_ff: feed-forward [V] per tick added to each axis's command, float[n_t] (both
+        actuators) or float[n_t, 2] (per actuator), as :meth:`Simulator.run`.
+    """
     p = sim.params
     nt_total = reference.n
     n = nt_total if n_ticks is None else int(n_ticks)
@@ -392,7 +397,11 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
     is_voltage = reference.kind == "voltage"
     vals = [float(v) for v in np.asarray(reference.values, dtype=float)[:n]]
     r_arr = [0.0] * n if is_voltage else vals
-    uff_arr = vals if is_voltage else [0.0] * n
+    uff_pair = [(v, v) for v in vals] if is_voltage else [(0.0, 0.0)] * n
+    if u_ff is not None:
+        ff = np.asarray(u_ff, dtype=float)
+        ff = np.column_stack([ff, ff]) if ff.ndim == 1 else ff
+        uff_pair = [(a + float(f[0]), b + float(f[1])) for (a, b), f in zip(uff_pair, ff[:n])]
     mask = [bool(v) for v in np.asarray(reference.mask)[:n]]
     noise = sim.noise(nt_total, seed)[:n].tolist()
     sched = _schedule(gains, nt_total)
@@ -447,24 +456,27 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
         acc[L.M_AI_CLIP] += hit0 + hit1
 
         # 2. compute
-        # yf = β_F yf + (1 − β_F) y0m;  e = r − yf;  I = I + Ki·e;  u_ctrl = Kp·e + I + u_ff,
-        # in the kernel's operation order (controller_core)
+        # yf = β_F yf + (1 − β_F) y0m;  e = r − yf;  I = I + Ki·e;  u_ctrl = Kp·e + I,
+        # m_i = u_ctrl + u_ff,i per axis, in the kernel's operation order (controller_core)
         yc0, yc1 = (y0m, y1m) if fb is None else (fb[0] * ve0 + fb[1], fb[2] * ve1 + fb[3])
+        ff0, ff1 = uff_pair[k]
         e = (r - beta_f * yf) - (1.0 - beta_f) * yc0
         kpi = kp + ki
-        u_ctrl = (kpi * (r - beta_f * yf) + (integ + uff_arr[k])) - (kpi * (1.0 - beta_f)) * yc0
+        m0 = (kpi * (r - beta_f * yf) + (integ + ff0)) - (kpi * (1.0 - beta_f)) * yc0
+        m1 = (kpi * (r - beta_f * yf) + (integ + ff1)) - (kpi * (1.0 - beta_f)) * yc0
+        u_ctrl = m0
         yf = beta_f * yf + (1.0 - beta_f) * yc0
         integ = integ + ki * e
         dy = yc0 - yc1
         if mode == "stage2" or mode == "both":
             sync_i = sync_i + di * dy
             d = dp * dy + sync_i
-            c = (u_ctrl - d, u_ctrl + d) if mode == "both" else (u_ctrl, u_ctrl + d)
+            c = (m0 - d, m1 + d) if mode == "both" else (m0, m1 + d)
         elif mode == "master_slave":
             sync_i = sync_i + di * dy
-            c = (u_ctrl, dp * dy + sync_i)
+            c = (m0, (dp * dy + sync_i) + ff1)   # the slave: its own PI on Δy and its own feed-forward
         else:
-            c = (u_ctrl, u_ctrl)
+            c = (m0, m1)
         u_cmd = [0.0, 0.0]
         u_cmp = [0.0, 0.0]
         for i in range(2):
@@ -566,7 +578,7 @@ def reference_episode(sim, reference, gains, seed=0, n_ticks=None) -> ReferenceR
     return ReferenceRun(signals, np.array(acc), stop)
 
 
-def reference_run(sim, reference, gains, seed=0, n_ticks=None) -> dict[str, np.ndarray]:
+def reference_run(sim, reference, gains, seed=0, n_ticks=None, u_ff=None) -> dict[str, np.ndarray]:
     """Recorded signals of the first ``n_ticks`` ticks (default all), as ``Simulator.run(...).signals``.
 
     :param sim: a :class:`~piezo_env.simulator.Simulator` (its params, controller model
@@ -575,5 +587,6 @@ def reference_run(sim, reference, gains, seed=0, n_ticks=None) -> dict[str, np.n
     :param gains: :class:`~piezo_env.control.gains.Gains` or a
         :class:`~piezo_env.simulator.GainSchedule`.
     :param seed: noise seed (same meaning as in :meth:`Simulator.run`).
+    :param u_ff: per-tick feed-forward [V], float[n_t] or float[n_t, 2] (as :meth:`Simulator.run`).
     """
-    return reference_episode(sim, reference, gains, seed, n_ticks).signals
+    return reference_episode(sim, reference, gains, seed, n_ticks, u_ff).signals

@@ -1,4 +1,4 @@
-"""Per-tick controller API for a real-time loop (hardware later).
+"""Per-tick controller API for the real-time loop on any backend (``hardware/realtime.py``).
 
 :class:`ControllerStepper` holds the controller state in the same arrays the kernel
 uses and calls the same compiled :func:`~piezo_env.control.controller.controller_tick`,
@@ -50,13 +50,21 @@ class ControllerStepper:
     def set_gains(self, gains: Gains) -> None:
         self.g = gains.vector()
 
-    def step(self, y0_um: float, y1_um: float, r_um: float, u_ff_v: float = 0.0) -> tuple[float, float]:
-        """Measured positions and reference [µm] → DAQ commands (u0, u1) [V]."""
-        for name, v in (("y0_um", y0_um), ("y1_um", y1_um), ("r_um", r_um), ("u_ff_v", u_ff_v)):
+    def step(self, y0_um: float, y1_um: float, r_um: float, u_ff_v: float = 0.0,
+             u_ff1_v: float | None = None) -> tuple[float, float]:
+        """Measured positions and reference [µm] → DAQ commands (u0, u1) [V].
+
+        :param u_ff_v: feed-forward of actuator 0 [V] (of both when ``u_ff1_v`` is None).
+        :param u_ff1_v: feed-forward of actuator 1 [V] (a per-axis open-loop drive).
+        """
+        if u_ff1_v is None:
+            u_ff1_v = u_ff_v
+        for name, v in (("y0_um", y0_um), ("y1_um", y1_um), ("r_um", r_um), ("u_ff_v", u_ff_v), ("u_ff1_v", u_ff1_v)):
             if not math.isfinite(v):
                 raise ValueError(f"{name} = {v}: a non-finite measurement must stop the loop, not reach the actuator")
-        controller_tick(float(y0_um), float(y1_um), float(r_um), float(u_ff_v), self.g, self.cs, self.stk, self.pre,
-                        self.meta, KIND_POLY, self.coeffs, self._table, self.u_lo, self.u_hi, 1.0, self._out)
+        controller_tick(float(y0_um), float(y1_um), float(r_um), float(u_ff_v), float(u_ff1_v), self.g, self.cs,
+                        self.stk, self.pre, self.meta, KIND_POLY, self.coeffs, self._table, self.u_lo, self.u_hi, 1.0,
+                        self._out)
         return float(self._out[0]), float(self._out[1])
 
     @property

@@ -35,10 +35,10 @@ path i (A: 0, B: 1)::
   ``K_leak = (c_e + c_p2)(1 − e^(−Ts/τ))`` [µF]. Unlike the other four it changes the
   plant: the leaked voltage appears across the piezo (u_p = v − u_h − V_e).
 
-The numba helpers below are inlined into the kernel's effects variant
-(``loop/kernel.run_stage`` with ``fx=True``), the per-tick twin
-(``hardware/sim_backend``) and the open-loop runner (``identify/twin``); the plain-Python
-reference (``loop/reference.py``) writes the same equations out from the parameters.
+The numba helpers below are inlined into the one plant tick (``plant/tick.py``) with
+``fx=True``, which the kernel's effects variant and the per-tick twin (``hardware/sim_backend``)
+run; the plain-Python reference (``loop/reference.py``) writes the same equations out from
+the parameters.
 """
 
 from __future__ import annotations
