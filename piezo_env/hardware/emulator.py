@@ -3,7 +3,8 @@
 The server (``python -m piezo_env.hardware.emulator``, started by :class:`EmulatorBackend`)
 plays the DAQ board and the stage: a 5 kHz clock on ``perf_counter_ns`` (sleep/spin, see
 :mod:`.pacing`); at each edge j it applies the latest command received (held if none came
-for edge j), advances the twin one tick (:class:`~piezo_env.hardware.sim_backend.SimPlant`)
+for edge j), advances the twin one tick (:class:`~piezo_env.hardware.sim_backend.SimPlant`;
+with the config key ``"stage"``, a foreign stage's :class:`~piezo_env.foreign.plant.ForeignPlant`)
 and sends the sample with its edge number and a late flag. The client sends one command per
 sample and blocks on the next sample, as ``wait_for_next_sample_clock`` does on NI hardware;
 so the real-time path (a process boundary, a socket, scheduling) is exercised for real.
@@ -94,12 +95,8 @@ class _Conn:
 
 def serve(sock_path: str, config: dict) -> int:
     """Run the emulator server on a connected Unix socket until the client closes it."""
-    from ..params import TwinParams
-    from ..simulator import Simulator
     from .pacing import wait_until
-    from .sim_backend import SimPlant
 
-    sim = Simulator(TwinParams(config.get("params") or {}))
     mode = config.get("mode", "hold")
     fs = float(config.get("sample_rate_hz", SAMPLE_RATE_HZ))
     seed = int(config.get("seed", 0))
@@ -110,7 +107,16 @@ def serve(sock_path: str, config: dict) -> int:
 
     sched = set_realtime_priority(config.get("rt_priority"))
     period = int(round(1e9 / fs))
-    plant = SimPlant(sim, seed, n_ticks)
+    if config.get("stage"):  # a foreign stage (piezo_env.foreign) instead of the twin: same read/write/seed
+        from ..foreign import ForeignPlant, parse_stage_spec
+
+        plant = ForeignPlant(parse_stage_spec(config["stage"]), seed)
+    else:
+        from ..params import TwinParams
+        from ..simulator import Simulator
+        from .sim_backend import SimPlant
+
+        plant = SimPlant(Simulator(TwinParams(config.get("params") or {})), seed, n_ticks)
     plant.read()
     plant.write(0.0, 0.0)  # compile / load before the clock starts
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -223,6 +229,9 @@ class EmulatorBackend(Backend):
     :param watchdog_periods: the server's own watchdog [periods].
     :param rt_priority: run the server under SCHED_FIFO at this priority (opt-in, see
         :func:`~piezo_env.hardware.pacing.set_realtime_priority`).
+    :param stage: a foreign stage's spec string (``"foreign:7"``, :mod:`piezo_env.foreign`): the
+        server then emulates that stage instead of the twin (``params`` and ``n_ticks`` are
+        not used for the plant; the controller's model still comes from ``params``).
     :param spin_us: the server spins (busy-waits) this long before each clock edge [µs] and
         sleeps in ``select`` before that; 0 (default) = never spin: the edge then comes with
         the scheduler's wake-up latency (~50 µs), but on this shared 2-core machine spinning
@@ -235,7 +244,7 @@ class EmulatorBackend(Backend):
     def __init__(self, params=None, seed: int = 0, n_ticks: int | None = None, *, mode: str = "hold",
                  sample_rate_hz: float = SAMPLE_RATE_HZ, timeout_s: float = 1.0, start_timeout_s: float = 180.0,
                  watchdog_periods: int = 250, spin_us: int = 0, rt_priority: int | None = None,
-                 channels: ChannelConfig | None = None, sim=None):
+                 channels: ChannelConfig | None = None, sim=None, stage: str | None = None):
         super().__init__(sample_rate_hz, channels or ChannelConfig(("emu/u0", "emu/u1"), ("emu/ve0", "emu/ve1"),
                                                                    ("emu/y0", "emu/y1")))
         if mode not in CLOCK_MODES:
@@ -251,6 +260,14 @@ class EmulatorBackend(Backend):
 
             raise SampleRateError(f"sample_rate_hz = {self.sample_rate_hz:g} Hz, but the twin runs at "
                                   f"{params['timing.sample_rate_hz']:g} Hz")
+        if stage is not None:  # a bad spec string fails here with its message, not in the server process
+            from ..foreign import ForeignStageError, parse_stage_spec
+
+            try:
+                self.stage_description = parse_stage_spec(stage).describe()
+            except ForeignStageError as e:
+                raise ConfigurationError(str(e)) from None
+        self.stage = stage
         self.params = params
         self._sim = sim
         self.seed, self.n_ticks, self.mode = int(seed), n_ticks, mode
@@ -282,7 +299,7 @@ class EmulatorBackend(Backend):
         params = {k: list(v) if isinstance(v, tuple) else v for k, v in self.params.as_dict().items()}
         cfg = {"params": params, "seed": self.seed, "n_ticks": self.n_ticks, "mode": self.mode,
                "sample_rate_hz": self.sample_rate_hz, "watchdog_periods": self.watchdog_periods,
-               "spin_us": self.spin_us, "rt_priority": self.rt_priority}
+               "spin_us": self.spin_us, "rt_priority": self.rt_priority, "stage": self.stage}
         root = str(Path(__file__).resolve().parents[2])
         env = dict(os.environ)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -398,6 +415,8 @@ class EmulatorBackend(Backend):
         d = super().describe()
         d.update({"seed": self.seed, "mode": self.mode, "params_digest": self.params.digest(),
                   "server_pid": self.proc.pid if self.proc is not None else "", "server_sched_fifo": self.server_rt})
+        if self.stage is not None:
+            d.update(self.stage_description)
         return d
 
 
