@@ -66,20 +66,17 @@ def _ramp(x):
 @nb.njit(cache=True)
 def _bw_piece(z, w, dA, beta, gamma_d):
     """Exact Bouc-Wen on a monotone input step of length w ≥ 0 (direction folded into dA, gamma_d)."""
+    # on the side sgn of z = 0: dz/dw = dA − (β + γ_d·sgn)·z, so z → z_eq = dA/k exponentially
     sgn = 1.0 if z > 0.0 else (-1.0 if z < 0.0 else (1.0 if dA > 0.0 else -1.0))
     k = beta + gamma_d * sgn
     z_eq = dA / k
-    if sgn * z_eq < 0.0 and z != 0.0:
-        # z moves toward z_eq across 0: time (input length) to reach 0
+    if z != 0.0 and sgn * z_eq < 0.0:
+        # z heads for z_eq on the other side: it reaches 0 after the input length w0
         w0 = math.log(1.0 - z / z_eq) / k
         if w0 < w:
-            z = 0.0
-            w = w - w0
-            sgn = -sgn
+            z, w, sgn = 0.0, w - w0, -sgn
             k = beta + gamma_d * sgn
             z_eq = dA / k
-        else:
-            return z_eq + (z - z_eq) * math.exp(-k * w)
     return z_eq + (z - z_eq) * math.exp(-k * w)
 
 
