@@ -23,7 +23,6 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .. import layout as LM
 from ..control.controller import NCS, controller_core, controller_reset
 from ..control.gains import NG, SYNC_MODE, SYNC_OFF, Gains
 from ..layout import (M_AI_CLIP, M_AMP_HIT, M_AO_CLIP, M_MAXA, M_MAXB, M_MAXS, M_MINA, M_MINB, M_MINS, M_N, M_SA,
@@ -184,7 +183,9 @@ def run_closed_loop(stage: ForeignStage, reference, gains=None, seed: int = 0, r
     """
     if not isinstance(stage, ForeignStage):
         raise ForeignStageError(f"expected a ForeignStage, got {type(stage).__name__}")
-    fs = float(getattr(reference, "sample_rate_hz", 0.0))
+    if not all(hasattr(reference, a) for a in ("values", "mask", "kind", "sample_rate_hz")):
+        raise ForeignStageError(f"reference: expected a piezo_env.references.Reference, got {type(reference).__name__}")
+    fs = float(reference.sample_rate_hz)
     if abs(fs - stage.sample_rate_hz) > 1e-9:
         raise ForeignStageError(f"reference sampled at {fs:g} Hz, the foreign stage runs at {stage.sample_rate_hz:g} Hz")
     n = int(reference.n)
@@ -220,5 +221,4 @@ def run_closed_loop(stage: ForeignStage, reference, gains=None, seed: int = 0, r
     if record:
         sig = {name: out[:stop, j].copy() for j, name in enumerate(CL_SIGNALS)}
         sig["t"] = np.arange(stop) / stage.sample_rate_hz
-    assert m.shape[0] == LM.NM
     return ClosedLoopResult(summarize(m), sig, stage.spec, int(seed))

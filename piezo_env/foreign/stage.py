@@ -138,7 +138,7 @@ def _check_effects(effects) -> dict:
         if name not in EFFECTS:
             raise ForeignStageError(f"unknown effect {name!r}; the effects are: {', '.join(EFFECT_NAMES)}")
         e = EFFECTS[name]
-        if val is None or val is False:
+        if val is None or val is False or (isinstance(val, str) and val.strip().lower() in ("off", "false", "no")):
             continue
         if val is True or (isinstance(val, str) and val.strip().lower() in ("on", "default", "true", "yes")):
             val = e.default
@@ -161,7 +161,7 @@ def _check_effects(effects) -> dict:
 # the stage
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class ForeignStage:
     """Every drawn parameter of one foreign stage (units in the key names).
 
@@ -186,6 +186,12 @@ class ForeignStage:
     sensing: dict = field(default_factory=dict)
     effect_params: dict = field(default_factory=dict)
     sample_rate_hz: float = SAMPLE_RATE_HZ
+
+    def __repr__(self) -> str:  # short: the parameters are hidden truth (``truth()`` shows them)
+        return f"ForeignStage({self.spec!r}, family={self.family!r}, n_stacks={self.n_stacks})"
+
+    def __hash__(self) -> int:  # the dict fields are not hashable; equal stages have equal specs
+        return hash(self.spec)
 
     def describe(self) -> dict:
         """The public description (what a lab would tell a visitor): no hidden parameter."""
