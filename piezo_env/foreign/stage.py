@@ -293,6 +293,9 @@ def draw_stage(seed: int, *, family: str | None = None, n_stacks: int | None = N
     hy["play"] = {"thresholds_v": [float(x) for x in r], "weights": [float(x) for x in w]}
     beta = 1.0 / _u(rng, 5.0, 20.0)
     hy["bouc_wen"] = {"a": 1.0, "beta_per_v": beta, "gamma_per_v": beta * _u(rng, -0.6, 0.6)}
+    for other in ("relay", "play", "bouc_wen"):  # drawn for every family (stable seeds), kept for the one used
+        if other != {"preisach": "relay", "pi": "play", "bouc_wen": "bouc_wen"}[fam]:
+            del hy[other]
     kind, m, ht = _table(hy)
     cal = H.calibrate(kind, m, ht)
     sigma = -cal["native_sign"] if hy["orientation"] == "ccw" else cal["native_sign"]
