@@ -97,7 +97,7 @@ def _closed_loop(par, ht, st, hs, r, uff, mask, noise, g, cstk, cpre, cmeta, cco
             break
         y0m, y1m = ro[F.R_Y0M], ro[F.R_Y1M]
         rk = r[k]
-        ctl, cst = controller_core(y0m, y1m, rk, uff[k], g, cst, cstk, cpre, cmeta, KIND_POLY, ccoef, ctable,
+        ctl, cst = controller_core(y0m, y1m, rk, uff[k], uff[k], g, cst, cstk, cpre, cmeta, KIND_POLY, ccoef, ctable,
                                    cu_lo, cu_hi, 1.0)
         plant_write(par, ht, st, hs, ctl[0], ctl[1], noise[k + 1], wo)
         m[M_AO_CLIP] += wo[F.W_AO_CLIP]
