@@ -31,8 +31,8 @@ demo: $(STAMP)
 rl: $(STAMP)
 	$(BIN)/piezo-lab train --algo ppo --timesteps 1800000 --n-envs 64 --n-steps 16 --batch-size 256 \
 		--net-arch 64,64 --log-std-init -0.5 --squash --ki-gamma 0.75:0.95 --prior thesis --residual-map stretch \
-		--min-margin 0.2 --margin-penalty 20 --margin-slack 0.005 --gain-range sync_ki=0:0.4 --gain-range k_a0=2:100 \
-		--gain-range k_a1=2:100 --amplitude 1.2:1.2 --reward-weight sync=0.1 --stair-hz 1 \
+		--min-margin 0.2 --margin-penalty 20 --margin-slack 0.005 \
+		--amplitude 1.2:1.2 --reward-weight sync=0.1 --stair-hz 1 \
 		--breakpoints 10,15,20,30,45,60,80,100,150,200 --progress-every 100000 --seed 2 \
 		--out out/rl_ppo_table.json --weights out/rl_ppo_policy.pt --json out/rl_ppo_eval.json
 	$(BIN)/piezo-lab compare thesis tuners/data/bo_table.json out/rl_ppo_table.json --json out/compare_rl.json

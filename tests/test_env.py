@@ -170,7 +170,8 @@ def test_bad_actions():
         env.step(np.zeros(3))
     _, _, _, _, info = env.step(np.array([2.0, -3.0, 0.5, 0.0, 1.0]))
     assert info["action_clipped"] == 2
-    assert info["gains"]["k_a0"] == pytest.approx(40.0) and info["gains"]["k_a1"] == pytest.approx(2.0)
+    # clipped to the box edges (the one box of control.gains: K_A in 2-100)
+    assert info["gains"]["k_a0"] == pytest.approx(100.0) and info["gains"]["k_a1"] == pytest.approx(2.0)
     _, _, _, _, info = env.step(np.zeros(5))
     assert info["action_clipped"] == 0
 
@@ -199,7 +200,7 @@ def test_freeze_and_add_gains():
     obs, info = env.reset(seed=1)
     assert env.observation_space.shape == (21 + 2,)
     _, _, _, _, info = env.step(np.array([-1.0, 1.0]))
-    assert info["gains"]["kp"] == pytest.approx(0.2) and info["gains"]["ki"] == pytest.approx(0.5)
+    assert info["gains"]["kp"] == pytest.approx(0.4) and info["gains"]["ki"] == pytest.approx(0.35)  # box edges
     assert info["gains"]["k_a0"] == 13.6  # frozen at base_gains
 
 

@@ -18,17 +18,22 @@ PPO_KW = {"n_steps": 64, "batch_size": 32, "n_epochs": 2}
 BPS = (30.0, 100.0)
 
 
+#: an untrained policy acts near its box's centre; the one gain box's centre (K_A 51, Di 0.2 V/µm
+#: per tick) is nominally unstable, so these 128-step runs search a box around Table 7-1
+SMALL_BOX = {"gain_ranges": {"k_a0": (2.0, 40.0), "k_a1": (2.0, 40.0), "sync_ki": (0.0, 0.12)}}
+
+
 @pytest.fixture(scope="module")
 def ppo_runs():
-    a = train("ppo", 128, seed=3, n_envs=2, algo_kwargs=PPO_KW)
-    b = train("ppo", 128, seed=3, n_envs=2, algo_kwargs=PPO_KW)
+    a = train("ppo", 128, seed=3, n_envs=2, algo_kwargs=PPO_KW, env_kwargs=SMALL_BOX)
+    b = train("ppo", 128, seed=3, n_envs=2, algo_kwargs=PPO_KW, env_kwargs=SMALL_BOX)
     return a, b
 
 
 def test_training_runs_and_table_loads(ppo_runs, tmp_path):
     res, _ = ppo_runs
     assert res.timesteps == 128 and res.wall_s > 0
-    table = export_table(model_predictor(res.model), BPS, provenance={"seed": 3})
+    table = export_table(model_predictor(res.model), BPS, env_kwargs=SMALL_BOX, provenance={"seed": 3})
     path = table.save(tmp_path / "rl.json")
     back = GainTable.load(path)
     assert back == table
@@ -42,11 +47,11 @@ def test_training_runs_and_table_loads(ppo_runs, tmp_path):
 
 def test_same_seed_same_table(ppo_runs):
     a, b = ppo_runs
-    ta = export_table(model_predictor(a.model), BPS)
-    tb = export_table(model_predictor(b.model), BPS)
+    ta = export_table(model_predictor(a.model), BPS, env_kwargs=SMALL_BOX)
+    tb = export_table(model_predictor(b.model), BPS, env_kwargs=SMALL_BOX)
     assert ta.to_dict()["gains"] == tb.to_dict()["gains"]
-    c = train("ppo", 128, seed=4, n_envs=2, algo_kwargs=PPO_KW)
-    tc = export_table(model_predictor(c.model), BPS)
+    c = train("ppo", 128, seed=4, n_envs=2, algo_kwargs=PPO_KW, env_kwargs=SMALL_BOX)
+    tc = export_table(model_predictor(c.model), BPS, env_kwargs=SMALL_BOX)
     assert tc.to_dict()["gains"] != ta.to_dict()["gains"]
 
 

@@ -43,24 +43,14 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
+from piezo_env.control.gains import GAIN_BOUNDS, INNER_GAINS, OUTER_GAINS
 from piezo_env.errors import PiezoLabError
 
-#: name -> (low, high, log scale, unit, description). The defaults of the tuned search.
-SEARCH_SPACE = {
-    "k_a0": (2.0, 100.0, True, "1", "K_A of axis 0 (thesis 6.1-13.6)"),
-    "k_a1": (2.0, 100.0, True, "1", "K_A of axis 1 (thesis 5.8-13.5)"),
-    "beta_f1": (0.5, 0.995, False, "1", "pole of F1 (thesis 0.8-0.963)"),
-    "sync_kp": (0.0, 1.2, False, "V/µm", "sync Dp (thesis 0.21; nominally unstable from ≈ 0.9)"),
-    "sync_ki": (0.0, 0.4, False, "V/µm per tick", "sync Di (thesis 0.02)"),
-}
-#: added with ``tune_outer=True``
-#: (narrow: on the twin the error has a sharp valley in Ki around the thesis's 0.215, e.g. at
-#: 30 Hz the edge error doubles from Ki = 0.215 to 0.19 or 0.24; docs/TUNING.md)
-OUTER_SPACE = {
-    "kp": (0.4, 1.5, False, "V/µm", "outer Kp (thesis 0.9)"),
-    "ki": (0.15, 0.35, False, "V/µm per tick", "outer Ki (thesis 0.215)"),
-    "beta_f": (0.6, 0.9, False, "1", "pole of the feedback filter F(z) (thesis 0.8)"),
-}
+#: name -> (low, high, log scale, unit, description): the one gain box
+#: (``piezo_env.control.gains.GAIN_BOUNDS``), compensator and sync gains
+SEARCH_SPACE = {k: GAIN_BOUNDS[k] for k in INNER_GAINS}
+#: added with ``tune_outer=True`` (narrow: the error has a sharp valley in Ki, see GAIN_BOUNDS)
+OUTER_SPACE = {k: GAIN_BOUNDS[k] for k in OUTER_GAINS}
 SAMPLERS = ("tpe", "gp", "cmaes")
 DEFAULT_STORAGE = "sqlite:///out/tune.db"
 FAILED_COST_NM = 1e4           # cost of a diverged run [nm]

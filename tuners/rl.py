@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
+from piezo_env.control.gains import GAIN_BOUNDS, OUTER_GAINS
 from piezo_env.errors import PiezoLabError
 
 DEFAULT_ENV = "piezo_env/PiezoStageBandit-v0"
@@ -44,7 +45,7 @@ DEFAULT_N_ENVS = 8
 #: inner gains with the thesis's outer PI lose 14-40 % of its gain), so the RL searches them too, in
 #: the Bayesian optimisation's narrow box (``tuners.bo.OUTER_SPACE``: the error has a sharp valley in Ki).
 DEFAULT_ACTION_GAINS = ("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki", "kp", "ki", "beta_f")
-OUTER_RANGES = {"kp": (0.4, 1.5), "ki": (0.15, 0.35), "beta_f": (0.6, 0.9)}
+OUTER_RANGES = {k: GAIN_BOUNDS[k][:2] for k in OUTER_GAINS}
 
 
 def default_env_kwargs(action_gains=DEFAULT_ACTION_GAINS) -> dict:

@@ -11,6 +11,7 @@ import math
 import sys
 import time
 
+from piezo_env.control.gains import GAIN_BOUNDS
 from piezo_env.cli import _positive as _pos_float  # the argparse types the other commands use
 
 from .cli import _pos_int
@@ -350,17 +351,17 @@ def register(sub) -> None:
                         "25 steps per episode (the table takes the median gains of an episode's second half)")
     t.add_argument("--action-gains", default=",".join(DEFAULT_ACTION_GAINS),
                    help="gains the agent sets, comma-separated (default " + ",".join(DEFAULT_ACTION_GAINS) +
-                        "): k_a0, k_a1 [1] in 2-40, beta_f1 [1] in 0.5-0.995, sync_kp [V/µm] in 0-1.2, "
-                        "sync_ki [V/µm per tick] in 0-0.12, kp [V/µm] in 0.4-1.5, ki [V/µm per tick] in "
-                        "0.15-0.35, beta_f [1] in 0.6-0.9 (the BO's box); the others stay at the thesis's values")
+                        "): " + ", ".join(f"{k} [{b[3]}] in {b[0]:g}-{b[1]:g}" for k, b in GAIN_BOUNDS.items()) +
+                        " (the one gain box, the BO's too); the others stay at the thesis's values")
     t.add_argument("--gain-range", type=_gain_range, action="append", metavar="NAME=LO:HI",
                    help="change one action gain's box (repeatable), e.g. sync_ki=0:0.4 k_a0=2:100 (units as in "
-                        "--action-gains: V/µm, V/µm per tick or 1); the BO searches Di in 0-0.4 and K_A in 2-100")
-    t.add_argument("--prior", choices=("none", "thesis"), default="none",
+                        "--action-gains: V/µm, V/µm per tick or 1)")
+    t.add_argument("--prior", choices=("none", "thesis"), default="thesis",
                    help="residual action space: thesis = the env gets clip(a0(f) + s*a, -1, 1), a0(f) the action of "
                         "the thesis's Table 7-1 gains at the observed frequency f [Hz] (PCHIP in ln f, clamped "
                         "outside 30-100 Hz; the stair gets the 30 Hz row): the RL refines the hand-tuned schedule "
-                        "(default none: the policy's action is the env's)")
+                        "(default; the centre of the gain box is nominally unstable, so an untrained agent starts from "
+                        "the thesis's schedule); none: the policy's action is the env's")
     t.add_argument("--residual-scale", type=_pos_float, default=1.0,
                    help="s of --prior: the policy's action a in [-1, 1] moves the env action by up to s "
                         "(in the env's normalised units, 2 = the whole box; default 1)")

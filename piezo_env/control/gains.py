@@ -22,6 +22,30 @@ SYNC_OFF, SYNC_STAGE2, SYNC_BOTH, SYNC_MASTER_SLAVE = 0, 1, 2, 3
 SYNC_MODES = {"off": SYNC_OFF, "stage2": SYNC_STAGE2, "both": SYNC_BOTH, "master_slave": SYNC_MASTER_SLAVE}
 
 
+#: The one box of every tunable gain, read by the envs' action space (``envs.core.GAIN_SPECS``),
+#: the Bayesian optimisation (``tuners.bo.SEARCH_SPACE`` / ``OUTER_SPACE``) and the RL
+#: (``tuners.rl.OUTER_RANGES``): name -> (low, high, log scale, unit, description with the
+#: thesis value). The outer PI's box is narrow on purpose: on the twin the error has a sharp
+#: valley in Ki around the thesis's 0.215 (at 30 Hz the edge error doubles from Ki = 0.215 to 0.19
+#: or 0.24; docs/TUNING.md).
+GAIN_BOUNDS = {
+    "k_a0": (2.0, 100.0, True, "1", "K_A of axis 0 (thesis 6.1-13.6, Table 7-1)"),
+    "k_a1": (2.0, 100.0, True, "1", "K_A of axis 1 (thesis 5.8-13.5, Table 7-1)"),
+    "beta_f1": (0.5, 0.995, False, "1", "pole of F1 (thesis 0.8-0.963, Table 7-1)"),
+    "sync_kp": (0.0, 1.2, False, "V/µm", "sync Dp (thesis 0.21; nominally unstable from ≈ 0.9)"),
+    "sync_ki": (0.0, 0.4, False, "V/µm per tick", "sync Di (thesis 0.02)"),
+    "kp": (0.4, 1.5, False, "V/µm", "outer Kp (thesis 0.9)"),
+    "ki": (0.15, 0.35, False, "V/µm per tick", "outer Ki (thesis 0.215)"),
+    "beta_f": (0.6, 0.9, False, "1", "pole of the feedback filter F(z) (thesis 0.8, eq. 6.9)"),
+}
+#: the gain vector index of each name of :data:`GAIN_BOUNDS`
+GAIN_INDEX = {"k_a0": KA0, "k_a1": KA1, "beta_f1": BETA_F1, "sync_kp": SYNC_KP, "sync_ki": SYNC_KI, "kp": KP,
+              "ki": KI, "beta_f": BETA_F}
+#: the compensator and sync gains (the default search); the outer PI and F(z) are :data:`OUTER_GAINS`
+INNER_GAINS = ("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki")
+OUTER_GAINS = ("kp", "ki", "beta_f")
+
+
 class GainError(PiezoLabError, ValueError):
     """A gain set is invalid; the message names the gain."""
 

@@ -13,23 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import references as R
-from ..control.gains import BETA_F, BETA_F1, KA0, KA1, KI, KP, SYNC_KI, SYNC_KP, Gains, GainError
+from ..control.gains import (GAIN_BOUNDS, GAIN_INDEX, INNER_GAINS, Gains, GainError)
 from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_SYNC
 from .. import layout as L
 
-#: gain name -> (index in the gain vector, default range (lo, hi), unit)
-GAIN_SPECS = {
-    # the same box as the Bayesian optimisation's search space (tuners/bo.py SEARCH_SPACE)
-    "k_a0": (KA0, (2.0, 40.0), "1"),
-    "k_a1": (KA1, (2.0, 40.0), "1"),
-    "beta_f1": (BETA_F1, (0.5, 0.995), "1 (pole of F1)"),
-    "sync_kp": (SYNC_KP, (0.0, 1.2), "V/µm"),
-    "sync_ki": (SYNC_KI, (0.0, 0.12), "V/µm per tick"),
-    "kp": (KP, (0.2, 2.0), "V/µm"),
-    "ki": (KI, (0.02, 0.5), "V/µm per tick"),
-    "beta_f": (BETA_F, (0.5, 0.95), "1 (pole of F)"),
-}
-DEFAULT_ACTION_GAINS = ("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki")
+#: gain name -> (index in the gain vector, default range (lo, hi), unit): the one box of
+#: ``control.gains.GAIN_BOUNDS`` (the optimisers search the same one)
+GAIN_SPECS = {name: (GAIN_INDEX[name], (b[0], b[1]), b[3]) for name, b in GAIN_BOUNDS.items()}
+DEFAULT_ACTION_GAINS = INNER_GAINS
 
 #: default reference distribution (each key may be overridden with ``reference_dist={...}``)
 DEFAULT_REFERENCE_DIST = {
