@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from .errors import PiezoLabError
 
-__all__ = ["ParamSpec", "SPECS", "TwinParams", "ParameterError"]
+__all__ = ["ParamSpec", "SPECS", "TwinParams", "ParameterError", "fold_effects"]
 
 
 class ParameterError(PiezoLabError, ValueError):
@@ -329,3 +329,44 @@ def _flatten(values: dict[str, Any], prefix: str = "") -> dict[str, Any]:
             flat[key] = v
     return flat
 
+
+def fold_effects(p: TwinParams) -> TwinParams:
+    """The twin the kernel runs: the diagnosis's ``effects.*`` findings that the closed-loop
+    kernel models, written into its own keys (and reset to "off"), so that an improved twin
+    from ``piezo-lab diagnose --params-out`` loads into the Simulator and the env:
+
+    delay → ``timing.extra_delay_samples`` (added), amplifier bandwidth → ``amplifier.r_out_ohm``
+    (1/(2π f C_load); ``bw_max_hz`` raised if needed), slew → ``amplifier.slew_v_per_ms``,
+    saturation → ``amplifier.v_max``, rate dependence → ``hysteresis.relax_tau_ms``, DAQ bits →
+    ``sensing.daq_bits``, cross-coupling → ``mechanics.g01_gain`` × g01 scale and
+    ``mechanics.g10_ratio`` × g10 scale / g01 scale (G10 = g10_ratio·G01).
+
+    Creep, thermal drift, an extra structural mode, cyclic error and charge leakage keep
+    their ``effects.*`` keys: the kernel's effects variant reads them directly
+    (:mod:`piezo_env.plant.effects`, packed by :meth:`Simulator._stage_vector`).
+    """
+    from .plant.amplifier import load_capacitance_uF  # a formula of the plant room, no numba state
+
+    over = {}
+    if p["effects.delay_samples"]:
+        over["timing.extra_delay_samples"] = p["timing.extra_delay_samples"] + p["effects.delay_samples"]
+    f = p["effects.amplifier_bandwidth_hz"]
+    if f > 0:
+        c_load = load_capacitance_uF(p["charge.c_p_uF"], p["charge.n_parallel"], p["charge.c_e_uF"])
+        over["amplifier.r_out_ohm"] = 1.0 / (2.0 * math.pi * f * c_load * 1e-6)
+        over["amplifier.bw_max_hz"] = max(p["amplifier.bw_max_hz"], f)
+    for eff, key in (("effects.slew_v_per_ms", "amplifier.slew_v_per_ms"), ("effects.v_max_v", "amplifier.v_max"),
+                     ("effects.relax_tau_ms", "hysteresis.relax_tau_ms"), ("effects.daq_bits", "sensing.daq_bits")):
+        if p[eff] > 0:
+            over[key] = p[eff]
+    s10, s01 = p["effects.g10_scale"], p["effects.g01_scale"]
+    if s10 != 1.0 or s01 != 1.0:  # G10 = g10_ratio·G01: scaling G01 alone must leave G10 as found
+        over["mechanics.g01_gain"] = p["mechanics.g01_gain"] * s01
+        over["mechanics.g10_ratio"] = p["mechanics.g10_ratio"] * s10 / s01
+    if not over:
+        return p
+    defaults = TwinParams()
+    reset = {k: defaults[k] for k in ("effects.delay_samples", "effects.amplifier_bandwidth_hz", "effects.slew_v_per_ms",
+                                       "effects.v_max_v", "effects.relax_tau_ms", "effects.daq_bits", "effects.g10_scale",
+                                       "effects.g01_scale")}
+    return TwinParams({**p.as_dict(), **over, **reset})

@@ -100,14 +100,14 @@ from scipy.optimize import brentq
 
 from .control.gains import GainError, Gains
 from .layout import REF_GAIN
-from .params import TwinParams
+from .params import TwinParams, fold_effects
 from .plant.amplifier import bandwidth_hz, lag_coefficient, load_capacitance_uF
 from .plant.mechanics import PATHS, plant_coefficients
 from .errors import PiezoLabError
 
 __all__ = ["StabilityError", "LinearLoop", "linear_loop", "small_gain", "margins", "closed_loop_poles",
            "simulate_linear", "growth_rate", "printed_m", "ss_freqresp", "literal_params", "thesis_table",
-           "THESIS_HINF", "PSI_THESIS"]
+           "THESIS_HINF", "PSI_THESIS", "uncertain_margin"]
 
 #: the thesis's published result (ch. 6.4) and its ψ = W (ch. 6.4, 7.1)
 THESIS_HINF = 0.847
@@ -415,7 +415,10 @@ def linear_loop(gains, params: TwinParams | None = None, psi=None, *, w: float =
     :param gains: :class:`~piezo_env.control.gains.Gains` (or a dict); K_A, β1 and the
         compensation flag do not enter the linear loop.
     :param params: twin parameters (default :class:`TwinParams()`); :func:`literal_params`
-        gives the thesis's plant with G10 := G01.
+        gives the thesis's plant with G10 := G01. The diagnosis's linear findings
+        (``effects.delay_samples``, ``amplifier_bandwidth_hz``, ``relax_tau_ms``, ``g10_scale``,
+        ``g01_scale``) enter as the kernel runs them (:func:`~piezo_env.params.fold_effects`);
+        creep, drift, cyclic error, an extra mode and charge leakage are not in the linear loop.
     :param psi: None for the twin's actuator ψ_i(z) (amplifier lag, loss slope, charge
         divider, back-coupling), or a number / pair: the constant ψ of ch. 6.4.
     :param w: uncertainty weight W of ch. 6.4 (0.66).
@@ -431,6 +434,7 @@ def linear_loop(gains, params: TwinParams | None = None, psi=None, *, w: float =
     p = params if params is not None else TwinParams()
     if not isinstance(p, TwinParams):
         raise StabilityError(f"params: expected a TwinParams, got {type(p).__name__}")
+    p = fold_effects(p)  # the diagnosis's linear findings (delay, bandwidth, τ, G scales) as the kernel runs them
     mode = g.sync_mode if sync_mode is None else sync_mode
     if mode not in ("off", "stage2", "both"):
         raise StabilityError(f"sync_mode = {mode!r}: must be 'off', 'stage2' or 'both'")
@@ -635,6 +639,39 @@ def small_gain(gains, params: TwinParams | None = None, psi=None, w: float = PSI
             ms["open_loop_unstable_poles"] = int(np.sum(np.abs(ps) > 1 + 1e-9))
             out["sync"] = ms
     return out
+
+
+def uncertain_margin(gains, params: TwinParams | None = None, *, delay_samples: int = 0,
+                     gain_rel: float = 0.0) -> dict:
+    """The robust margin that holds for every plant of an uncertainty set: the smallest
+    ``max_relative_uncertainty`` (1/‖T_I‖∞, 0 when nominally unstable) of :func:`small_gain` over
+
+    * 0 … ``delay_samples`` extra samples of loop delay beyond the twin's own
+      (``timing.extra_delay_samples``; a DAQ whose V_e/laser row convention or pacing adds a tick), and
+    * the plant's gain G scaled by 1 − ``gain_rel``, 1 and 1 + ``gain_rel`` (identification error of
+      G's gains; all four paths together).
+
+    :returns: ``{"margin", "worst": {"extra_delay", "gain_scale"}, "grid": [...]}``; with
+        ``delay_samples = 0`` and ``gain_rel = 0`` the margin is :func:`small_gain`'s.
+    """
+    if isinstance(delay_samples, bool) or not isinstance(delay_samples, (int, np.integer)) or not 0 <= delay_samples <= 8:
+        raise StabilityError(f"delay_samples = {delay_samples!r}: expected an integer 0-8 (extra samples of loop delay)")
+    if isinstance(gain_rel, bool) or not isinstance(gain_rel, (int, float)) or not (0.0 <= gain_rel < 1.0):
+        raise StabilityError(f"gain_rel = {gain_rel!r}: expected a fraction in [0, 1) (relative plant-gain uncertainty)")
+    p = fold_effects(params if params is not None else TwinParams())
+    d0 = int(p["timing.extra_delay_samples"])
+    B, A = plant_coefficients(p)
+    scales = (1.0,) if gain_rel == 0 else (1.0 - gain_rel, 1.0, 1.0 + gain_rel)
+    grid, worst = [], None
+    for d in range(d0, d0 + int(delay_samples) + 1):
+        for sc in scales:
+            r = small_gain(gains, p, extra_delay=d, plant=(B * sc, A), with_margins=False)
+            m = float(r["max_relative_uncertainty"])
+            grid.append({"extra_delay": d, "gain_scale": sc, "margin": m})
+            if worst is None or m < worst["margin"]:
+                worst = grid[-1]
+    return {"margin": worst["margin"], "worst": {"extra_delay": worst["extra_delay"], "gain_scale": worst["gain_scale"]},
+            "grid": grid}
 
 
 # ---------------------------------------------------------------------------------------

@@ -85,6 +85,13 @@ class TuneConfig:
         a sine: ``gains_at(0)`` (the stair, any step-like reference) then gets stair-tuned gains,
         while the sine rows are free to trade stair behaviour for tracking (the thesis runs its
         stair with its 30 Hz row; a 30 Hz row tuned on the sine alone was 3.2x worse on the stair).
+    :param ensemble: twins drawn around the nominal one (``tuners.ensemble.draw_ensemble``:
+        path gains × exp(N(0, ``ensemble_gain_rel``)), 0 … ``ensemble_delay_max`` extra samples of
+        delay, seeded by ``ensemble_seed``); each trial is scored by the CVaR over (twin × noise
+        seed) and constrained by the smallest margin over the twins (0 = the nominal twin alone).
+    :param delay_uncertainty: the constraint holds with up to this many extra samples of loop
+        delay on every twin (``piezo_env.stability.uncertain_margin``).
+    :param gain_uncertainty: ... and with the plant gain scaled by 1 ± this fraction.
     :param warm_start: frequencies run in ascending order; when the best feasible gains of the
         previous (lower) sine breakpoint score better at f than the thesis's, a new study also
         gets them as trial 1 and CMA-ES starts there, else it starts at the thesis.
@@ -111,6 +118,12 @@ class TuneConfig:
     heartbeat_s: int = 10
     params_path: str | None = None
     study_prefix: str = "piezo"
+    ensemble: int = 0
+    ensemble_gain_rel: float = 0.1
+    ensemble_delay_max: int = 1
+    ensemble_seed: int = 0
+    delay_uncertainty: int = 0
+    gain_uncertainty: float = 0.0
 
     def validate(self) -> "TuneConfig":
         fr = [float(f) for f in self.frequencies_hz]
@@ -145,7 +158,24 @@ class TuneConfig:
             raise TuneError(f"--duration {self.duration_s} s: must exceed the warm-up {self.warmup_s} s by > 20 ms")
         if self.sync_mode not in ("off", "stage2", "both"):
             raise TuneError(f"sync mode {self.sync_mode!r}: off, stage2 or both")
+        if isinstance(self.delay_uncertainty, bool) or not isinstance(self.delay_uncertainty, int) \
+                or not 0 <= self.delay_uncertainty <= 4:
+            raise TuneError(f"--delay-uncertainty {self.delay_uncertainty!r}: an integer 0-4 (extra samples of delay)")
+        if isinstance(self.gain_uncertainty, bool) or not (isinstance(self.gain_uncertainty, (int, float))
+                                                            and 0 <= self.gain_uncertainty <= 0.5):
+            raise TuneError(f"--gain-uncertainty {self.gain_uncertainty!r}: a fraction in [0, 0.5]")
+        from .ensemble import check_ensemble
+
+        check_ensemble(self.ensemble, self.ensemble_gain_rel, self.ensemble_delay_max)
         return self
+
+    def twins(self) -> list:
+        """The twins a trial is scored on: the nominal one (``params_path``), then the drawn ensemble."""
+        from .ensemble import draw_ensemble
+
+        p = _params(self.params_path)
+        return [p] + draw_ensemble(p, self.ensemble, gain_rel=self.ensemble_gain_rel,
+                                   delay_max=self.ensemble_delay_max, seed=self.ensemble_seed)
 
     def space(self) -> dict:
         sp = dict(SEARCH_SPACE)
@@ -161,6 +191,11 @@ class TuneConfig:
         d = asdict(self)
         for k in ("n_trials", "storage", "heartbeat_s", "frequencies_hz", "study_prefix"):
             d.pop(k)
+        if d["params_path"] is not None:
+            d.pop("params_path")        # the twin's content (params_digest) names the study, not its path
+        for k, v in _ROBUST_DEFAULTS.items():
+            if d[k] == v:
+                d.pop(k)                # absent at their defaults: the studies of earlier versions resume
         d["space"] = {k: v[:3] for k, v in self.space().items()}
         d["params_digest"] = _params(self.params_path).digest()
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:10]
@@ -174,6 +209,10 @@ class TuneConfig:
 
     def study_name(self, freq_hz: float) -> str:
         return f"{self.study_prefix}-{freq_hz:g}Hz-{self.settings_hash()}"
+
+
+_ROBUST_DEFAULTS = {"ensemble": 0, "ensemble_gain_rel": 0.1, "ensemble_delay_max": 1, "ensemble_seed": 0,
+                    "delay_uncertainty": 0, "gain_uncertainty": 0.0}
 
 
 def _params(path):
@@ -298,10 +337,19 @@ class Objective:
     """The trial function for one frequency (see the module docstring)."""
 
     def __init__(self, cfg: TuneConfig, freq_hz: float, sim=None, worker: int = 0):
+        """:param sim: the Simulator of the nominal twin, or the list of Simulators of
+        :meth:`TuneConfig.twins` (built here when None)."""
         from piezo_env import Simulator, references
 
         self.cfg, self.freq_hz, self.worker = cfg, float(freq_hz), int(worker)
-        self.sim = sim or Simulator(_params(cfg.params_path))
+        if sim is None:
+            sims = [Simulator(p) for p in cfg.twins()]
+        elif isinstance(sim, (list, tuple)):
+            sims = list(sim)
+        else:
+            sims = [sim] + [Simulator(p) for p in cfg.twins()[1:]]
+        self.sims = sims
+        self.sim = sims[0]
         self.is_stair = cfg.is_stair(self.freq_hz)
         self.ref = references.stair() if self.is_stair else references.sine(self.freq_hz, cfg.duration_s,
                                                                              warmup_s=cfg.warmup_s)
@@ -309,30 +357,39 @@ class Objective:
         self.k_half = first + (self.ref.n - first) // 2       # half of the scored part
         self.space = cfg.space()
         self.penalise = cfg.sampler == "cmaes"                 # no constraints API
-        n = len(cfg.seeds)
+        n = len(cfg.seeds) * len(sims)
         self.base_half = self.base_full = [None] * n
-        if cfg.paths == "rel":                                 # the thesis on the same seeds
-            b = ChunkedBatch(self.sim, self.ref, [thesis_gains_at(cfg, 0.0 if self.is_stair else self.freq_hz)] * n,
-                             cfg.seeds)
-            self.base_half = b.advance(self.k_half)
-            self.base_full = b.advance(self.ref.n)
+        if cfg.paths == "rel":                                 # the thesis on the same seeds and twins
+            g0 = thesis_gains_at(cfg, 0.0 if self.is_stair else self.freq_hz)
+            self.base_half, self.base_full = [], []
+            for sm in sims:
+                b = ChunkedBatch(sm, self.ref, [g0] * len(cfg.seeds), cfg.seeds)
+                self.base_half += b.advance(self.k_half)
+                self.base_full += b.advance(self.ref.n)
 
     def suggest(self, trial) -> dict:
         return {k: trial.suggest_float(k, lo, hi, log=log) for k, (lo, hi, log, _, _) in self.space.items()}
 
     def margin(self, gains) -> tuple[float, float]:
-        from piezo_env.stability import small_gain
+        """(robust margin, ‖M‖∞ of the nominal twin): the smallest margin over the twins, each with
+        the configured delay and gain uncertainty (``stability.uncertain_margin``)."""
+        from piezo_env.stability import small_gain, uncertain_margin
 
         r = small_gain(gains, self.sim.params, with_margins=False)
-        return float(r["max_relative_uncertainty"]), float(r["hinf"])
+        m = float(r["max_relative_uncertainty"])
+        if len(self.sims) > 1 or self.cfg.delay_uncertainty or self.cfg.gain_uncertainty:
+            for sm in self.sims:
+                m = min(m, uncertain_margin(gains, sm.params, delay_samples=self.cfg.delay_uncertainty,
+                                            gain_rel=self.cfg.gain_uncertainty)["margin"])
+        return m, float(r["hinf"])
 
     def evaluate(self, gains, trial=None) -> tuple[float, dict]:
-        """Risk [nm] of one gain set over the seeds; reports the half-episode value to ``trial``."""
+        """Risk [nm] of one gain set over the twins and seeds; reports the half-episode value to ``trial``."""
         import optuna
 
-        n = len(self.cfg.seeds)
-        batch = ChunkedBatch(self.sim, self.ref, [gains] * n, self.cfg.seeds)
-        half = batch.advance(self.k_half)
+        ns = len(self.cfg.seeds)
+        batches = [ChunkedBatch(sm, self.ref, [gains] * ns, self.cfg.seeds) for sm in self.sims]
+        half = [m for b in batches for m in b.advance(self.k_half)]
         r_half = cvar([episode_cost(m, self.cfg.w_sync, self.cfg.paths, b0) for m, b0 in zip(half, self.base_half)],
                       self.cfg.alpha)
         if trial is not None:
@@ -340,11 +397,12 @@ class Objective:
             if self.cfg.prune and trial.should_prune():
                 trial.set_user_attr("objective_half_nm", r_half)
                 raise optuna.TrialPruned(f"half-episode risk {r_half:.2f} nm")
-        full = batch.advance(self.ref.n)
+        full = [m for b in batches for m in b.advance(self.ref.n)]
         costs = [episode_cost(m, self.cfg.w_sync, self.cfg.paths, b0) for m, b0 in zip(full, self.base_full)]
-        stats = {"std_a_nm": float(np.mean([m["error_std_nm"]["a"] for m in full])),
-                 "std_b_nm": float(np.mean([m["error_std_nm"]["b"] for m in full])),
-                 "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in full])),
+        nominal = full[:ns]
+        stats = {"std_a_nm": float(np.mean([m["error_std_nm"]["a"] for m in nominal])),
+                 "std_b_nm": float(np.mean([m["error_std_nm"]["b"] for m in nominal])),
+                 "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in nominal])),
                  "diverged": any(m["diverged"] for m in full)}
         risk = cvar(costs, self.cfg.alpha)
         stats["costs"] = costs
@@ -610,11 +668,11 @@ def run_worker(cfg: TuneConfig, worker: int = 0, progress=None) -> dict:
     storage = make_storage(cfg.storage, cfg.heartbeat_s)
     from piezo_env import Simulator
 
-    sim = Simulator(_params(cfg.params_path))
+    sims = [Simulator(p) for p in cfg.twins()]   # the nominal twin, then the ensemble
     ran = {}
     prev = None
     for f in cfg.breakpoints():             # the stair row, then the sines ascending
-        obj = Objective(cfg, f, sim, worker)
+        obj = Objective(cfg, f, sims, worker)
         start = prev if cfg.warm_start and prev is not None and _better_start(obj, prev, cfg, f) else None
         study = open_study(cfg, f, storage, worker, start)
         ran[f] = optimize_until(study, obj, cfg.n_trials, progress)
@@ -743,7 +801,12 @@ def build_table(cfg: TuneConfig, wall_s: float | None = None, storage=None):
             "settings_hash": cfg.settings_hash(), "objective": (
                 f"CVaR_{cfg.alpha:g} over seeds {cfg.seeds} of {cfg.paths}(std_A, std_B) + {cfg.w_sync:g}*sync_std [nm], "
                 f"sine f, {cfg.duration_s:g} s, first {cfg.warmup_s:g} s unscored"),
-            "constraint": f"1/||T_I||inf >= {cfg.min_margin:g} (small_gain) and nominally stable",
+            "constraint": (f"1/||T_I||inf >= {cfg.min_margin:g} (small_gain) and nominally stable"
+                           + (f", on the nominal twin and {cfg.ensemble} drawn ones" if cfg.ensemble else "")
+                           + (f", with up to {cfg.delay_uncertainty} extra samples of delay" if cfg.delay_uncertainty
+                              else "")
+                           + (f", with the plant gain x (1 +- {cfg.gain_uncertainty:g})" if cfg.gain_uncertainty
+                              else "")),
             "best": best, "optuna_version": optuna.__version__,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     if wall_s is not None:

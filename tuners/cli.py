@@ -65,7 +65,10 @@ def cmd_tune(a) -> int:
                      alpha=a.alpha, w_sync=pick("w_sync", a.w_sync), paths=pick("paths", a.paths),
                      min_margin=a.min_margin, tune_outer=pick("tune_outer", a.tune_outer), sync_mode=a.sync_mode,
                      stair_hz=(pick("stair_hz", a.stair_hz) or None), storage=a.storage, prune=not a.no_prune, enqueue_thesis=not a.no_thesis_start,
-                     heartbeat_s=a.heartbeat, params_path=a.params, study_prefix=a.study_prefix)
+                     heartbeat_s=a.heartbeat, params_path=a.params, study_prefix=a.study_prefix,
+                     ensemble=a.ensemble, ensemble_gain_rel=a.ensemble_gain, ensemble_delay_max=a.ensemble_delay,
+                     ensemble_seed=a.ensemble_seed, delay_uncertainty=a.delay_uncertainty,
+                     gain_uncertainty=a.gain_uncertainty)
     try:
         cfg.validate()
         print(f"tune: {len(cfg.frequencies_hz)} frequencies {cfg.frequencies_hz} Hz x {cfg.n_trials} trials, "
@@ -211,6 +214,20 @@ def register(sub) -> None:
                    help="trial heartbeat [s]; a worker silent for 2x this is failed and its trial re-queued (default 10)")
     t.add_argument("--params", help="twin parameter file (.toml/.json; default: the embedded twin)")
     t.add_argument("--study-prefix", default="piezo", help="prefix of the study names (default piezo)")
+    t.add_argument("--ensemble", type=int, default=0, metavar="N",
+                   help="also score every trial on N twins drawn around --params (path gains x exp(N(0, "
+                        "--ensemble-gain)), 0..--ensemble-delay extra samples of loop delay): CVaR over twins x seeds, "
+                        "the constraint on the smallest margin (default 0: the nominal twin only)")
+    t.add_argument("--ensemble-gain", type=float, default=0.1, metavar="REL",
+                   help="spread of ln(gain) per path of the drawn twins (default 0.1, about +-10 %%)")
+    t.add_argument("--ensemble-delay", type=int, default=1, metavar="SAMPLES",
+                   help="largest extra loop delay of a drawn twin [samples] (default 1)")
+    t.add_argument("--ensemble-seed", type=int, default=0, help="seed of the drawn twins (default 0)")
+    t.add_argument("--delay-uncertainty", type=int, default=0, metavar="SAMPLES",
+                   help="the robust-stability constraint must hold with up to this many extra samples of loop "
+                        "delay (default 0)")
+    t.add_argument("--gain-uncertainty", type=float, default=0.0, metavar="REL",
+                   help="... and with the plant gain scaled by 1 +- this fraction (default 0)")
     t.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     t.add_argument("--out", default="out/table.json", help="gain table to write (default out/table.json)")
     t.set_defaults(func=cmd_tune)

@@ -1,0 +1,106 @@
+"""Tuning that must hold beyond the nominal twin: the uncertainty set of the robust-stability
+constraint, the drawn ensemble, effects in the linear loop, study names from the twin's content."""
+
+from __future__ import annotations
+
+import uuid
+
+import numpy as np
+import pytest
+
+pytest.importorskip("optuna")
+
+from piezo_env.control.gains import Gains  # noqa: E402
+from piezo_env.params import TwinParams  # noqa: E402
+from piezo_env.stability import StabilityError, small_gain, uncertain_margin  # noqa: E402
+from tuners import bo  # noqa: E402
+from tuners.ensemble import GAIN_KEYS, draw_ensemble  # noqa: E402
+
+THESIS_30 = Gains()  # Table 7-1, 30 Hz row
+
+
+def _margin(g, p=None, **kw):
+    return float(small_gain(g, p, with_margins=False, **kw)["max_relative_uncertainty"])
+
+
+def test_uncertain_margin_without_uncertainty_is_the_nominal_margin():
+    r = uncertain_margin(THESIS_30)
+    assert r["margin"] == _margin(THESIS_30)
+    assert len(r["grid"]) == 1
+
+
+def test_uncertain_margin_is_the_worst_plant_of_the_set():
+    """Independent route: each plant of the set built by hand, as a user would, through the params
+    (the delay key and G's gain keys) instead of small_gain's delay/plant arguments."""
+    r = uncertain_margin(THESIS_30, delay_samples=2, gain_rel=0.2)
+    assert len(r["grid"]) == 3 * 3
+    by_hand = []
+    for d in (0, 1, 2):
+        for s in (0.8, 1.0, 1.2):
+            p = TwinParams().replace(timing__extra_delay_samples=d,
+                                     **{k.replace(".", "__"): TwinParams()[k] * s
+                                        for k in ("mechanics.g00_gain", "mechanics.g01_gain", "mechanics.g11_gain")})
+            by_hand.append(_margin(THESIS_30, p))
+    assert r["margin"] == pytest.approx(min(by_hand), rel=1e-9)
+    assert r["margin"] < _margin(THESIS_30)                      # more delay or gain costs margin here
+    with pytest.raises(StabilityError, match="delay_samples"):
+        uncertain_margin(THESIS_30, delay_samples=-1)
+    with pytest.raises(StabilityError, match="gain_rel"):
+        uncertain_margin(THESIS_30, gain_rel=float("nan"))
+
+
+def test_the_linear_loop_includes_the_diagnosis_linear_findings():
+    """A twin from ``diagnose --params-out`` (delay written as effects.delay_samples) gets the margin
+    of the same twin written with the kernel's own key."""
+    found = TwinParams().replace(effects__delay_samples=1)
+    kernel = TwinParams().replace(timing__extra_delay_samples=1)
+    assert _margin(THESIS_30, found) == pytest.approx(_margin(THESIS_30, kernel), rel=1e-12)
+    assert _margin(THESIS_30, found) != pytest.approx(_margin(THESIS_30), rel=1e-3)
+
+
+def test_draw_ensemble_is_seeded_and_spreads_as_asked():
+    p = TwinParams()
+    a, b = draw_ensemble(p, 64, gain_rel=0.1, delay_max=2, seed=5), draw_ensemble(p, 64, gain_rel=0.1, delay_max=2, seed=5)
+    assert [x.digest() for x in a] == [x.digest() for x in b]
+    assert draw_ensemble(p, 3, seed=6)[0].digest() != a[0].digest()
+    for k in GAIN_KEYS:
+        lr = np.log([x[k] / p[k] for x in a])
+        assert abs(lr.mean()) < 0.04 and 0.075 < lr.std() < 0.125        # 64 draws of N(0, 0.1): ~3 standard errors
+    d = [x["timing.extra_delay_samples"] for x in a]
+    assert set(d) == {0, 1, 2}
+    with pytest.raises(bo.TuneError, match="ensemble"):
+        draw_ensemble(p, -1)
+    with pytest.raises(bo.TuneError, match="ensemble-gain"):
+        draw_ensemble(p, 2, gain_rel=2.0)
+
+
+def test_study_name_comes_from_the_twin_content_not_its_path(tmp_path):
+    p = TwinParams().replace(mechanics__g00_gain=5.9)
+    (tmp_path / "a").mkdir()
+    pa, pb = tmp_path / "a" / "twin.json", tmp_path / "b.json"
+    p.save(pa)
+    p.save(pb)
+    ca, cb = bo.TuneConfig(params_path=str(pa)), bo.TuneConfig(params_path=str(pb))
+    assert ca.study_name(60.0) == cb.study_name(60.0)
+    other = tmp_path / "c.json"
+    TwinParams().save(other)
+    assert bo.TuneConfig(params_path=str(other)).study_name(60.0) != ca.study_name(60.0)
+    assert bo.TuneConfig(delay_uncertainty=1).study_name(60.0) != bo.TuneConfig().study_name(60.0)
+
+
+def test_ensemble_objective_scores_every_twin_and_constrains_on_the_worst(tmp_path):
+    cfg = bo.TuneConfig(frequencies_hz=[60.0], seeds=[100, 101], duration_s=0.2, ensemble=2, ensemble_delay_max=2,
+                        ensemble_seed=3, delay_uncertainty=1, storage=f"sqlite:///{tmp_path}/t.db",
+                        study_prefix=f"t{uuid.uuid4().hex[:6]}").validate()
+    obj = bo.Objective(cfg, 60.0)
+    assert len(obj.sims) == 3
+    g = bo.thesis_gains_at(cfg, 60.0)
+    risk, stats = obj.evaluate(g)
+    assert len(stats["costs"]) == 3 * 2
+    assert risk == pytest.approx(bo.cvar(stats["costs"], cfg.alpha))
+    m, _ = obj.margin(g)
+    twins = cfg.twins()
+    assert m == pytest.approx(min(uncertain_margin(g, t, delay_samples=1)["margin"] for t in twins), rel=1e-12)
+    assert m <= _margin(g)
+    with pytest.raises(bo.TuneError, match="delay-uncertainty"):
+        bo.TuneConfig(delay_uncertainty=9).validate()
