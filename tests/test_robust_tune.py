@@ -104,3 +104,43 @@ def test_ensemble_objective_scores_every_twin_and_constrains_on_the_worst(tmp_pa
     assert m <= _margin(g)
     with pytest.raises(bo.TuneError, match="delay-uncertainty"):
         bo.TuneConfig(delay_uncertainty=9).validate()
+
+
+# ---------------------------------------------------------------- batched trials
+def test_batched_trials_score_as_one_at_a_time(tmp_path):
+    """Objective.run_batch (one kernel call for all asked trials) gives each trial the risk that
+    the per-trial evaluate gives the same gains."""
+    import optuna
+
+    cfg = bo.TuneConfig(frequencies_hz=[60.0], seeds=[100, 101], duration_s=0.2, sampler="cmaes", prune=False,
+                        storage=f"sqlite:///{tmp_path}/t.db", study_prefix=f"t{uuid.uuid4().hex[:6]}").validate()
+    obj = bo.Objective(cfg, 60.0)
+    st = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=1))
+    trials = [st.ask() for _ in range(5)]
+    states = obj.run_batch(st, trials)
+    assert len(states) == 5
+    for t in st.get_trials():
+        g = bo.gains_from_params(t.params, cfg.sync_mode)
+        risk, _ = obj.evaluate(g)
+        assert t.user_attrs["objective_nm"] == pytest.approx(risk, rel=1e-12, abs=1e-12)
+        assert t.user_attrs["margin"] == pytest.approx(obj.margin(g)[0], rel=1e-12)
+
+
+def test_batched_tune_stores_every_trial_and_resumes(tmp_path):
+    cfg = bo.TuneConfig(frequencies_hz=[60.0], n_trials=20, seeds=[100], duration_s=0.15, sampler="cmaes", batch=8,
+                        storage=f"sqlite:///{tmp_path}/t.db", study_prefix=f"t{uuid.uuid4().hex[:6]}").validate()
+    ran = bo.run_worker(cfg)
+    assert ran[60.0] == 20                                  # 8 + 8 + 4
+    import optuna
+
+    st = optuna.load_study(study_name=cfg.study_name(60.0), storage=cfg.storage)
+    assert bo.n_finished(st) == 20
+    first = st.get_trials()[0]
+    assert first.user_attrs.get("start", "").startswith("thesis")   # trial 0 is the thesis, as one at a time
+    cfg.n_trials = 30
+    assert bo.run_worker(cfg)[60.0] == 10                   # resumes: only what is missing
+    assert bo.n_finished(optuna.load_study(study_name=cfg.study_name(60.0), storage=cfg.storage)) == 30
+    table = bo.build_table(cfg)
+    assert table.provenance["study"]["60"]["trials"]
+    with pytest.raises(bo.TuneError, match="one worker"):
+        bo.tune(cfg, workers=2)

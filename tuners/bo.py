@@ -92,6 +92,11 @@ class TuneConfig:
     :param delay_uncertainty: the constraint holds with up to this many extra samples of loop
         delay on every twin (``piezo_env.stability.uncertain_margin``).
     :param gain_uncertainty: ... and with the plant gain scaled by 1 ± this fraction.
+    :param batch: 0 = one trial at a time on the RDB study (several workers can share it); N > 0
+        = one worker asks N trials (for CMA-ES, 24 = one generation), evaluates them in ONE kernel
+        call and tells them to an in-memory study whose finished trials are written to the RDB
+        storage after each batch (:func:`optimize_batched`; a killed run resumes and loses at most
+        the batch in flight). A run control: not part of the study name.
     :param warm_start: frequencies run in ascending order; when the best feasible gains of the
         previous (lower) sine breakpoint score better at f than the thesis's, a new study also
         gets them as trial 1 and CMA-ES starts there, else it starts at the thesis.
@@ -124,6 +129,7 @@ class TuneConfig:
     ensemble_seed: int = 0
     delay_uncertainty: int = 0
     gain_uncertainty: float = 0.0
+    batch: int = 0
 
     def validate(self) -> "TuneConfig":
         fr = [float(f) for f in self.frequencies_hz]
@@ -158,6 +164,8 @@ class TuneConfig:
             raise TuneError(f"--duration {self.duration_s} s: must exceed the warm-up {self.warmup_s} s by > 20 ms")
         if self.sync_mode not in ("off", "stage2", "both"):
             raise TuneError(f"sync mode {self.sync_mode!r}: off, stage2 or both")
+        if isinstance(self.batch, bool) or not isinstance(self.batch, int) or not 0 <= self.batch <= 256:
+            raise TuneError(f"--batch {self.batch!r}: an integer 0-256 (trials per kernel call; 0 = one at a time)")
         if isinstance(self.delay_uncertainty, bool) or not isinstance(self.delay_uncertainty, int) \
                 or not 0 <= self.delay_uncertainty <= 4:
             raise TuneError(f"--delay-uncertainty {self.delay_uncertainty!r}: an integer 0-4 (extra samples of delay)")
@@ -189,7 +197,7 @@ class TuneConfig:
     def settings_hash(self) -> str:
         """Hash of everything that defines the objective and the search (not storage/run controls)."""
         d = asdict(self)
-        for k in ("n_trials", "storage", "heartbeat_s", "frequencies_hz", "study_prefix"):
+        for k in ("n_trials", "storage", "heartbeat_s", "frequencies_hz", "study_prefix", "batch"):
             d.pop(k)
         if d["params_path"] is not None:
             d.pop("params_path")        # the twin's content (params_digest) names the study, not its path
@@ -410,8 +418,8 @@ class Objective:
             trial.report(risk, 1)
         return risk, stats
 
-    def __call__(self, trial) -> float:
-        gains = gains_from_params(self.suggest(trial), self.cfg.sync_mode)
+    def constrain(self, trial, gains) -> float:
+        """Record the robust-stability constraint of ``gains`` on ``trial`` (before anything can fail)."""
         m, h = self.margin(gains)
         c = self.cfg.min_margin - m if m > 0 else self.cfg.min_margin + 1.0   # unstable: clearly infeasible
         trial.set_user_attr("constraint", c)
@@ -419,6 +427,57 @@ class Objective:
         trial.set_user_attr("info", {"worker": self.worker, "hinf": h if math.isfinite(h) else None})
         if hasattr(trial, "set_constraint"):        # optuna >= 5: the constraints API samplers read
             trial.set_constraint("robust_margin", c)
+        return c
+
+    def run_batch(self, study, trials) -> list:
+        """Evaluate several asked trials in ONE kernel call per twin (all their gain sets × seeds),
+        report their half-episode risks to the pruner, and tell the study each result.
+
+        The per-trial equivalent is :meth:`__call__` (the same risk, to rounding: the stages of one
+        batch are independent). Returns the told trials' states.
+        """
+        from optuna.trial import TrialState
+
+        ns, cfg = len(self.cfg.seeds), self.cfg
+        gains = [gains_from_params(self.suggest(t), cfg.sync_mode) for t in trials]
+        cons = [self.constrain(t, g) for t, g in zip(trials, gains)]
+        batches = [ChunkedBatch(sm, self.ref, [g for g in gains for _ in range(ns)], list(cfg.seeds) * len(gains))
+                   for sm in self.sims]
+        half = [b.advance(self.k_half) for b in batches]
+        full = [b.advance(self.ref.n) for b in batches]
+        states = []
+        for i, (t, g, c) in enumerate(zip(trials, gains, cons)):
+            h_i = [m for tw in half for m in tw[i * ns:(i + 1) * ns]]
+            f_i = [m for tw in full for m in tw[i * ns:(i + 1) * ns]]
+            r_half = cvar([episode_cost(m, cfg.w_sync, cfg.paths, b0) for m, b0 in zip(h_i, self.base_half)], cfg.alpha)
+            t.report(r_half, 0)
+            if cfg.prune and t.should_prune():
+                t.set_user_attr("objective_half_nm", r_half)
+                study.tell(t, state=TrialState.PRUNED)
+                states.append(TrialState.PRUNED)
+                continue
+            costs = [episode_cost(m, cfg.w_sync, cfg.paths, b0) for m, b0 in zip(f_i, self.base_full)]
+            nominal = f_i[:ns]
+            stats = {"std_a_nm": float(np.mean([m["error_std_nm"]["a"] for m in nominal])),
+                     "std_b_nm": float(np.mean([m["error_std_nm"]["b"] for m in nominal])),
+                     "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in nominal])),
+                     "diverged": any(m["diverged"] for m in f_i), "costs": costs}
+            risk = cvar(costs, cfg.alpha)
+            t.report(risk, 1)
+            t.set_user_attr("eval", stats)
+            t.set_user_attr("objective_nm", risk)
+            value = risk + (PENALTY_NM * (1.0 + c / max(cfg.min_margin, 1e-3)) if self.penalise and c > 0 else 0.0)
+            if not math.isfinite(value):
+                study.tell(t, state=TrialState.FAIL)
+                states.append(TrialState.FAIL)
+                continue
+            study.tell(t, value)
+            states.append(TrialState.COMPLETE)
+        return states
+
+    def __call__(self, trial) -> float:
+        gains = gains_from_params(self.suggest(trial), self.cfg.sync_mode)
+        c = self.constrain(trial, gains)
         risk, stats = self.evaluate(gains, trial)
         trial.set_user_attr("eval", stats)          # one write (each attribute is a DB transaction)
         trial.set_user_attr("objective_nm", risk)
@@ -585,7 +644,8 @@ def derived_seed(seed: int, freq_hz: float, worker: int) -> int:
     return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
 
 
-def open_study(cfg: TuneConfig, freq_hz: float, storage=None, worker: int = 0, prev: dict | None = None):
+def open_study(cfg: TuneConfig, freq_hz: float, storage=None, worker: int = 0, prev: dict | None = None,
+               enqueue: bool = True):
     """Create or load the study of one frequency; ``prev``: warm-start gains (a lower breakpoint's best)."""
     import optuna
 
@@ -598,7 +658,7 @@ def open_study(cfg: TuneConfig, freq_hz: float, storage=None, worker: int = 0, p
         else optuna.pruners.NopPruner()
     study = optuna.create_study(storage=storage, sampler=sampler, pruner=pruner, study_name=cfg.study_name(freq_hz),
                                 direction="minimize", load_if_exists=True)
-    if not study.get_trials(deepcopy=False):
+    if enqueue and not study.get_trials(deepcopy=False):
         if cfg.enqueue_thesis:
             study.enqueue_trial(thesis_start(cfg, freq_hz), user_attrs={"start": "thesis Table 7-1, PCHIP in log f"})
         if prev is not None:
@@ -645,6 +705,56 @@ def optimize_until(study, objective: Callable, n_total: int, progress=None) -> i
     return ran[0]
 
 
+def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", storage, worker: int = 0,
+                     prev: dict | None = None, progress=None) -> int:
+    """Run the study of one frequency in batches of ``cfg.batch`` trials until the RDB study holds
+    ``cfg.n_trials`` finished ones; returns the number of trials this call ran.
+
+    The sampler works on an in-memory copy of the study (its finished trials loaded from the RDB
+    storage, so CMA-ES resumes its generations from their system attributes); each batch is
+    asked there, evaluated in one kernel call (:meth:`Objective.run_batch`) and its finished
+    trials are then added to the RDB study in one pass. Storage costs a few transactions per
+    trial instead of a dozen. One worker per study (the in-memory copy does not see other
+    workers' trials); ``batch = 0`` is the shared-study path.
+    """
+    import warnings
+
+    import optuna
+    from optuna.storages import InMemoryStorage
+
+    rdb = open_study(cfg, freq_hz, storage, worker, prev, enqueue=False)
+    done = [t for t in rdb.get_trials(deepcopy=True) if t.state.is_finished()]
+    remaining = cfg.n_trials - n_finished(rdb)
+    if remaining <= 0:
+        return 0
+    n_startup = max(3, min(10, cfg.n_trials // 3))
+    x0 = prev if prev is not None else (thesis_start(cfg, freq_hz) if cfg.enqueue_thesis else None)
+    sampler = make_sampler(cfg.sampler, derived_seed(cfg.seed, freq_hz, worker) + len(done), n_startup, x0)
+    mem = optuna.create_study(storage=InMemoryStorage(), sampler=sampler, pruner=rdb.pruner, direction="minimize")
+    mem.add_trials(done)
+    if not done:
+        if cfg.enqueue_thesis:
+            mem.enqueue_trial(thesis_start(cfg, freq_hz), user_attrs={"start": "thesis Table 7-1, PCHIP in log f"})
+        if prev is not None:
+            mem.enqueue_trial(prev, user_attrs={"start": "best of the previous breakpoint"})
+    ran = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        warnings.filterwarnings("ignore", message="Constraints have been set, but CmaEsSampler")
+        while remaining > 0:
+            k = min(cfg.batch, remaining)
+            trials = [mem.ask() for _ in range(k)]
+            states = objective.run_batch(mem, trials)
+            told = {t.number for t in trials}
+            rdb.add_trials([t for t in mem.get_trials(deepcopy=False) if t.number in told])
+            ran += k
+            remaining -= sum(1 for st in states if st != optuna.trial.TrialState.FAIL)
+            if progress is not None:
+                for t in trials:
+                    progress(t)
+    return ran
+
+
 def best_feasible(study):
     """The COMPLETE trial with the lowest recorded risk among those that satisfy the constraint.
 
@@ -674,8 +784,12 @@ def run_worker(cfg: TuneConfig, worker: int = 0, progress=None) -> dict:
     for f in cfg.breakpoints():             # the stair row, then the sines ascending
         obj = Objective(cfg, f, sims, worker)
         start = prev if cfg.warm_start and prev is not None and _better_start(obj, prev, cfg, f) else None
-        study = open_study(cfg, f, storage, worker, start)
-        ran[f] = optimize_until(study, obj, cfg.n_trials, progress)
+        if cfg.batch > 0:
+            ran[f] = optimize_batched(cfg, f, obj, storage, worker, start, progress)
+            study = open_study(cfg, f, storage, worker, start, enqueue=False)
+        else:
+            study = open_study(cfg, f, storage, worker, start)
+            ran[f] = optimize_until(study, obj, cfg.n_trials, progress)
         if cfg.is_stair(f):
             continue                        # the sines do not start from the stair's gains
         try:
@@ -819,6 +933,9 @@ def build_table(cfg: TuneConfig, wall_s: float | None = None, storage=None):
 def tune(cfg: TuneConfig, workers: int = 1, progress_bar: bool = True):
     """Run (or resume) the tune and return ``(GainTable, wall_s)``."""
     cfg.validate()
+    if cfg.batch > 0 and workers > 1:
+        raise TuneError(f"--batch {cfg.batch} with --workers {workers}: a batched tune runs one worker per study "
+                        "(use --batch 0 for several workers sharing a study)")
     t0 = time.perf_counter()
     if workers <= 1:
         bar = None

@@ -68,7 +68,7 @@ def cmd_tune(a) -> int:
                      heartbeat_s=a.heartbeat, params_path=a.params, study_prefix=a.study_prefix,
                      ensemble=a.ensemble, ensemble_gain_rel=a.ensemble_gain, ensemble_delay_max=a.ensemble_delay,
                      ensemble_seed=a.ensemble_seed, delay_uncertainty=a.delay_uncertainty,
-                     gain_uncertainty=a.gain_uncertainty)
+                     gain_uncertainty=a.gain_uncertainty, batch=a.batch)
     try:
         cfg.validate()
         print(f"tune: {len(cfg.frequencies_hz)} frequencies {cfg.frequencies_hz} Hz x {cfg.n_trials} trials, "
@@ -214,6 +214,10 @@ def register(sub) -> None:
                    help="trial heartbeat [s]; a worker silent for 2x this is failed and its trial re-queued (default 10)")
     t.add_argument("--params", help="twin parameter file (.toml/.json; default: the embedded twin)")
     t.add_argument("--study-prefix", default="piezo", help="prefix of the study names (default piezo)")
+    t.add_argument("--batch", type=int, default=0, metavar="N",
+                   help="ask N trials at a time (cmaes: 24 = one generation), evaluate them in one kernel call and "
+                        "write them to the storage after each batch (one worker; a killed run loses at most one "
+                        "batch); default 0: one trial at a time, workers can share a study")
     t.add_argument("--ensemble", type=int, default=0, metavar="N",
                    help="also score every trial on N twins drawn around --params (path gains x exp(N(0, "
                         "--ensemble-gain)), 0..--ensemble-delay extra samples of loop delay): CVaR over twins x seeds, "
