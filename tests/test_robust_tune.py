@@ -144,3 +144,36 @@ def test_batched_tune_stores_every_trial_and_resumes(tmp_path):
     assert table.provenance["study"]["60"]["trials"]
     with pytest.raises(bo.TuneError, match="one worker"):
         bo.tune(cfg, workers=2)
+
+
+def test_bulk_written_trials_read_back_as_added_one_by_one(tmp_path):
+    """add_trials_bulk (one transaction, Optuna's ORM rows) against Study.add_trials (the public
+    API, one trial at a time): the same trials come back through load_study."""
+    import optuna
+
+    src = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    for i in range(6):
+        t = src.ask()
+        x = t.suggest_float("x", 0.0, 1.0)
+        t.suggest_float("k", 2.0, 100.0, log=True)
+        t.set_user_attr("eval", {"costs": [x, float(i)], "ok": True})
+        t.report(x * 2, 0)
+        t.report(float("inf") if i == 3 else x, 1)
+        if i == 4:
+            src.tell(t, state=optuna.trial.TrialState.PRUNED)
+        else:
+            src.tell(t, float("inf") if i == 5 else x)
+    frozen = src.get_trials()
+    a = optuna.create_study(storage=f"sqlite:///{tmp_path}/a.db", study_name="a")
+    b = optuna.create_study(storage=f"sqlite:///{tmp_path}/b.db", study_name="b")
+    a.add_trial(frozen[0])                                   # existing trials: the bulk ones are numbered after
+    b.add_trial(frozen[0])
+    a.add_trials(frozen[1:])
+    bo.add_trials_bulk(b, frozen[1:])
+    ta = optuna.load_study(study_name="a", storage=f"sqlite:///{tmp_path}/a.db").get_trials()
+    tb = optuna.load_study(study_name="b", storage=f"sqlite:///{tmp_path}/b.db").get_trials()
+    assert len(ta) == len(tb) == 6
+    for x, y in zip(ta, tb):
+        assert (x.number, x.state, x.values, x.params, x.distributions, x.user_attrs, x.system_attrs,
+                x.intermediate_values) == (y.number, y.state, y.values, y.params, y.distributions, y.user_attrs,
+                                           y.system_attrs, y.intermediate_values)

@@ -705,6 +705,65 @@ def optimize_until(study, objective: Callable, n_total: int, progress=None) -> i
     return ran[0]
 
 
+def add_trials_bulk(study, trials) -> None:
+    """Write finished ``FrozenTrial`` objects into ``study``'s RDB storage in ONE transaction.
+
+    ``Study.add_trials`` writes each trial with a query per parameter and attribute (about 40
+    statements and a commit per trial: 80-105 ms on SQLite here, the whole cost of a trial). This
+    inserts the same rows (Optuna's own ORM models, ``optuna.storages._rdb.models``) for a whole
+    batch at once, numbered after the study's existing trials under the study's row lock, as
+    ``RDBStorage`` numbers them. The models are Optuna's internals: on any storage or Optuna
+    version this does not recognise, it falls back to ``Study.add_trials`` (same result, slower);
+    ``tests/test_robust_tune.py`` reads the trials back through the public API.
+    """
+    import json as _json
+
+    try:
+        from optuna.distributions import distribution_to_json
+        from optuna.storages import RDBStorage
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+        from sqlalchemy import func
+
+        backend = getattr(study._storage, "_backend", study._storage)
+        if not isinstance(backend, RDBStorage):
+            raise TypeError("not an RDB storage")
+    except (ImportError, AttributeError, TypeError):
+        study.add_trials(trials)
+        return
+    trials = list(trials)
+    if not trials:
+        return
+    for t in trials:
+        if not t.state.is_finished():
+            raise TuneError(f"trial {t.number} is {t.state.name}: only finished trials are written in bulk")
+    V, IV = models.TrialValueModel, models.TrialIntermediateValueModel
+    with _create_scoped_session(backend.scoped_session) as session:
+        models.StudyModel.find_or_raise_by_id(study._study_id, session, for_update=True)
+        base = session.query(func.count(models.TrialModel.trial_id)).filter(
+            models.TrialModel.study_id == study._study_id).scalar()
+        for i, t in enumerate(trials):
+            m = models.TrialModel(study_id=study._study_id, number=int(base) + i, state=t.state,
+                                  datetime_start=t.datetime_start, datetime_complete=t.datetime_complete)
+            m.params = [models.TrialParamModel(param_name=k, param_value=t.distributions[k].to_internal_repr(v),
+                                               distribution_json=distribution_to_json(t.distributions[k]))
+                        for k, v in t.params.items()]
+            if t.values is not None:
+                m.values = []
+                for j, v in enumerate(t.values):
+                    sv, ty = V.value_to_stored_repr(float(v))
+                    m.values.append(V(objective=j, value=sv, value_type=ty))
+            m.user_attributes = [models.TrialUserAttributeModel(key=k, value_json=_json.dumps(v))
+                                 for k, v in t.user_attrs.items()]
+            m.system_attributes = [models.TrialSystemAttributeModel(key=k, value_json=_json.dumps(v))
+                                   for k, v in t.system_attrs.items()]
+            m.intermediate_values = []
+            for step, v in t.intermediate_values.items():
+                sv, ty = IV.intermediate_value_to_stored_repr(float(v))
+                m.intermediate_values.append(IV(step=int(step), intermediate_value=sv, intermediate_value_type=ty))
+            session.add(m)
+
+
 def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", storage, worker: int = 0,
                      prev: dict | None = None, progress=None) -> int:
     """Run the study of one frequency in batches of ``cfg.batch`` trials until the RDB study holds
@@ -746,7 +805,7 @@ def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", st
             trials = [mem.ask() for _ in range(k)]
             states = objective.run_batch(mem, trials)
             told = {t.number for t in trials}
-            rdb.add_trials([t for t in mem.get_trials(deepcopy=False) if t.number in told])
+            add_trials_bulk(rdb, [t for t in mem.get_trials(deepcopy=False) if t.number in told])
             ran += k
             remaining -= sum(1 for st in states if st != optuna.trial.TrialState.FAIL)
             if progress is not None:
