@@ -177,3 +177,20 @@ def test_bulk_written_trials_read_back_as_added_one_by_one(tmp_path):
         assert (x.number, x.state, x.values, x.params, x.distributions, x.user_attrs, x.system_attrs,
                 x.intermediate_values) == (y.number, y.state, y.values, y.params, y.distributions, y.user_attrs,
                                            y.system_attrs, y.intermediate_values)
+
+
+def test_dense_grid_margin_sees_what_the_rows_hide():
+    """The check of ``piezo-lab compare``: the thesis's schedule keeps its 0.236 everywhere (its outer
+    and sync gains do not change with f, and only they enter T_I); the shipped BO table's rows
+    all keep 0.2, yet between them the PCHIP-interpolated gains fall below it."""
+    from tuners.compare import dense_margins
+    from tuners.gaintable import GainTable
+
+    th = dense_margins(GainTable.from_thesis())
+    assert th["n"] == 191 and th["below"] == [] and th["min_margin"] == pytest.approx(0.236, abs=5e-4)
+    bo_t = GainTable.load("tuners/data/bo_table.json")
+    rows = [_margin(g) for g in bo_t.gains]
+    d = dense_margins(bo_t)
+    assert min(rows) >= 0.2 - 1e-9
+    assert d["min_margin"] < 0.2 and d["below"]
+    assert all(f not in d["below"] for f in bo_t.breakpoints_hz)

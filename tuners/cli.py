@@ -151,6 +151,13 @@ def cmd_compare(a) -> int:
     report = evaluate(tables, a.frequencies, a.seeds, a.duration, params)
     report["settings"]["wall_s"] = time.perf_counter() - t0
     print(format_table(report))
+    print(f"\nrobust margin of the scheduled gains every 1 Hz from 10 to 200 Hz (rows and between rows; "
+          f"target >= {next(iter(report['dense_margin'].values()))['threshold']:g}):")
+    for n, d in report["dense_margin"].items():
+        below = d["below"]
+        where = (f"below at {len(below)} of {d['n']} frequencies ({below[0]:g}-{below[-1]:g} Hz)" if below
+                 else f"held at all {d['n']} frequencies")
+        print(f"  {n:24s} min {d['min_margin']:.3f} at {d['at_hz']:g} Hz: {where}")
     print(f"\n{len(report['results'])} evaluations x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
     if a.json:
         print(f"JSON written to {write_json(report, a.json)}")

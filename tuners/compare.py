@@ -79,11 +79,33 @@ def evaluate(tables: dict, between_hz: Sequence[float] = BETWEEN_HZ, seeds=(0, 1
             results.append(row)
             if progress:
                 progress(row)
-    return {"tables": names, "results": results, "targets": targets(results, names),
+    dense = {n: dense_margins(tables[n], sim.params) for n in names}
+    return {"tables": names, "results": results, "targets": targets(results, names), "dense_margin": dense,
             "rl_vs_bo": rl_vs_bo(results, {n: tables[n].provenance for n in names}),
             "settings": {"seeds": seeds, "duration_s": duration_s, "between_hz": [float(f) for f in between_hz],
                          "params_digest": sim.params.digest(),
                          "provenance": {n: tables[n].provenance for n in names}}}
+
+
+#: the dense grid of the robust-margin check: every 1 Hz from 10 to 200 Hz (rows and between rows)
+DENSE_HZ = tuple(float(f) for f in range(10, 201))
+MIN_MARGIN = 0.2
+
+
+def dense_margins(table, params=None, freqs_hz: Sequence[float] = DENSE_HZ, min_margin: float = MIN_MARGIN) -> dict:
+    """The robust margin 1/‖T_I‖∞ of the gains a scheduled controller runs at every frequency of
+    ``freqs_hz`` (``table.gains_at(f)``, PCHIP in ln f between the rows): a table is only as safe
+    as its worst interpolated point, not its rows.
+
+    :returns: ``{"min_margin", "at_hz", "below": [Hz with margin < min_margin], "n": len(freqs_hz)}``.
+    """
+    from piezo_env.stability import small_gain
+
+    ms = [float(small_gain(table.gains_at(float(f)), params, with_margins=False)["max_relative_uncertainty"])
+          for f in freqs_hz]
+    i = int(np.argmin(ms))
+    return {"min_margin": ms[i], "at_hz": float(freqs_hz[i]), "n": len(ms), "threshold": float(min_margin),
+            "below": [float(f) for f, m in zip(freqs_hz, ms) if m < min_margin]}
 
 
 def targets(results: list[dict], names: list[str]) -> dict:
