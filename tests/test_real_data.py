@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,13 +14,22 @@ from piezo_env.identify.common import InputDataError
 from piezo_env.identify.real import fit_loop, predict, residual_breakdown
 from piezo_env.recording import read_recording
 
-# the shared data beside the checkout (../shared), wherever the clone lives, else the lab's copy
-REAL = next((p for p in (Path(__file__).resolve().parents[2] / "shared" / "data" / "real", Path("/work/shared/data/real"))
-             if p.exists()), Path("/work/shared/data/real"))
+from shared_data import REAL, require_real  # noqa: E402  (tests/shared_data.py: $PIEZO_LAB_SHARED or ../shared)
 SMART = REAL / "smarthysteresis" / "hysteresis_v_150_1hz.csv"
 YAN = REAL / "yan9a"
 Q = np.array([0.655, 0.0129, -0.0129, 0, 0, 0, 0, 0, 0, 0])  # the twin's Everett coefficients
-needs_real = pytest.mark.skipif(not SMART.exists(), reason=f"{REAL} not present")
+
+
+def needs_real(test):
+    """The test needs the real recordings: skipped with the path when absent, failed in CI (shared_data)."""
+    import functools
+
+    @functools.wraps(test)
+    def run(*a, **k):
+        require_real(SMART)
+        return test(*a, **k)
+
+    return run
 
 
 def _synthetic(u, q=Q, lag=0, noise=0.0, seed=0):

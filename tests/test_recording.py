@@ -15,7 +15,7 @@ import pytest
 from piezo_env.recording import (FORMAT, Recording, RecordingError, RecordingWarning, RecordingWriter,
                                  parse_mapping, read_recording, write_recording, write_recording_csv)
 
-REAL = Path("/work/shared/data/real")
+from shared_data import REAL, require_real  # noqa: E402  (tests/shared_data.py)
 SMART = REAL / "smarthysteresis" / "hysteresis_v_150_1hz.csv"
 YAN = REAL / "yan9a" / "Model_Vi_Do.dat"
 FS = 5000.0
@@ -126,8 +126,8 @@ def test_mapping_names_a_missing_source_column(tmp_path):
 
 # ---------------------------------------------------------------------------- real lab files
 
-@pytest.mark.skipif(not SMART.exists(), reason="real SmartHysteresis file not present")
 def test_real_smarthysteresis_file():
+    require_real(SMART)
     # columns: empty index, time [s], displacement [µm], voltage [V, actuator side: ×0.1 to the DAQ side]
     mapping = "t=col1,u0=col3*0.1,y0=col2"
     with warnings.catch_warnings():
@@ -145,8 +145,8 @@ def test_real_smarthysteresis_file():
         read_recording(SMART)
 
 
-@pytest.mark.skipif(not YAN.exists(), reason="real yan9a file not present")
 def test_real_yan9a_file_with_generated_time():
+    require_real(YAN)
     rec = read_recording(YAN, "u0=col0,y0=col4", header=False, sample_rate_hz=200)
     assert rec.n == 8027 and rec.columns == ("t", "u0", "y0") and rec.sample_rate_hz == 200
     np.testing.assert_allclose(rec["t"], np.arange(8027) / 200)
