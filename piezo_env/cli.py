@@ -141,7 +141,9 @@ def cmd_identify(a) -> int:
     if not (a.ramp or a.zigzag or chirps):
         raise CliError("give at least one of --ramp, --zigzag, --chirp0/--chirp1 (recordings in the recording format), "
                        "or --loop for a displacement-only recording")
-    gamma = twin_equivalent_gamma(params) if a.gamma == "twin" else (float(a.gamma) if a.gamma else None)
+    gamma = twin_equivalent_gamma(params) if a.gamma == "twin" else (_float_opt(a.gamma, "--gamma") if a.gamma else None)
+    if a.ramp and a.zigzag and a.chirp0 and a.chirp1 and not a.thesis_only:
+        return _identify_stage_cli(a, params, gamma, rd)
     try:
         out, det = identify(rd(a.ramp), rd(a.zigzag), chirps or None, params=params, gamma_n_per_um=gamma,
                             return_details=True)
@@ -163,6 +165,55 @@ def cmd_identify(a) -> int:
         print(f"parameter set written to {new.save(a.out, overwrite=a.overwrite)}")
     else:
         print(json.dumps(out, indent=2))
+    return 0
+
+
+def _float_opt(text, name):
+    try:
+        v = float(text)
+    except ValueError:
+        raise CliError(f"{name} {text!r}: expected a number or 'twin'") from None
+    if not (math.isfinite(v) and v > 0):
+        raise CliError(f"{name} {text!r}: must be a positive number")
+    return v
+
+
+def _auto_int(text, name, choices=None):
+    if text == "auto":
+        return "auto"
+    if choices and text in choices:
+        return choices[text]
+    v = _nonneg_int(text, name)
+    return v
+
+
+def _identify_stage_cli(a, params, gamma, rd) -> int:
+    """``identify`` with all four recordings: :func:`piezo_env.identify.stage.identify_stage`."""
+    from .identify.common import IdentificationError
+    from .identify.stage import format_report, identify_stage
+
+    recs = {"ramp": rd(a.ramp), "zigzag": rd(a.zigzag), "chirp0": rd(a.chirp0), "chirp1": rd(a.chirp1)}
+    n_par = _auto_int(a.n_parallel, "--n-parallel")
+    if n_par == 0:
+        raise CliError("--n-parallel 0: must be 'auto' or a positive integer (stacks per actuator)")
+    ve_row = _auto_int(a.ve_row, "--ve-row", {"same": 0, "next": 1})
+    if ve_row not in ("auto", 0, 1):
+        raise CliError(f"--ve-row {a.ve_row!r}: use auto, same or next")
+    delay = _auto_int(a.extra_delay, "--extra-delay")
+    try:
+        twin, rep = identify_stage(recs, params=params, n_parallel=n_par, gamma_n_per_um=gamma, ve_row=ve_row,
+                                   extra_delay=delay)
+    except IdentificationError as e:
+        raise CliError(f"{type(e).__name__}: {e}") from None
+    print(format_report(rep))
+    if a.report:
+        Path(a.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.report).write_text(json.dumps(_jsonable(rep), indent=2) + "\n")
+        print(f"report written to {a.report}")
+    if a.out:
+        print(f"parameter set written to {twin.save(a.out, overwrite=a.overwrite)}")
+    else:
+        print(json.dumps(_jsonable(rep["overrides"]), indent=2))
     return 0
 
 
@@ -396,7 +447,12 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--chirp0", help="chirp recording with actuator 0 driven, actuator 1 at 0 V")
     i.add_argument("--chirp1", help="chirp recording with actuator 1 driven, actuator 0 at 0 V")
     i.add_argument("--mapping", help="column mapping for foreign files, e.g. 't=time,u0=voltage*0.1,y0=disp'")
-    i.add_argument("--gamma", help="stiffness Γ [N/µm] for eq. 4.12 (default 90.2, ch. 4.3.1), or 'twin' for the value the twin's G implies")
+    i.add_argument("--gamma", help="stiffness Γ [N/µm] for eq. 4.12, or 'twin' for the value the twin's G implies; with all four recordings Γ is estimated and a given value is checked against it (default: not checked)")
+    i.add_argument("--n-parallel", default="auto", help="with all four recordings: stacks per actuator, or 'auto' (default: the T_em prior of docs/IDENTIFICATION.md)")
+    i.add_argument("--ve-row", default="auto", help="with all four recordings: row of the V_e reading, 'same' (the row of its command), 'next' (one row later, the thesis's loop) or 'auto' (estimated, default)")
+    i.add_argument("--extra-delay", default="auto", help="with all four recordings: loop delay beyond G's one sample [samples], or 'auto' (estimated, default)")
+    i.add_argument("--report", help="with all four recordings: write the identification report (alignment, topology, Γ, fits, replay) as JSON")
+    i.add_argument("--thesis-only", action="store_true", help="with all four recordings: the thesis's steps only (assumed alignment, --gamma for eq. 4.12), as before")
     i.add_argument("--params", help="known constants (c_e [µF], c_p [µF], amplifier gain) as a parameter file")
     i.add_argument("--loop", help="a one-axis recording with displacement only (u0 [V], y0 [µm], no charge channel, e.g. shared/data/real): fit the displacement Preisach model y = F(u) with E(α,α)=0, report the loop error on a held-out part and what the residual holds (drift, rate, period-locked, noise); docs/REAL_DATA.md")
     i.add_argument("--validate", help="with --loop: a second recording to predict with the fitted model")

@@ -27,12 +27,16 @@ from .charge import TemResult, estimate_t_em, twin_equivalent_gamma
 from .common import IdentificationError, InputDataError, RankDeficientError, TemError, signal_of
 from .preisach_fit import PreisachFit, fit_preisach, replay_loss
 
-__all__ = ["identify", "estimate_t_em", "TemResult", "twin_equivalent_gamma", "fit_preisach", "PreisachFit",
+__all__ = ["identify", "identify_stage", "estimate_t_em", "TemResult", "twin_equivalent_gamma", "fit_preisach", "PreisachFit",
            "identify_plant", "identify_path", "nrmse_fit", "IdentificationError", "InputDataError",
            "RankDeficientError", "TemError"]
 
 
 def __getattr__(name):  # the linear step needs pandas/nfoursid (extra "ident"): import on use
+    if name == "identify_stage":
+        from .stage import identify_stage
+
+        return identify_stage
     if name in ("identify_plant", "identify_path", "nrmse_fit", "chirp_recordings", "LinearModel", "PathModel"):
         from . import linear
 
@@ -107,8 +111,15 @@ def identify(ramp=None, zigzag=None, chirps=None, *, chirps_val=None, params: Tw
     if chirps is not None:
         from .linear import identify_plant
 
-        lm = identify_plant(chirps, chirps_val, source=linear_source, order=order, t_em=t_em, c_e_uF=c_e,
-                            c_p_uF=c_p, n_parallel=n_par)
+        try:
+            lm = identify_plant(chirps, chirps_val, source=linear_source, order=order, t_em=t_em, c_e_uF=c_e,
+                                c_p_uF=c_p, n_parallel=n_par)
+        except np.linalg.LinAlgError as e:
+            from .stage import NumericalError
+
+            raise NumericalError(f"the chirp identification failed ({e}): the observer's u_p does not explain the "
+                                 f"laser; give all four recordings (ramp, zigzag, chirp0, chirp1) so that the "
+                                 f"alignment, topology and Γ are estimated (identify_stage)") from None
         for name in ("g00", "g01", "g11"):
             if name in lm.paths:
                 for key, v in lm.paths[name].structured.items():

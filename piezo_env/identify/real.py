@@ -73,6 +73,7 @@ class LoopFit:
     residual: dict = field(default_factory=dict)   # shares of the residual variance and noise floor
     lag: int = 0                   # samples by which y lags u in the fit
     lag_candidates: dict = field(default_factory=dict)  # lag -> training RMS [% of span] tried by "auto"
+    method: str = "rows after the first global maximum"  # or "replay from the first sample (least squares)"
 
     @property
     def error(self) -> np.ndarray:
@@ -130,7 +131,7 @@ def residual_breakdown(t, u, e, quiet_noise=None) -> dict:
 
 
 def fit_loop(u, y, t=None, *, train_fraction: float = 0.7, min_reversal: float | None = None,
-             quiet_until: int | None = None, lag="auto", max_lag: int | None = None) -> LoopFit:
+             quiet_until: int | None = None, lag="auto", max_lag: int | None = None, start: str = "auto") -> LoopFit:
     """Fit ``y = y_ref + F(u)`` (module doc) and measure the loop error on train and held-out parts.
 
     :param u: command [V] (or the file's unit), one axis.
@@ -145,8 +146,20 @@ def fit_loop(u, y, t=None, *, train_fraction: float = 0.7, min_reversal: float |
         in 0…``max_lag`` with the lowest *training* RMS (coarse grid, then every sample around
         the best). The held-out part never informs it.
     :param max_lag: largest lag tried by ``"auto"`` [samples] (default 1/20 of the excitation period).
+    :param start: where the replay starts and how the model is fitted. ``"global_max"``: at
+        the first global maximum, rows of eqs. 5.2-5.3 (a periodic excitation); ``"first"``:
+        at the first sample, from the state of a rise from below the recording's minimum (a
+        recording from rest), by least squares of the replayed operator, which is linear in the
+        Everett coefficients: any excitation, including rising or decaying amplitude (first-order
+        reversal curves); ``"auto"`` (default): ``"global_max"`` when the first global maximum
+        lies in the first half of the recording and its training part has maxima and minima,
+        else ``"first"``.
     :raises InputDataError: NaN, unequal lengths, a constant signal, too few reversals.
     """
+    if start not in ("auto", "global_max", "first"):
+        raise InputDataError(f"start = {start!r}: use 'auto', 'global_max' or 'first'")
+    if start == "auto":
+        start = _auto_start(np.asarray(u, dtype=float), train_fraction, min_reversal)
     u = as_signal(u, "u", min_len=10)
     y = as_signal(y, "y", u.size)
     t = np.arange(u.size, dtype=float) if t is None else as_signal(t, "t", u.size)
@@ -163,7 +176,7 @@ def fit_loop(u, y, t=None, *, train_fraction: float = 0.7, min_reversal: float |
 
         def trial(d):
             if d not in fits:
-                fits[d] = _fit(u, y, t, d, train_fraction, min_reversal, noise)
+                fits[d] = _fit(u, y, t, d, train_fraction, min_reversal, noise, start)
             return fits[d].rms_pct["train"]
 
         best = min(range(0, hi + 1, step), key=trial)
@@ -173,11 +186,31 @@ def fit_loop(u, y, t=None, *, train_fraction: float = 0.7, min_reversal: float |
         return fit
     if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 0:
         raise InputDataError(f"lag = {lag!r}: must be 'auto' or an integer number of samples >= 0")
-    return _fit(u, y, t, int(lag), train_fraction, min_reversal, noise)
+    return _fit(u, y, t, int(lag), train_fraction, min_reversal, noise, start)
 
 
-def _fit(u, y, t, lag: int, train_fraction, min_reversal, noise) -> LoopFit:
+def _auto_start(u: np.ndarray, train_fraction: float, min_reversal) -> str:
+    """``"global_max"`` for a periodic excitation, ``"first"`` for a rising/decaying one (fit_loop doc)."""
+    if u.ndim != 1 or u.size < 10 or not np.all(np.isfinite(u)):
+        return "global_max"  # the checks of _fit name the problem
+    span = float(u.max() - u.min())
+    if not span > 0:
+        return "global_max"
+    tol = 0.01 * span if min_reversal is None else float(min_reversal)
+    first = int(np.flatnonzero(u >= u.max() - tol)[0])
+    if first > u.size // 2:
+        return "first"
+    split = first + int(train_fraction * (u.size - first))
+    from .preisach_fit import turning_points
+
+    kinds = [k for _, k in turning_points(u[first:split], tol)]
+    return "global_max" if (1 in kinds and -1 in kinds) else "first"
+
+
+def _fit(u, y, t, lag: int, train_fraction, min_reversal, noise, start="global_max") -> LoopFit:
     """:func:`fit_loop` for one lag: y[k + lag] is paired with u[k]."""
+    if start == "first":
+        return _fit_replay(u, y, t, lag, train_fraction, min_reversal, noise)
     if lag:
         if lag >= u.size // 2:
             raise InputDataError(f"lag = {lag} samples: longer than half the recording")
@@ -229,11 +262,64 @@ def _fit(u, y, t, lag: int, train_fraction, min_reversal, noise) -> LoopFit:
     return LoopFit(q, rank, sv, int(M.shape[0]), levels, start, split, t, u, y, model, span, rms, mx, resid, lag)
 
 
+def _fit_replay(u, y, t, lag: int, train_fraction, min_reversal, noise) -> LoopFit:
+    """:func:`fit_loop` with ``start="first"``: the replay from the first sample, fitted by least
+    squares. ``F(u) = Σ r_j F_j(u)``: the operator is linear in its Everett function, so each scaled
+    basis function ``(a_α − a_β) a_α^i a_β^j`` is replayed once (a rise from below the minimum,
+    then the recording) and the training part fixes ``r`` (and the offset) by a truncated-SVD
+    least squares."""
+    from .preisach_fit import turning_points
+
+    if lag:
+        if lag >= u.size // 2:
+            raise InputDataError(f"lag = {lag} samples: longer than half the recording")
+        u, y, t = u[:-lag], y[lag:], t[:-lag]
+    if not (0.2 <= train_fraction <= 0.95):
+        raise InputDataError(f"train_fraction = {train_fraction}: must be in [0.2, 0.95]")
+    lo, hi = float(u.min()), float(u.max())
+    span_u = hi - lo
+    if not span_u > 0:
+        raise InputDataError("the command u is constant: no hysteresis loop to fit")
+    tol = 0.01 * span_u if min_reversal is None else float(min_reversal)
+    split = int(train_fraction * u.size)
+    tp = turning_points(u[:split], tol)
+    n_max = sum(1 for _, k in tp if k == 1)
+    n_min = sum(1 for _, k in tp if k == -1)
+    if n_max + n_min < 2 or split < 10 or u.size - split < 10:
+        raise InputDataError(f"the training part has {n_max} maxima and {n_min} minima: need at least two "
+                             f"reversals (raise train_fraction, or record more cycles)")
+    c, h = 0.5 * (hi + lo), 0.5 * span_u
+    pad = 0.05 * span_u
+    u_lo, u_hi = lo - pad, hi + pad
+    x = np.r_[u_lo, u]                     # a rise from below the minimum, then the recording
+    cols = []
+    for j in range(N_POLY):
+        e = np.zeros(N_POLY)
+        e[j] = 1.0
+        cols.append(preisach_run(x, KIND_POLY, _unscale(e, c, h), np.zeros((1, 1)), u_lo, u_hi, 1.0)[1:])
+    B = np.column_stack(cols + [np.ones(u.size)])
+    Uu, sv, Vt = np.linalg.svd(B[:split], full_matrices=False)
+    rank = int(np.sum(sv > _RCOND * sv[0]))
+    coef = Vt[:rank].T @ ((Uu[:, :rank].T @ y[:split]) / sv[:rank])
+    q = _unscale(coef[:N_POLY], c, h)
+    model = B @ coef
+    span = float(y.max() - y.min())
+    err = y - model
+    parts = {"train": slice(0, split), "test": slice(split, u.size)}
+    rms = {k: 100.0 * float(np.sqrt(np.mean(err[s] ** 2))) / span for k, s in parts.items()}
+    mx = {k: 100.0 * float(np.max(np.abs(err[s]))) / span for k, s in parts.items()}
+    resid = residual_breakdown(t, u, err, noise)
+    levels = sorted(float(round(u[i], 6)) for i, _ in tp)
+    fit = LoopFit(q, min(rank, N_POLY), sv, int(split), levels, 0, split, t, u, y, model, span, rms, mx, resid, lag)
+    fit.method = "replay from the first sample (least squares)"
+    return fit
+
+
 def format_fit(fit: LoopFit, name: str = "", unit: str = "µm") -> str:
     """A short text report of the fit and what is left in the residual."""
     r = fit.residual
     dt = float(np.median(np.diff(fit.t))) if fit.t.size > 1 else math.nan
-    lines = [f"{name}: displacement Preisach fit, E(α,α)=0, {fit.n_rows} rows, reversal levels "
+    lines = [f"{name}: displacement Preisach fit, E(α,α)=0 ({fit.method}), {fit.n_rows} rows, reversal levels "
              f"{[round(v, 3) for v in fit.reversal_levels]}",
              f"  lag of y behind u: {fit.lag} samples ({fit.lag * dt:.4g} s)"
              + (f", chosen on the training part from {len(fit.lag_candidates)} candidates "

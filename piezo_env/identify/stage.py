@@ -180,30 +180,41 @@ def _lag_response(u, a):
     return signal.lfilter([a], [1.0, -(1.0 - a)], u)
 
 
-def estimate_bandwidth(chirps: dict, r: int, sigma: dict, d: int, ts: float, lo_hz=100.0, hi_hz=20000.0):
-    """First-order amplifier bandwidth [Hz] that explains w (module doc, step 4)."""
+def estimate_bandwidth(chirps: dict, d: int, ts: float, obs: dict, coeffs, u_lo: float, u_hi: float, gain: float,
+                       lo_hz: float = 100.0, hi_hz: float = 20000.0):
+    """First-order amplifier bandwidth [Hz] (module doc, step 4).
+
+    The observed ``(u_p + V_e)/10 = (v_amp − u_h)/10`` of each chirp's driven actuator (``obs[ax]``,
+    DAQ-referred, in the identified frame) is compared with the model ``gain/10 · x − F(x)``,
+    ``x = lag_f(u[k − d])`` and F the zigzag's Preisach loss (so the loop's own phase is not taken
+    for amplifier lag); f minimises the squared error (a log grid, then a golden-section search),
+    with a free offset per chirp.
+    """
+    from .preisach_fit import replay_loss
+
     data = []
     for ax, rec in chirps.items():
-        u, w = _w_signal(rec, ax, r, sigma[ax], f"chirp{ax}")
-        ud = np.r_[np.zeros(d), u[: u.size - d]] if d else u
-        data.append((ud, w))
+        u = _sig(rec, "u", ax, f"chirp{ax}")
+        ud = np.r_[np.full(d, u[0]), u[: u.size - d]] if d else u
+        w = obs[ax]
+        data.append((ud[: w.size], w))
 
     def cost(f):
         a = 1.0 - math.exp(-2 * math.pi * f * ts)
         tot = 0.0
         for ud, w in data:
-            x = _lag_response(ud, a)
-            A = np.column_stack([x, np.ones(x.size)])
-            c = _lstsq(A, w, "amplifier bandwidth")
-            tot += float(np.mean((w - A @ c) ** 2))
+            x = _lag_response(ud - ud[0], a) + ud[0]
+            m = gain / REF_GAIN * x - replay_loss(x, coeffs, u_lo, u_hi)
+            e = w - m
+            tot += float(np.mean((e - e.mean()) ** 2))
         return tot
 
-    grid = np.geomspace(lo_hz, hi_hz, 31)
+    grid = np.geomspace(lo_hz, hi_hz, 25)
     cs = [cost(f) for f in grid]
     i = int(np.argmin(cs))
     a_, b_ = math.log(grid[max(i - 1, 0)]), math.log(grid[min(i + 1, grid.size - 1)])
     g = (math.sqrt(5) - 1) / 2
-    for _ in range(30):
+    for _ in range(20):
         c_, d_ = b_ - g * (b_ - a_), a_ + g * (b_ - a_)
         if cost(math.exp(c_)) < cost(math.exp(d_)):
             b_ = d_
@@ -399,9 +410,6 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
             raise InputDataError(f"extra_delay = {extra_delay!r}: use 'auto' or an integer 0…10 [samples]")
         d = int(extra_delay)
     rep["alignment"].update({"extra_delay_samples": d, "delay_estimated": extra_delay == "auto", "delay_evidence": dev})
-    # 4: amplifier bandwidth
-    f_amp, fev = estimate_bandwidth(chirps, r, sigma, d, ts)
-    rep["amplifier"] = {"bandwidth_hz": f_amp, "model": "first-order lag", "at_grid_edge": fev["at_edge"]}
     # 5: topology, T_em, Γ
     ramp = recs["ramp"]
     hyps = {}
@@ -468,6 +476,15 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
     rep["hysteresis"] = {str(ax): {"loop_error_rms_pct": f.loop_error_rms_pct, "loop_error_max_pct": f.loop_error_max_pct,
                                    "condition": f.condition, "rank": f.rank} for ax, f in pfits.items()}
     rep["hysteresis"]["scale_1"] = scale_1
+    # 4: amplifier bandwidth, with the loss model of the zigzag
+    obs = {}
+    for ax in (0, 1):
+        _, up, _, _ = observer(chirps[ax], ax, f"chirp{ax}", **kw)
+        x = _sig(chirps[ax], "v_e", ax, f"chirp{ax}")[r:r + up.size]
+        obs[ax] = up + x / REF_GAIN
+    f_amp, fev = estimate_bandwidth(chirps, d, ts, obs, coeffs, p["hysteresis.u_lo"], p["hysteresis.u_hi"], gain)
+    rep["amplifier"] = {"bandwidth_hz": f_amp, "model": "first-order lag", "at_grid_edge": fev["at_edge"],
+                        "evidence": fev}
     paths = {}
     for name, (ai, ao) in {"g00": (0, 0), "g01": (0, 1), "g10": (1, 0), "g11": (1, 1)}.items():
         _, up, _, _ = observer(chirps[ai], ai, f"chirp{ai}", **kw)
@@ -484,7 +501,7 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
                 f"{n_sel}: the recordings do not fit a stable model of eqs. 5.20-5.22; check the chirp (both lasers, "
                 f"other actuator at 0 V) or give ve_row= / extra_delay= / n_parallel= explicitly")
         paths[name] = pm
-    rep["linear"] = {k: {"fit_pct": m.fit_est_pct, "structured_fit_pct": m.structured_fit_est_pct,
+    rep["linear"] = {k: {"n4sid_fit_pct": m.fit_est_pct if m.fit_est_pct > -1e3 else -1e3, "fit_pct": m.structured_fit_est_pct, "structured_fit_pct": m.structured_fit_est_pct,
                          "dc_gain_um_per_v": m.dc_gain, "structured": m.structured} for k, m in paths.items()}
     # 7: noise
     yr = [_noise_std(_sig(ramp, "y", i, "ramp")) for i in (0, 1)]
@@ -578,7 +595,8 @@ def format_report(rep: dict) -> str:
         lines.append(f"Preisach axis {ax}: loop error {h['loop_error_rms_pct']:.2f} % RMS, "
                      f"{h['loop_error_max_pct']:.2f} % max of span; scale_1 {rep['hysteresis']['scale_1']:.4f}")
     for k, m in rep["linear"].items():
-        lines.append(f"{k.upper()}: N4SID fit {m['fit_pct']:.1f} %, structured {m['structured_fit_pct']:.1f} %, "
+        lines.append(f"{k.upper()}: fit {m['fit_pct']:.1f} % (structured form of eqs. 5.20-5.22, stable; N4SID start "
+                     f"{m['n4sid_fit_pct']:.1f} %), "
                      f"DC gain {m['dc_gain_um_per_v']:.3f} µm/V")
     lines.append("noise: laser " + ", ".join(f"{v:.3g}" for v in rep["noise"]["laser_nm"]) + " nm")
     if "replay" in rep:
