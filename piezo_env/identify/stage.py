@@ -462,7 +462,10 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
     # 6: the loss (zigzag) and G (chirps)
     zz = recs["zigzag"]
     pfits = {}
-    for ax in (0, 1):
+    zz_axes = [ax for ax in (0, 1) if np.ptp(_sig(zz, "u", ax, "zigzag")) > 0]
+    if 0 not in zz_axes:
+        raise InputDataError("zigzag: actuator 0 is not driven (u0 constant); the loss model is fitted on actuator 0")
+    for ax in zz_axes:
         u_in, _, uh, _ = observer(zz, ax, "zigzag", **kw)
         try:
             pfits[ax] = fit_preisach(u_in, u_h=uh, u_lo=p["hysteresis.u_lo"], u_hi=p["hysteresis.u_hi"])
@@ -470,12 +473,16 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
             raise NumericalError(f"zigzag axis {ax}: Preisach least squares failed ({e}); record a zigzag with "
                                  f"more reversal levels (references.zigzag)") from None
     coeffs = pfits[0].coeffs
-    m0 = replay_loss(pfits[1].u_in, coeffs, p["hysteresis.u_lo"], p["hysteresis.u_hi"])
-    m1 = replay_loss(pfits[1].u_in, pfits[1].coeffs, p["hysteresis.u_lo"], p["hysteresis.u_hi"])
-    scale_1 = float(np.dot(m1, m0) / np.dot(m0, m0))
+    if 1 in pfits:
+        m0 = replay_loss(pfits[1].u_in, coeffs, p["hysteresis.u_lo"], p["hysteresis.u_hi"])
+        m1 = replay_loss(pfits[1].u_in, pfits[1].coeffs, p["hysteresis.u_lo"], p["hysteresis.u_hi"])
+        scale_1 = float(np.dot(m1, m0) / np.dot(m0, m0))
+    else:  # actuator 1 not in the zigzag: its scale stays as given
+        scale_1 = float(p["hysteresis.scale_1"])
     rep["hysteresis"] = {str(ax): {"loop_error_rms_pct": f.loop_error_rms_pct, "loop_error_max_pct": f.loop_error_max_pct,
                                    "condition": f.condition, "rank": f.rank} for ax, f in pfits.items()}
     rep["hysteresis"]["scale_1"] = scale_1
+    rep["hysteresis"]["scale_1_identified"] = 1 in pfits
     # 4: amplifier bandwidth, with the loss model of the zigzag
     obs = {}
     for ax in (0, 1):
@@ -590,7 +597,7 @@ def format_report(rep: dict) -> str:
              f"{c['gamma_n_per_um']:.4g} N/µm; σ = "
              + ", ".join(f"{float(v):.4g}" for v in c["sigma_v_per_um"].values()) + " V/µm; hypotheses: "
              + "; ".join(f"n = {k}: T_em {h['t_em']:.3g}, Γ {h['gamma_n_per_um']:.3g}" for k, h in c["hypotheses"].items())]
-    for ax in ("0", "1"):
+    for ax in [a for a in ("0", "1") if a in rep["hysteresis"]]:
         h = rep["hysteresis"][ax]
         lines.append(f"Preisach axis {ax}: loop error {h['loop_error_rms_pct']:.2f} % RMS, "
                      f"{h['loop_error_max_pct']:.2f} % max of span; scale_1 {rep['hysteresis']['scale_1']:.4f}")
