@@ -164,3 +164,15 @@ def test_loop_fit_rising_and_decaying_amplitude(shape):
     assert fit.rms_pct["train"] < 0.1
     span = float(np.ptp(y))
     assert fit.rms_pct["train"] > 100 * 0.5e-3 / span  # not below the noise: an honest fit
+
+
+def test_thesis_path_on_a_one_stack_stage_is_a_named_error(one_stack_same_row):
+    """The thesis's assumptions (two stacks, V_e one row later, Γ given) on a one-stack same-row
+    stage: a named error that points to identify_stage, not a LinAlgError traceback."""
+    from piezo_env.identify import identify
+    from piezo_env.identify.charge import twin_equivalent_gamma
+
+    _, ids = one_stack_same_row
+    for gamma in (None, twin_equivalent_gamma(TwinParams())):
+        with pytest.raises(IdentificationError):
+            identify(ids["ramp"], ids["zigzag"], {0: ids["chirp0"], 1: ids["chirp1"]}, gamma_n_per_um=gamma)

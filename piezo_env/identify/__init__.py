@@ -120,6 +120,17 @@ def identify(ramp=None, zigzag=None, chirps=None, *, chirps_val=None, params: Tw
             raise NumericalError(f"the chirp identification failed ({e}): the observer's u_p does not explain the "
                                  f"laser; give all four recordings (ramp, zigzag, chirp0, chirp1) so that the "
                                  f"alignment, topology and Γ are estimated (identify_stage)") from None
+        for name, pm in lm.paths.items():
+            st = pm.structured
+            pmax = float(np.max(np.abs(np.r_[np.roots([1.0, st["a1"], st["a2"]]), -st["pole"]])))
+            if not pmax < 1.0:
+                from .stage import UnstableModelError
+
+                raise UnstableModelError(
+                    f"{name.upper()} identified unstable (|pole| {pmax:.4g}) with the thesis's assumptions (V_e one "
+                    f"row after its command, n_parallel = {n_par}, T_em = {t_em:.4g}): give all four recordings "
+                    f"(ramp, zigzag, chirp0, chirp1) so that the alignment, topology and Γ are estimated "
+                    f"(identify_stage, docs/IDENTIFICATION.md)")
         for name in ("g00", "g01", "g11"):
             if name in lm.paths:
                 for key, v in lm.paths[name].structured.items():

@@ -557,7 +557,7 @@ def _t_em_scan(chirps, kw, order, factors=(0.5, 0.7, 0.85, 1.0, 1.2, 1.4, 2.0)):
             y = _sig(chirps[ai], "y", ao, f"chirp{ai}")[: up.size]
             try:
                 pm, pmax = _path_fit(up, y, name, order)
-                row[name] = {"fit_pct": pm.fit_est_pct, "max_pole": pmax}
+                row[name] = {"fit_pct": pm.structured_fit_est_pct, "max_pole": pmax}
             except IdentificationError as e:
                 row[name] = {"error": str(e)}
         out.append(row)
