@@ -178,12 +178,18 @@ def _float_opt(text, name):
     return v
 
 
-def _auto_int(text, name, choices=None):
+def _auto_int(text, name, choices=None, what="a non-negative integer"):
     if text == "auto":
         return "auto"
     if choices and text in choices:
         return choices[text]
-    v = _nonneg_int(text, name)
+    try:
+        v = int(text)
+    except ValueError:
+        opts = ", ".join(["auto", *(choices or {})])
+        raise CliError(f"{name} {text!r}: expected {opts} or {what}") from None
+    if v < 0:
+        raise CliError(f"{name} {v}: must be >= 0")
     return v
 
 
@@ -193,13 +199,13 @@ def _identify_stage_cli(a, params, gamma, rd) -> int:
     from .identify.stage import format_report, identify_stage
 
     recs = {"ramp": rd(a.ramp), "zigzag": rd(a.zigzag), "chirp0": rd(a.chirp0), "chirp1": rd(a.chirp1)}
-    n_par = _auto_int(a.n_parallel, "--n-parallel")
+    n_par = _auto_int(a.n_parallel, "--n-parallel", what="a positive integer (stacks per actuator)")
     if n_par == 0:
         raise CliError("--n-parallel 0: must be 'auto' or a positive integer (stacks per actuator)")
-    ve_row = _auto_int(a.ve_row, "--ve-row", {"same": 0, "next": 1})
+    ve_row = _auto_int(a.ve_row, "--ve-row", {"same": 0, "next": 1}, what="0 or 1")
     if ve_row not in ("auto", 0, 1):
         raise CliError(f"--ve-row {a.ve_row!r}: use auto, same or next")
-    delay = _auto_int(a.extra_delay, "--extra-delay")
+    delay = _auto_int(a.extra_delay, "--extra-delay", what="a number of samples")
     try:
         twin, rep = identify_stage(recs, params=params, n_parallel=n_par, gamma_n_per_um=gamma, ve_row=ve_row,
                                    extra_delay=delay)
@@ -232,7 +238,7 @@ def _identify_loop(a) -> int:
     except IdentificationError as e:
         raise CliError(str(e)) from None
     print(format_fit(fit, a.loop, unit=a.y_unit))
-    out = {"recording": a.loop, "coeffs": fit.coeffs.tolist(), "rank": fit.rank, "lag_samples": fit.lag,
+    out = {"recording": a.loop, "method": fit.method, "coeffs": fit.coeffs.tolist(), "rank": fit.rank, "lag_samples": fit.lag,
            "reversal_levels": fit.reversal_levels, "span": fit.span, "rms_pct": fit.rms_pct, "max_pct": fit.max_pct,
            "residual": fit.residual}
     if a.validate:
@@ -441,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.set_defaults(func=cmd_stability)
 
     i = sub.add_parser("identify", help="identify twin parameters from recordings (T_em, Preisach, cross-coupled plant)",
-                       description="The thesis's identification on recordings in the recording format: T_em from a slow ramp (eq. 4.12), the E(α,α)=0 polynomial Preisach model from a zigzag (eqs. 5.2-5.6), the 2x2 plant from one-axis chirps by N4SID (eqs. 5.15-5.22). Writes a parameter set the twin loads.")
+                       description="The thesis's identification on recordings in the recording format: T_em from a slow ramp (eq. 4.12), the E(α,α)=0 polynomial Preisach model from a zigzag (eqs. 5.2-5.6), the 2x2 plant from one-axis chirps by N4SID (eqs. 5.15-5.22). With all four recordings the V_e row, the extra loop delay, the amplifier bandwidth, the stacks per actuator, T_em and Γ are estimated from the data first and reported (docs/IDENTIFICATION.md). Writes a parameter set the twin loads.")
     i.add_argument("--ramp", help="slow-ramp recording (u0 [V], y0 [µm], ve0 [V])")
     i.add_argument("--zigzag", help="zigzag recording with nested reversals (Fig. 5-1)")
     i.add_argument("--chirp0", help="chirp recording with actuator 0 driven, actuator 1 at 0 V")
