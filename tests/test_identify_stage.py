@@ -176,3 +176,21 @@ def test_thesis_path_on_a_one_stack_stage_is_a_named_error(one_stack_same_row):
     for gamma in (None, twin_equivalent_gamma(TwinParams())):
         with pytest.raises(IdentificationError):
             identify(ids["ramp"], ids["zigzag"], {0: ids["chirp0"], 1: ids["chirp1"]}, gamma_n_per_um=gamma)
+
+
+def test_cli_loop_accepts_rising_amplitude(tmp_path, capsys):
+    """`identify --loop` on a rising-amplitude recording (the global maximum at its end)."""
+    from piezo_env.cli import main
+    from piezo_env.hysteresis.everett import KIND_POLY
+    from piezo_env.hysteresis.preisach import preisach_run_py
+    from piezo_env.recording import write_recording
+
+    q = np.array([0.655, 0.0129, -0.0129, 0.002, 0.0, -0.001, 0, 0, 0, 0])
+    t = np.arange(5000) / 1000.0
+    u = 3.0 + 3.0 * (t / t[-1]) * np.sin(2 * np.pi * 2.0 * t)
+    y = preisach_run_py(np.r_[-1.0, u], KIND_POLY, q, np.zeros((1, 1)), -1.0, 8.0, 1.0)[1:]
+    path = write_recording(Recording({"t": t, "u0": u, "y0": y}, {"sample_rate_hz": "1000"}), tmp_path / "forc.csv")
+    assert main(["identify", "--loop", str(path), "--lag", "0", "--json", str(tmp_path / "f.json")]) == 0
+    assert "replay from the first sample" in capsys.readouterr().out
+    out = json.loads((tmp_path / "f.json").read_text())
+    assert out["method"].startswith("replay") and out["rms_pct"]["train"] < 0.05
