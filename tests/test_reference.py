@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import warnings
 
 import numpy as np
 import pytest
@@ -123,14 +122,15 @@ def test_same_seed_is_bit_identical_and_seeds_differ():
 
 
 def test_kernel_cache_is_not_older_than_its_sources():
-    """Warn (do not fail) when numba's on-disk cache may hold a kernel compiled from older helpers."""
+    """Fail when numba's on-disk cache may hold a kernel compiled from older helpers: numba checks
+    only the file of the jitted function, not the inlined helpers it calls (``make test`` clears
+    the cache first, so this fails only on a stale local cache, with the fix in its message)."""
     from piezo_env.bench import numba_cache_stale_sources
 
     Simulator().run(references.sine(30.0, 0.01, warmup_s=0.0), THESIS)  # load the kernel
     stale = numba_cache_stale_sources()
-    if stale:
-        warnings.warn("numba cache older than " + ", ".join(stale) + ": the kernel under test may be stale; "
-                      "delete the __pycache__ directories (or NUMBA_CACHE_DIR) and re-run", stacklevel=1)
+    assert not stale, ("numba cache older than " + ", ".join(stale) + ": the kernel under test may be stale; "
+                       "run `make clear-numba-cache` (or delete NUMBA_CACHE_DIR) and re-run")
 
 
 @pytest.mark.parametrize("maxd", [3, 5, 128])
