@@ -17,6 +17,31 @@ class CliError(PiezoLabError):
     """A user error: printed without a traceback, exit code 2."""
 
 
+def with_path(path, err) -> str:
+    """``"<path>: <message>"``, the path once: not repeated when the message names it already."""
+    msg = str(err)
+    return msg if str(path) in msg else f"{path}: {msg}"
+
+
+def check_outputs(a, *outputs, inputs=()) -> None:
+    """The output rule of every command (piezo_env/files.py): ``outputs`` are (option, path) or
+    (option, path, is_directory); ``a.overwrite`` allows replacing existing files, never an input."""
+    from .files import check_outputs as _check
+
+    _check(outputs, overwrite=bool(getattr(a, "overwrite", False)), inputs=inputs)
+
+
+def _seed(text: str) -> int:
+    """argparse type of a noise seed: an integer 0 <= seed < 2**63 (NumPy's generators take no negative seed)."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= v < 2**63:
+        raise argparse.ArgumentTypeError(f"{v}: a seed must be in [0, 2**63)")
+    return v
+
+
 def _seeds(text: str) -> list[int]:
     try:
         out = [int(s) for s in text.split(",") if s.strip()]
@@ -24,7 +49,22 @@ def _seeds(text: str) -> list[int]:
         raise argparse.ArgumentTypeError(f"--seeds {text!r}: expected integers separated by commas, e.g. 0,1,2") from None
     if not out:
         raise argparse.ArgumentTypeError("--seeds: at least one seed")
+    if any(not 0 <= v < 2**63 for v in out) or len(out) > 1000:
+        raise argparse.ArgumentTypeError(f"--seeds {text!r}: 1..1000 seeds, each in [0, 2**63)")
     return out
+
+
+#: the longest simulated or real-time run [s]: 3e6 ticks at 5 kHz, whose recorded signals take ~200 MB
+MAX_DURATION_S = 600.0
+
+
+def _duration(text: str) -> float:
+    """argparse type of a run's duration [s]: positive, finite, at most MAX_DURATION_S."""
+    v = _positive(text)
+    if v > MAX_DURATION_S:
+        raise argparse.ArgumentTypeError(f"{text!r} s: at most {MAX_DURATION_S:g} s (3e6 ticks at 5 kHz; the "
+                                         "recorded signals of a longer run do not fit in memory comfortably)")
+    return v
 
 
 def _positive(text: str) -> float:
@@ -56,6 +96,8 @@ def cmd_simulate(a) -> int:
     from .recording import write_recording_csv
     from .simulator import Simulator
 
+    check_outputs(a, ("--out", a.out), ("--json", a.json), ("--plot", a.plot),
+                  inputs=(a.params, a.gains, a.reference_file))
     params = _load_params(a.params)
     if a.reference_file:
         try:
@@ -82,18 +124,48 @@ def cmd_simulate(a) -> int:
     print(f"  error std  A {m['error_std_nm']['a']:.2f} nm, B {m['error_std_nm']['b']:.2f} nm; sync std {m['sync_std_nm']:.2f} nm")
     print(f"  error range A {np.round(m['error_range_nm']['a'], 1)} nm, B {np.round(m['error_range_nm']['b'], 1)} nm")
     print(f"  counts {m['counts']}{'  DIVERGED at tick %d' % m['stop_tick'] if m['diverged'] else ''}")
+    verdict = _closed_loop_verdict(gains, params, m)
+    if verdict:
+        print(f"  {verdict}")
     if a.out:
         p = write_recording_csv(res, a.out, params=params, overwrite=a.overwrite)
         print(f"  recording written to {p}")
     if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps({"reference": ref.name, "gains": gains.as_dict(), "seed": a.seed, **m}, indent=2) + "\n")
+        Path(a.json).write_text(json.dumps({"reference": ref.name, "gains": gains.as_dict(), "seed": a.seed, **m,
+                                            "verdict": verdict or "ok"}, indent=2) + "\n")
         print(f"  metrics written to {a.json}")
     if a.plot:
         from .plots import tracking_plot
 
         print(f"  plot written to {tracking_plot(res, a.plot, f'{ref.name}, {a.config}')}")
-    return 1 if m["diverged"] else 0
+    return 1 if (m["diverged"] or verdict) else 0
+
+
+#: share of the ticks at an output or travel limit above which a closed-loop run counts as saturated
+#: (a stable loop tracking a reference inside the travel never gets near it)
+SATURATED_SHARE = 0.01
+
+
+def _closed_loop_verdict(gains, params, m) -> str:
+    """'' for a sound closed-loop run, else why its metrics mean nothing: nominally unstable gains
+    (``small_gain``'s spectral radius >= 1), or outputs saturated on more than 1 % of the ticks
+    (a run that diverged into the limits ends without NaN and looks calm)."""
+    from .stability import StabilityError, small_gain
+
+    out = []
+    try:
+        r = small_gain(gains, params, with_margins=False)
+        if not r["stable"]:
+            out.append(f"UNSTABLE gains: nominal closed loop spectral radius {r['spectral_radius']:.3f} >= 1")
+    except StabilityError:
+        pass  # a sync law the linear analysis does not cover (master_slave)
+    c, n = m["counts"], max(int(m["ticks"]), 1)
+    # clip and amplifier counts are summed over the two actuators, the travel count is one per tick
+    worst = max(c["daq_out_clip"] / (2 * n), c["amplifier_limit"] / (2 * n), c["travel_limit"] / n)
+    if worst > SATURATED_SHARE:
+        out.append(f"SATURATED: {100 * worst:.1f} % of the actuator-ticks at an output or travel limit "
+                   f"(counts {c}); the error figures above do not measure tracking")
+    return "; ".join(out)
 
 
 def _open_loop_axis(a, params, ref):
@@ -119,9 +191,20 @@ def _read_identify_input(a, path):
     if path is None:
         return None
     try:
-        return read_recording(path, a.mapping, sample_rate_hz=a.sample_rate, header=not a.no_header, t_rtol=a.t_rtol)
-    except (RecordingError, OSError) as e:
-        raise CliError(f"{path}: {e}") from None
+        rec = read_recording(path, a.mapping, sample_rate_hz=a.sample_rate, header=not a.no_header, t_rtol=a.t_rtol)
+    except RecordingError as e:
+        raise CliError(with_path(path, e)) from None
+    for name, col in rec.data.items():
+        big = float(np.max(np.abs(col))) if col.size and col.dtype.kind in "fiu" else 0.0
+        if big > MAX_SAMPLE_MAGNITUDE:
+            raise CliError(f"{path}: column {name} reaches |{big:.3g}|, beyond {MAX_SAMPLE_MAGNITUDE:g} (its squares "
+                           "overflow float64 in the fits); rescale it with --mapping")
+    return rec
+
+
+#: the largest |sample| the identification accepts: the least-squares fits square the samples,
+#: and 1e150² is still inside float64 (1.8e308)
+MAX_SAMPLE_MAGNITUDE = 1e150
 
 
 def cmd_identify(a) -> int:
@@ -130,6 +213,8 @@ def cmd_identify(a) -> int:
     from .identify.common import IdentificationError
     from .params import TwinParams
 
+    check_outputs(a, ("--out", a.out), ("--json", a.json), ("--plots", a.plots, True),
+                  inputs=(a.ramp, a.zigzag, a.chirp0, a.chirp1, a.loop, a.validate, a.params))
     params = _load_params(a.params)
 
     def rd(path):
@@ -141,7 +226,7 @@ def cmd_identify(a) -> int:
     if not (a.ramp or a.zigzag or chirps):
         raise CliError("give at least one of --ramp, --zigzag, --chirp0/--chirp1 (recordings in the recording format), "
                        "or --loop for a displacement-only recording")
-    gamma = twin_equivalent_gamma(params) if a.gamma == "twin" else (float(a.gamma) if a.gamma else None)
+    gamma = twin_equivalent_gamma(params) if a.gamma == "twin" else (_gamma(a.gamma) if a.gamma else None)
     try:
         out, det = identify(rd(a.ramp), rd(a.zigzag), chirps or None, params=params, gamma_n_per_um=gamma,
                             return_details=True)
@@ -158,6 +243,8 @@ def cmd_identify(a) -> int:
             val = pm.fit_val_pct if pm.fit_val_pct == pm.fit_val_pct else pm.fit_est_pct
             print(f"{name.upper()} (N4SID order {pm.order}): fit {val:.1f} % (structured form of eqs. 5.20-5.22: "
                   f"{pm.structured_fit_est_pct:.1f} %), DC gain {pm.dc_gain:.3f} µm/V")
+    if not _all_finite(out):
+        raise CliError(f"identification gave non-finite parameters {out}; check the recordings' units and ranges")
     new = TwinParams({**params.as_dict(), **out})
     if a.out:
         print(f"parameter set written to {new.save(a.out, overwrite=a.overwrite)}")
@@ -180,6 +267,13 @@ def _identify_loop(a) -> int:
         fit = fit_loop(rec.data["u0"], rec.data["y0"], rec.data["t"], train_fraction=a.train_fraction, lag=lag)
     except IdentificationError as e:
         raise CliError(str(e)) from None
+    except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as e:
+        raise CliError(f"{a.loop}: the fit failed numerically ({type(e).__name__}: {e}); are u0 [V] and y0 "
+                       "in a sane range? rescale them with --mapping") from None
+    if not _all_finite([fit.coeffs, fit.span, fit.rms_pct, fit.max_pct]):
+        big = max(float(np.max(np.abs(rec.data["u0"]))), float(np.max(np.abs(rec.data["y0"]))))
+        raise CliError(f"{a.loop}: the fit is not finite (inf/NaN figures) for samples up to |{big:.3g}|; "
+                       "rescale u0 [V] and y0 with --mapping (e.g. 'y0=y*1e-3')")
     print(format_fit(fit, a.loop, unit=a.y_unit))
     out = {"recording": a.loop, "coeffs": fit.coeffs.tolist(), "rank": fit.rank, "lag_samples": fit.lag,
            "reversal_levels": fit.reversal_levels, "span": fit.span, "rms_pct": fit.rms_pct, "max_pct": fit.max_pct,
@@ -187,16 +281,40 @@ def _identify_loop(a) -> int:
     if a.validate:
         v = rd(a.validate)
         pr = predict(fit, v.data["u0"], v.data["y0"])
+        if not _all_finite(pr):
+            raise CliError(f"--validate {a.validate}: the prediction is not finite; rescale u0 [V] and y0 with --mapping")
         print(f"  prediction on {a.validate}: RMS {pr['rms_pct']:.2f} % (max {pr['max_pct']:.2f} %) of its "
               f"{pr['span']:.3g} {a.y_unit} span (one free offset)")
         out["validation"] = {"recording": a.validate, "rms_pct": pr["rms_pct"], "max_pct": pr["max_pct"]}
     if a.plots:
         print(f"plot: {plot_fit(fit, Path(a.plots) / (Path(a.loop).stem + '_loop.png'), Path(a.loop).name, unit=a.y_unit)}")
     if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(_jsonable(out), indent=2) + "\n")
+        Path(a.json).write_text(json.dumps(_jsonable(out), indent=2, allow_nan=False) + "\n")
         print(f"JSON written to {a.json}")
     return 0
+
+
+def _all_finite(x) -> bool:
+    """True if every number in a nest of dicts, lists and arrays is finite (strings and None pass)."""
+    if isinstance(x, dict):
+        return all(_all_finite(v) for v in x.values())
+    if isinstance(x, (list, tuple)):
+        return all(_all_finite(v) for v in x)
+    if isinstance(x, np.ndarray):
+        return bool(np.all(np.isfinite(x))) if x.dtype.kind in "fc" else True
+    if isinstance(x, (float, np.floating)):
+        return math.isfinite(float(x))
+    return True
+
+
+def _gamma(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise CliError(f"--gamma {text!r}: expected a stiffness Γ [N/µm] or 'twin'") from None
+    if not (math.isfinite(v) and v > 0):
+        raise CliError(f"--gamma {text!r}: must be a positive finite stiffness [N/µm]")
+    return v
 
 
 def positive_int(text: str) -> int:
@@ -225,6 +343,7 @@ def cmd_evaluate(a) -> int:
 
     if a.baseline != "all" and a.baseline not in BASELINES:
         raise CliError(f"--baseline {a.baseline!r}: unknown; use one of {', '.join(BASELINES)} or all")
+    check_outputs(a, ("--json", a.json), ("--plots", a.plots, True), inputs=(a.params,))
     if a.baseline != "thesis":
         return _evaluate_baselines(a)
     from baselines.reproduce import format_table, reproduce, write_json
@@ -290,9 +409,13 @@ def _evaluate_baselines(a) -> int:
 def _load_gains(path):
     from .control.gains import Gains
 
+    from .control.gains import GainError
+    from .files import read_json_object
+
+    d = read_json_object(path, "--gains")
     try:
-        return Gains.from_dict(json.loads(Path(path).read_text()))
-    except (OSError, json.JSONDecodeError) as e:
+        return Gains.from_dict(d)
+    except GainError as e:
         raise CliError(f"--gains {path}: {e}") from None
 
 
@@ -319,6 +442,7 @@ def cmd_stability(a) -> int:
     if a.thesis_table:
         print_thesis_table()
         return 0
+    check_outputs(a, ("--json", a.json), inputs=(a.gains, a.params))
     params = _load_params(a.params)
     gains = _load_gains(a.gains) if a.gains else thesis_gains("sine30", "lin_sync", a.sync_mode)
     r = small_gain(gains, params, w=a.weight, sync_mode=a.sync_mode if not a.gains else None)
@@ -333,7 +457,6 @@ def cmd_stability(a) -> int:
     if sy:
         print(f"sync loop:  GM {sy['gain_margin']:.2f}, PM {sy['phase_margin_deg']:.1f}° at {sy['f_gain_crossover_hz']:.1f} Hz")
     if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable({k: v for k, v in r.items() if k != "poles"}), indent=2) + "\n")
         print(f"JSON written to {a.json}")
     return 0 if r["stable"] else 1
@@ -342,6 +465,7 @@ def cmd_stability(a) -> int:
 def cmd_bench(a) -> int:
     from .bench import run_bench
 
+    check_outputs(a, ("--json", a.json))
     res = run_bench(json_path=a.json, quick=a.quick, repeat=a.repeat)
     return 0 if res.get("all_targets_met", True) or a.no_fail else 1
 
@@ -355,15 +479,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--reference", default="sine30", help="stair | sine<f> with f in Hz (e.g. sine45) | chirp (eq. 5.17, open loop, V) | zigzag (Fig. 5-1, open loop, V). Default sine30")
     s.add_argument("--reference-file", help="CSV file with one column of reference samples at 5 kHz (µm for --kind position, V for --kind voltage)")
     s.add_argument("--kind", choices=("position", "voltage"), default="position", help="unit of --reference-file: position [µm] (closed loop) or voltage [V] (open loop)")
-    s.add_argument("--duration", type=_positive, default=0.5, help="duration of a sine reference [s] (default 0.5)")
+    s.add_argument("--duration", type=_duration, default=0.5, help="duration of a sine reference [s] (default 0.5)")
     s.add_argument("--config", choices=("none", "lin", "lin_sync"), default="lin_sync", help="thesis configuration: none (no compensation, no sync), lin (linearization), lin_sync (linearization + sync, default); gains from the Table 7-1 row nearest to the reference frequency in log scale")
     s.add_argument("--sync-mode", choices=("stage2", "both"), default="stage2", help="sync reading: stage2 (Fig. 6-9, default) or both (∓D·Δy, eq. 6.13)")
     s.add_argument("--gains", help="JSON file with gains (kp [V/µm], ki [V/µm/tick], beta_f, k_a0, k_a1, beta_f1, sync_kp [V/µm], sync_ki [V/µm/tick], compensation, sync_mode); overrides --config")
     s.add_argument("--params", help="twin parameter file (.toml or .json); default: the calibrated twin")
-    s.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
+    s.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise, 0 <= seed < 2**63 (default 0)")
     s.add_argument("--drive-axis", choices=("0", "1"), help="open loop with a voltage reference on this actuator only, the other at 0 V (the identification chirps of ch. 5.2)")
     s.add_argument("--out", help="write the run as a recording (CSV, recording format v1): t [s], u0,u1 [V], y0,y1 [µm], ve0,ve1 [V], r [µm]")
-    s.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
+    s.add_argument("--overwrite", action="store_true", help="allow --out, --json and --plot to replace existing files (never an input)")
     s.add_argument("--json", help="write the metrics (nm, V, counts) as JSON")
     s.add_argument("--plot", help="write a tracking/error plot (PNG)")
     s.set_defaults(func=cmd_simulate)
@@ -373,10 +497,11 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--baseline", default="thesis", help="controller to evaluate: thesis (the full chapter-7 reproduction, default), plain_pi, simple_linearization (Wu et al.), inverse_preisach (inverse-Preisach feed-forward), master_slave, charge_feedback (Chen et al.), or all (every baseline side by side with the thesis's comparison figures 7-23/24, 7-29/30, 7-35/36); docs/BASELINES.md")
     e.add_argument("--params", help="twin parameter file (.toml or .json)")
     e.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="noise seeds, comma separated; metrics are averaged (default 0,1,2)")
-    e.add_argument("--duration", type=_positive, default=1.0, help="length of each sine run [s] (the first 0.1 s are not scored; default 1.0)")
+    e.add_argument("--duration", type=_duration, default=1.0, help="length of each sine run [s] (the first 0.1 s are not scored; default 1.0)")
     e.add_argument("--sync-mode", choices=("stage2", "both"), default="stage2", help="sync reading (default stage2, Fig. 6-9)")
     e.add_argument("--json", help="write results and the thesis's numbers as JSON")
     e.add_argument("--plots", help="directory for PNG plots (tracking and error per reference; u_ctrl vs u_remain before/after linearization)")
+    e.add_argument("--overwrite", action="store_true", help="allow --json to replace an existing file")
     e.set_defaults(func=cmd_evaluate)
 
     st = sub.add_parser("stability", help="nominal stability, small-gain test and margins of a gain set",
@@ -387,6 +512,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--weight", type=_positive, default=0.66, help="uncertainty weight W [V/V], on the thesis's observer scale (ψ = 0.66); default 0.66")
     st.add_argument("--thesis-table", action="store_true", help="print the full table for the thesis gains in every reading")
     st.add_argument("--json", help="write the result as JSON")
+    st.add_argument("--overwrite", action="store_true", help="allow --json to replace an existing file")
     st.set_defaults(func=cmd_stability)
 
     i = sub.add_parser("identify", help="identify twin parameters from recordings (T_em, Preisach, cross-coupled plant)",
@@ -409,12 +535,13 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--plots", help="with --loop: directory for the loop / residual plot (PNG)")
     i.add_argument("--json", help="with --loop: write the fit and residual breakdown as JSON")
     i.add_argument("--out", help="write the identified parameter set (.toml or .json)")
-    i.add_argument("--overwrite", action="store_true", help="allow --out to replace an existing file")
+    i.add_argument("--overwrite", action="store_true", help="allow --out and --json to replace existing files (never an input)")
     i.set_defaults(func=cmd_identify)
 
     b = sub.add_parser("bench", help="measure the kernel's speed against the plain-Python reference",
                        description="Closed-loop ticks/s of the kernel and of the plain-Python reference (same process), Preisach samples/s, batched 64-stage ticks/s, peak memory of a 10 s episode [MB].")
     b.add_argument("--json", help="write the measurements as JSON")
+    b.add_argument("--overwrite", action="store_true", help="allow --json to replace an existing file")
     b.add_argument("--quick", action="store_true", help="short runs (smoke test), numbers less precise")
     b.add_argument("--no-fail", action="store_true", help="exit 0 even if a speed target is missed")
     b.add_argument("--repeat", type=positive_int, default=None,
@@ -442,13 +569,40 @@ def _register_extension(modname: str, sub) -> None:
     mod.register(sub)
 
 
+def error_line(err: BaseException) -> str:
+    """One line for an error that ends a command: the lab's own message, or the I/O error with its
+    path once (the message of a :class:`PiezoLabError` names its path already)."""
+    if isinstance(err, PiezoLabError):
+        return str(err)
+    if isinstance(err, OSError):
+        name = err.filename if err.filename is not None else ""
+        what = err.strerror or str(err)
+        if isinstance(err, (ConnectionError, TimeoutError)):
+            what = f"connection lost ({what})"
+        return f"{name}: {what}" if name else what
+    if isinstance(err, UnicodeDecodeError):
+        return f"not UTF-8 text ({err.reason} at byte {err.start})"
+    if isinstance(err, json.JSONDecodeError):
+        return f"invalid JSON: {err}"
+    if isinstance(err, RecursionError):
+        return "input nested too deeply (deeper than Python's recursion limit): not a file this lab writes"
+    if isinstance(err, MemoryError):
+        return "out of memory: an input asks for more samples or a larger table than this machine holds"
+    return f"{type(err).__name__}: {err}"
+
+
+#: the errors every subcommand turns into one line and exit code 2 (the lab's own, and the
+#: known I/O errors of a hostile or broken input); anything else is a bug and keeps its traceback
+CLEAN_ERRORS = (PiezoLabError, OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError, MemoryError)
+
+
 def main(argv=None) -> int:
     ap = build_parser()
     a = ap.parse_args(argv)
     try:
         return a.func(a)
-    except (PiezoLabError, FileExistsError) as err:  # every error the lab raises on purpose (errors.py)
-        print(f"piezo-lab {a.cmd}: error: {err}", file=sys.stderr)
+    except CLEAN_ERRORS as err:  # every error the lab raises on purpose (errors.py), and I/O errors
+        print(f"piezo-lab {a.cmd}: error: {error_line(err)}", file=sys.stderr)
         return 2
 
 

@@ -312,17 +312,23 @@ def read_recording(path: str | Path, mapping: str | Mapping[str, Any] | None = N
         part = _part_path(path)
         hint = f"; {part} exists: a partial recording left by an interrupted writer, read that" if part.exists() else ""
         raise FileNotFoundError(f"{path} not found{hint}")
+    if path.is_dir():
+        raise RecordingError(f"{path}: is a directory, not a recording file")
     kind = _container_of(path)
     if kind in ("csv", "text"):
-        raw = _load_text(path, header=header, sep=sep, partial=path.name.endswith(PART_SUFFIX))
-    elif kind == "npz":
-        raw = _load_npz(path)
-    elif kind == "hdf5":
-        raw = _load_hdf5(path)
-    elif kind == "parquet":
-        raw = _load_parquet(path)
+        try:
+            raw = _load_text(path, header=header, sep=sep, partial=path.name.endswith(PART_SUFFIX))
+        except csv.Error as e:
+            raise RecordingError(f"{path}: not a readable text table ({e})") from None
     else:
-        raw = _load_mat(path)
+        loader = {"npz": _load_npz, "hdf5": _load_hdf5, "parquet": _load_parquet}.get(kind, _load_mat)
+        try:
+            raw = loader(path)
+        except (RecordingError, ImportError):
+            raise
+        except Exception as e:  # noqa: BLE001  the container libraries raise anything on hostile bytes
+            what = {"npz": "NumPy .npz", "hdf5": "HDF5", "parquet": "Parquet"}.get(kind, "MATLAB")
+            raise RecordingError(f"{path}: not a readable {what} file ({type(e).__name__}: {e})") from None
     return _assemble(raw, path, mapping, sample_rate_hz=sample_rate_hz, t_rtol=t_rtol)
 
 
@@ -333,7 +339,7 @@ def _container_of(path: Path, *, write: bool = False) -> str:
     ext = os.path.splitext(name)[1]
     if write:
         if ext not in _WRITABLE:
-            raise ValueError(f"{path}: cannot tell the container from the extension {ext or '(none)'!r}; "
+            raise RecordingError(f"{path}: cannot tell the container from the extension {ext or '(none)'!r}; "
                              f"use one of {', '.join(sorted(_WRITABLE))}")
         return _WRITABLE[ext]
     return _CONTAINERS.get(ext, "text")

@@ -24,11 +24,15 @@ def register(sub) -> None:
     d.add_argument("--map", default=None, help="column mapping with scale factors, e.g. 't=col1,u0=col3*0.1,y0=col2' "
                                                "(u in DAQ volts, y in µm, t in s)")
     d.add_argument("--no-header", action="store_true", help="the text file has no header row (columns col0, col1, …)")
-    d.add_argument("--sample-rate", type=float, default=None, help="sample rate [Hz] when the file has no t column "
+    from ..cli import _positive
+
+    d.add_argument("--overwrite", action="store_true", help="allow --json and --params-out to replace existing "
+                                                            "files (never the recording or --params)")
+    d.add_argument("--sample-rate", type=_positive, default=None, help="sample rate [Hz] when the file has no t column "
                                                                    "or states none")
-    d.add_argument("--t-rtol", type=float, default=None, help="tolerance on each time step relative to 1/sample "
+    d.add_argument("--t-rtol", type=_positive, default=None, help="tolerance on each time step relative to 1/sample "
                                                               "rate (default the format's 1e-6; loosen for lab files)")
-    d.add_argument("--train-frac", type=float, default=0.65, help="fraction of the recording (from its start) "
+    d.add_argument("--train-frac", type=_fraction, default=0.65, help="fraction of the recording (from its start) "
                                                                   "used for fitting; the rest is held out "
                                                                   "(default 0.65)")
     d.add_argument("--params-out", default=None, help="write the nominal twin with the findings' effects.* "
@@ -42,39 +46,54 @@ def register(sub) -> None:
     d.set_defaults(func=cmd_diagnose)
 
 
+def _fraction(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0 < v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a fraction strictly between 0 and 1")
+    return v
+
+
 def cmd_diagnose(a) -> int:
     import json
     from pathlib import Path
 
-    from ..cli import CliError
+    from ..cli import CliError, check_outputs, with_path
     from ..params import ParameterError, TwinParams
     from ..recording import RecordingError, read_recording
     from . import DiagnosisError, diagnose
     from .report import to_json, write_report
 
+    check_outputs(a, ("--json", a.json), ("--params-out", a.params_out), ("--report", a.report, True),
+                  inputs=(a.recording, a.params))
+    if a.params_out and Path(a.params_out).suffix not in (".toml", ".json"):
+        raise CliError(f"--params-out {a.params_out}: use a .toml or .json file name")
     try:
         params = TwinParams.load(a.params) if a.params else None
     except ParameterError as e:
-        raise CliError(f"--params {a.params}: {e}") from None
+        raise CliError(with_path(f"--params {a.params}", e)) from None
     kw = {}
     if a.t_rtol is not None:
         kw["t_rtol"] = a.t_rtol
     try:
         rec = read_recording(a.recording, mapping=a.map, header=not a.no_header, sample_rate_hz=a.sample_rate, **kw)
     except (RecordingError, FileNotFoundError) as e:
-        raise CliError(f"{a.recording}: {e}") from None
+        raise CliError(with_path(a.recording, e)) from None
     try:
         res = diagnose(rec, params, train_frac=a.train_frac, quick=a.quick)
     except DiagnosisError as e:
-        raise CliError(f"{a.recording}: {e}") from None
+        raise CliError(with_path(a.recording, e)) from None
     js = to_json(res)
     full = to_json(res, full=True)
     if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(js, indent=2) + "\n")
     if a.params_out:
         try:
-            TwinParams({**(params or TwinParams()).as_dict(), **full["effects"]}).save(a.params_out, overwrite=True)
+            TwinParams({**(params or TwinParams()).as_dict(), **full["effects"]}).save(a.params_out, overwrite=a.overwrite)
         except ParameterError as e:
             raise CliError(f"--params-out: {e}") from None
         print(f"twin with effects: {a.params_out}")
