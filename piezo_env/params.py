@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 from .errors import PiezoLabError
+from .layout import DMAX
 
 __all__ = ["ParamSpec", "SPECS", "TwinParams", "ParameterError"]
 
@@ -40,6 +41,7 @@ class ParamSpec:
     :param rule: validity rule: "positive", "nonnegative", "finite", "unit_interval"
         (0 <= x < 1), "int_nonneg", "choice:a|b", "vector:N" (N finite floats).
     :param doc: one-line meaning.
+    :param maximum: the largest accepted value (sizes and counts), with ``why_max`` its reason.
     """
 
     name: str
@@ -48,6 +50,8 @@ class ParamSpec:
     source: str
     rule: str
     doc: str
+    maximum: float | None = None
+    why_max: str = ""
 
 
 def _g(name, k, zero, pole, a1, a2, eq):
@@ -64,7 +68,7 @@ def _g(name, k, zero, pole, a1, a2, eq):
 SPECS: list[ParamSpec] = [
     # --- timing (Fig. 2-15) ---
     ParamSpec("timing.sample_rate_hz", 5000.0, "Hz", "ch. 2.3: 5 kHz DAQ clock (the text's '20 µs' is a typo for 200 µs)", "positive", "loop rate"),
-    ParamSpec("timing.extra_delay_samples", 0, "samples", "assumption: the z⁻¹ of eqs. 5.20-5.22 is the loop's one read-compute-write delay; extra delay is an option for mismatch studies", "int_nonneg", "additional output delay beyond the one in G"),
+    ParamSpec("timing.extra_delay_samples", 0, "samples", "assumption: the z⁻¹ of eqs. 5.20-5.22 is the loop's one read-compute-write delay; extra delay is an option for mismatch studies", "int_nonneg", "additional output delay beyond the one in G", DMAX, f"the kernel's delay line holds {DMAX} samples"),
     # --- amplifier (PI E-663, ch. 2.3, Fig. 2-13) ---
     ParamSpec("amplifier.gain", 10.0, "V/V", "ch. 2.3: E-663 gain 10 ± 0.1", "positive", "voltage gain"),
     ParamSpec("amplifier.v_min", -20.0, "V", "ch. 2.3: E-663 output −20 … 120 V", "finite", "lowest output voltage"),
@@ -74,7 +78,7 @@ SPECS: list[ParamSpec] = [
     ParamSpec("amplifier.slew_v_per_ms", 0.0, "V/ms", "option (0 disables): current-limited slew rate", "nonnegative", "output slew-rate limit"),
     # --- charge circuit (ch. 4.2, eqs. 4.4-4.12) ---
     ParamSpec("charge.c_p_uF", 1.8, "µF", "Table 2-1 / ch. 4.3.2: 1800 nF per PSt 150/5x5/7 stack", "positive", "capacitance of one stack"),
-    ParamSpec("charge.n_parallel", 2, "", "eq. 4.10-4.12: two stacks in parallel per actuator (T_em2 = 2 T_em, c_p2 = 2 c_p)", "int_pos", "stacks per actuator"),
+    ParamSpec("charge.n_parallel", 2, "", "eq. 4.10-4.12: two stacks in parallel per actuator (T_em2 = 2 T_em, c_p2 = 2 c_p)", "int_pos", "stacks per actuator", 64, "a stack count beyond 64 per actuator is not a stage"),
     ParamSpec("charge.c_e_uF", 84.0, "µF", "ch. 2.3, Fig. 2-14: 8 Mylar capacitors in parallel", "positive", "external charge-measuring capacitor"),
     ParamSpec("charge.t_em", 4.95, "N/V = µC/µm", "ch. 4.3.2: root kept from eq. 4.12 (the other root 32.81 is rejected by Fig. 4-9/4-10)", "positive", "electromechanical ratio of one stack"),
     ParamSpec("charge.gamma_n_per_um", 90.2, "N/µm", "ch. 4.3.1: ANSYS, 150 N gives 1.663 µm", "positive", "stiffness Γ between F_p and Δ_p"),
@@ -83,7 +87,7 @@ SPECS: list[ParamSpec] = [
     ParamSpec("hysteresis.coeffs", (0.655, 0.0129, -0.0129, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), "V/V^k", "calibrated (docs/CALIBRATION.md), loss slope 0.655 from the unit convention of docs/MODEL.md: P(α,β) = (α−β)·Σ q_ij α^i β^j (eq. 3.6 with P(α,α)=0)", "vector:10", "Everett coefficients q00,q10,q01,q20,q11,q02,q30,q21,q12,q03 of the voltage loss u_h"),
     ParamSpec("hysteresis.u_lo", -2.0, "V", "relay plane = amplifier range −20…120 V referred to the DAQ side", "finite", "lower edge of the Preisach plane (DAQ-referred)"),
     ParamSpec("hysteresis.u_hi", 12.0, "V", "relay plane = amplifier range referred to the DAQ side", "finite", "upper edge of the Preisach plane (DAQ-referred)"),
-    ParamSpec("hysteresis.table_n", 64, "", "tabulated form: grid points per axis", "int_pos", "table size when kind = table"),
+    ParamSpec("hysteresis.table_n", 64, "", "tabulated form: grid points per axis", "int_pos", "table size when kind = table", 1024, "the table holds n×n float64 (1024² = 8 MB); finer grids add nothing at 16-bit DAQ resolution"),
     ParamSpec("hysteresis.relax_tau_ms", 0.02, "ms", "calibrated (docs/CALIBRATION.md): the viscous Preisach input; above ~0.07 ms the published loop loses stability, the Fig. 3-1 widening then comes from the amplifier lag", "nonnegative", "rate-dependence time constant"),
     ParamSpec("hysteresis.scale_1", 1.02, "", "calibrated (docs/CALIBRATION.md): two stacks of one type differ by a few percent", "positive", "hysteresis scale of actuator 1"),
     # --- mechanics (ch. 5.2, eqs. 5.20-5.22) ---
@@ -93,18 +97,18 @@ SPECS: list[ParamSpec] = [
     ParamSpec("mechanics.travel_um", 16.0, "µm", "ch. 2.1: x/y travel 16 µm", "positive", "displacement limit per path (|y| beyond it counts as a limit hit)"),
     ParamSpec("mechanics.g10_ratio", 1.23, "", "G10 is missing (eq. 5.23 repeats G01): G10 = g10_ratio·G01, ratio calibrated (docs/CALIBRATION.md)", "positive", "gain of G10 relative to G01 (same dynamics)"),
     # --- sensing (ch. 2.2-2.3) ---
-    ParamSpec("sensing.daq_bits", 16, "bit", "ch. 2.3: NI PCI-6229, 16-bit", "int_pos", "DAQ resolution (AO and AI)"),
+    ParamSpec("sensing.daq_bits", 16, "bit", "ch. 2.3: NI PCI-6229, 16-bit", "int_pos", "DAQ resolution (AO and AI)", 32, "converters have at most 32 bits"),
     ParamSpec("sensing.daq_range_v", 10.0, "V", "ch. 2.3: ±10 V (305 µV LSB)", "positive", "DAQ full scale, symmetric"),
     ParamSpec("sensing.ai_noise_v", 3e-4, "V", "assumption: ~1 LSB rms input noise of the PCI-6229 at ±10 V", "nonnegative", "white noise on V_e readings (std)"),
     ParamSpec("sensing.laser_resolution_nm", 0.3, "nm", "Table 2-2: 10705A / N1231A", "positive", "interferometer quantum"),
     ParamSpec("sensing.laser_noise_nm", 1.25, "nm", "calibrated (docs/CALIBRATION.md): air turbulence and floor vibration of a benchtop heterodyne path, sets the stair error floor", "nonnegative", "white displacement noise per path (std)"),
     # --- effects found by the mismatch diagnosis (docs/DIAGNOSIS.md); every default = effect off ---
-    ParamSpec("effects.delay_samples", 0, "samples", "diagnosis", "int_nonneg", "extra output delay found (kernel: timing.extra_delay_samples)"),
+    ParamSpec("effects.delay_samples", 0, "samples", "diagnosis", "int_nonneg", "extra output delay found (kernel: timing.extra_delay_samples)", DMAX, f"the kernel's delay line holds {DMAX} samples"),
     ParamSpec("effects.amplifier_bandwidth_hz", 0.0, "Hz", "diagnosis", "nonnegative", "amplifier small-signal bandwidth found, 0 = as amplifier.r_out_ohm gives (kernel: set r_out)"),
     ParamSpec("effects.slew_v_per_ms", 0.0, "V/ms", "diagnosis", "nonnegative", "amplifier slew limit found, 0 = off (kernel: amplifier.slew_v_per_ms)"),
     ParamSpec("effects.v_max_v", 0.0, "V", "diagnosis", "nonnegative", "amplifier output saturation found, 0 = off (kernel: amplifier.v_max)"),
     ParamSpec("effects.relax_tau_ms", 0.0, "ms", "diagnosis", "nonnegative", "rate-dependence time constant found, 0 = as hysteresis.relax_tau_ms (kernel: that key)"),
-    ParamSpec("effects.daq_bits", 0, "bit", "diagnosis", "int_nonneg", "DAQ output resolution found, 0 = as sensing.daq_bits (kernel: that key)"),
+    ParamSpec("effects.daq_bits", 0, "bit", "diagnosis", "int_nonneg", "DAQ output resolution found, 0 = as sensing.daq_bits (kernel: that key)", 32, "converters have at most 32 bits"),
     ParamSpec("effects.creep_per_decade", 0.0, "", "diagnosis", "finite", "creep: equal weight of the three creep elements (≈ fraction of the displacement per decade of time between 50 ms and 5 s); shorthand for the creep_w_* keys (set one or the other) (kernel: plant/effects.py)"),
     ParamSpec("effects.creep_w_50ms", 0.0, "", "diagnosis", "finite", "creep: weight of the Kelvin-Voigt element τ = 50 ms, creep = Σ w_j (lag_j(y) − y) (kernel: plant/effects.py)"),
     ParamSpec("effects.creep_w_500ms", 0.0, "", "diagnosis", "finite", "creep: weight of the element τ = 500 ms"),
@@ -124,6 +128,9 @@ SPECS: list[ParamSpec] = [
 ]
 
 _SPEC = {s.name: s for s in SPECS}
+
+#: the one loop rate of the lab [Hz] (ch. 2.3)
+SAMPLE_RATE_HZ = 5000.0
 
 
 def _check(spec: ParamSpec, value: Any) -> Any:
@@ -148,12 +155,18 @@ def _check(spec: ParamSpec, value: Any) -> Any:
         return arr
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise ParameterError(f"{n} = {value!r}: expected a number [{spec.unit}]")
+    try:
+        float(value)
+    except OverflowError:
+        raise ParameterError(f"{n}: an integer of {len(str(value))} digits is too large for a float [{spec.unit}]") from None
     if rule in ("int_nonneg", "int_pos"):
-        if float(value) != int(value):
+        if not math.isfinite(float(value)) or float(value) != int(value):
             raise ParameterError(f"{n} = {value!r}: expected an integer")
         value = int(value)
         if value < 0 or (rule == "int_pos" and value == 0):
             raise ParameterError(f"{n} = {value}: must be {'positive' if rule == 'int_pos' else 'non-negative'}")
+        if spec.maximum is not None and value > spec.maximum:
+            raise ParameterError(f"{n} = {value}: at most {spec.maximum:g} [{spec.unit or '-'}] ({spec.why_max})")
         return value
     value = float(value)
     if not math.isfinite(value):
@@ -213,6 +226,14 @@ class TwinParams:
 
     def _cross_check(self) -> None:
         v = self._v
+        if v["timing.sample_rate_hz"] != SAMPLE_RATE_HZ:
+            raise ParameterError(f"timing.sample_rate_hz = {v['timing.sample_rate_hz']:g} Hz: the lab runs at "
+                                 f"{SAMPLE_RATE_HZ:g} Hz only (its references, gain tables and the identified "
+                                 "G(z) of eqs. 5.20-5.22 are sampled at that rate)")
+        d = v["timing.extra_delay_samples"] + v["effects.delay_samples"]
+        if d > DMAX:
+            raise ParameterError(f"timing.extra_delay_samples + effects.delay_samples = {d}: at most {DMAX} "
+                                 f"samples (the kernel's delay line)")
         if v["amplifier.v_min"] >= v["amplifier.v_max"]:
             raise ParameterError(f"amplifier.v_min ({v['amplifier.v_min']}) must be below amplifier.v_max ({v['amplifier.v_max']})")
         if v["hysteresis.u_lo"] >= v["hysteresis.u_hi"]:
@@ -267,23 +288,28 @@ class TwinParams:
     @classmethod
     def load(cls, path: str | Path) -> "TwinParams":
         """Load a ``.toml`` or ``.json`` parameter file (missing keys keep defaults)."""
+        from .files import InputError, parse_json_object, read_text
+
         path = Path(path)
-        if not path.exists():
-            raise ParameterError(f"parameter file not found: {path}")
-        text = path.read_bytes()
-        if path.suffix == ".toml":
-            try:
-                data = tomllib.loads(text.decode())
-            except tomllib.TOMLDecodeError as e:
-                raise ParameterError(f"{path}: invalid TOML: {e}") from None
-        elif path.suffix == ".json":
-            try:
-                data = json.loads(text)
-            except json.JSONDecodeError as e:
-                raise ParameterError(f"{path}: invalid JSON: {e}") from None
-        else:
+        if path.suffix not in (".toml", ".json"):
             raise ParameterError(f"{path}: unsupported extension {path.suffix!r} (use .toml or .json)")
-        return cls(data)
+        try:
+            text = read_text(path, "parameter file")
+            if path.suffix == ".toml":
+                try:
+                    data = tomllib.loads(text)
+                except tomllib.TOMLDecodeError as e:
+                    raise ParameterError(f"parameter file {path}: invalid TOML: {e}") from None
+                except RecursionError:
+                    raise ParameterError(f"parameter file {path}: TOML nested too deeply") from None
+            else:
+                data = parse_json_object(text, f"parameter file {path}")
+        except InputError as e:
+            raise ParameterError(str(e)) from None
+        try:
+            return cls(data)
+        except ParameterError as e:
+            raise ParameterError(f"parameter file {path}: {e}") from None
 
     def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
         """Write all parameters, with units and sources as comments (TOML) or plain (JSON)."""

@@ -69,7 +69,11 @@ class Gains:
             v = getattr(self, name)
             if not (0.0 <= v < 1.0):
                 raise GainError(f"gain {name} = {v}: a filter pole must satisfy 0 <= β < 1 (eq. 6.10)")
-        if self.sync_mode not in SYNC_MODES:
+        if not isinstance(self.compensation, (bool, np.bool_)):
+            raise GainError(f"compensation = {self.compensation!r}: expected true or false (a string such as "
+                            "'no' is not a boolean)")
+        self.compensation = bool(self.compensation)
+        if not isinstance(self.sync_mode, str) or self.sync_mode not in SYNC_MODES:
             raise GainError(f"sync_mode = {self.sync_mode!r}: must be one of {sorted(SYNC_MODES)}")
 
     def vector(self) -> np.ndarray:
@@ -87,6 +91,8 @@ class Gains:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Gains":
+        if not isinstance(d, dict):
+            raise GainError(f"gains: expected an object of named gains, got {type(d).__name__}")
         known = {f.name for f in fields(cls)}
         unknown = set(d) - known
         if unknown:
