@@ -62,6 +62,11 @@ MARGIN_DEFINITION = ("1/||T_I||inf of piezo_env.stability.small_gain: the larges
 TOP_KEYS = {"format", "sample_rate_hz", "sync_mode", "compensation", "interpolation", "breakpoints_hz", "gains",
             "margins", "provenance"}
 REQUIRED_PROVENANCE = ("tuner", "seed", "study", "params_digest")
+#: relative tolerance between a stated margin and the recomputed one (the same small_gain on the same
+#: twin agrees to ~1e-12; this leaves room for another BLAS)
+MARGIN_RTOL = 1e-6
+#: largest magnitude a C ``float`` holds [same unit as the value]; beyond it the literal is inf in C
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 class GainTableError(PiezoLabError, ValueError):
@@ -71,7 +76,7 @@ class GainTableError(PiezoLabError, ValueError):
 def _finite(x, what: str) -> float:
     try:
         v = float(x)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise GainTableError(f"{what} = {x!r}: expected a number") from None
     if isinstance(x, bool) or not math.isfinite(v):
         raise GainTableError(f"{what} = {x!r}: must be a finite number")
@@ -188,6 +193,10 @@ class GainTable:
         self.sync_mode = sync_mode
         self.compensation = comp
         prov = dict(provenance or {})
+        for k in prov:
+            if not isinstance(k, str) or not k or not k.isprintable() or len(k) > 200 or "*/" in k:
+                raise GainTableError(f"provenance key {k!r}: must be a printable name of 1..200 characters "
+                                     "(no newline or control character, no '*/')")
         prov.setdefault("tuner", "manual")
         prov.setdefault("seed", None)
         prov.setdefault("study", None)
@@ -330,7 +339,7 @@ class GainTable:
         if hinf is not None:
             if not isinstance(hinf, list) or len(hinf) != n:
                 raise GainTableError(f"{where}: margins.hinf must list {n} numbers")
-            hinf = [float(v) if v is not None else math.inf for v in hinf]
+            hinf = [_finite(v, f"{where}: margins.hinf[{i}]") if v is not None else math.inf for i, v in enumerate(hinf)]
         prov = d["provenance"]
         if not isinstance(prov, dict):
             raise GainTableError(f"{where}: provenance must be an object")
@@ -348,26 +357,33 @@ class GainTable:
             table = cls(bpv, rows, d["sync_mode"], prov, mv, hinf=hinf, compensation=comp)
         except GainTableError as e:
             raise GainTableError(f"{where}: {e}") from None
-        if check_stability and (params is not None or prov.get("params_digest") in (None, _default_digest())):
+        if check_stability:
+            # certification never rests on the file's word (its provenance or its margins): every row is
+            # re-checked on the twin it is used with, and a stated margin above the recomputed one is refused
             fresh, _ = compute_margins(rows, params, with_hinf=False)
+            dig = prov.get("params_digest")
+            here = params.digest() if params is not None else _default_digest()
+            hint = (f" (the table names twin {dig!r}, this check used {here!r}: pass the parameter file of "
+                    "the twin it was made for)" if dig is not None and dig != here else "")
             for i, v in enumerate(fresh):
                 if not v > 0:
                     raise GainTableError(f"{where}: row {i} ({bpv[i]:g} Hz) is nominally unstable on the twin "
-                                         f"(small_gain), although the file says margin {mv[i]}")
+                                         f"(small_gain), although the file says margin {mv[i]}{hint}")
+                if mv[i] > v * (1 + MARGIN_RTOL) + 1e-12:
+                    raise GainTableError(f"{where}: row {i} ({bpv[i]:g} Hz) states margin {mv[i]:.6g}, but the "
+                                         f"small-gain test certifies {v:.6g} on the twin{hint}")
         return table
 
     @classmethod
     def load(cls, path: str | Path, *, params=None, check_stability: bool = True) -> "GainTable":
         """Read and validate a ``piezo-lab-gaintable/1`` JSON file (errors name the problem)."""
+        from piezo_env.files import InputError, read_json_object
+
         path = Path(path)
         try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as e:
-            raise GainTableError(f"gain table {path}: {e.strerror or e}") from None
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise GainTableError(f"gain table {path}: not valid JSON ({e})") from None
+            d = read_json_object(path, "gain table")
+        except InputError as e:
+            raise GainTableError(str(e)) from None
         return cls.from_dict(d, params=params, check_stability=check_stability, source=f"gain table {path}")
 
     # -- exports --------------------------------------------------------------
@@ -375,7 +391,7 @@ class GainTable:
         """CSV: '#' provenance lines, then a header with units and one row per breakpoint."""
         lines = [f"# {FORMAT} sync_mode={self.sync_mode} compensation={str(self.compensation).lower()} "
                  f"sample_rate_hz={SAMPLE_RATE_HZ:g} interpolation={INTERPOLATION.replace(', ', '/')}"]
-        lines += [f"# provenance.{k}={json.dumps(v, ensure_ascii=False)}" for k, v in self.provenance.items()]
+        lines += [f"# provenance.{k}={_one_line(json.dumps(v, ensure_ascii=False))}" for k, v in self.provenance.items()]
         head = ["freq_hz"] + [f"{k}[{u}]" for k, (u, _, _) in GAIN_FIELDS.items()] + ["margin[W/psi]"]
         lines.append(",".join(head))
         for i, f in enumerate(self.breakpoints_hz):
@@ -414,6 +430,10 @@ class GainTable:
                 f"#define {prefix}_SAMPLE_RATE_HZ {SAMPLE_RATE_HZ:.1f}f", ""]
 
         def arr(name, vals, unit):
+            for i, v in enumerate(vals):
+                if not (math.isfinite(float(v)) and abs(float(v)) <= FLOAT32_MAX):
+                    raise GainTableError(f"C header: {name.lower()}[{i}] = {float(v)!r} does not fit a C float "
+                                         f"(|x| <= {FLOAT32_MAX:.4g}): it would be inf on the controller")
             body = ", ".join(_c_float(v) for v in vals)
             return f"static const float {prefix}_{name}[{n}] = {{{body}}};  /* {unit} */"
 
@@ -446,6 +466,11 @@ class GainTable:
     def ka_fit(self, form: str = "power") -> dict:
         """Least-squares closed form of K_A(f) per axis (the thesis's future work 1); see :func:`fit_ka`."""
         return fit_ka(self.breakpoints_hz, {"k_a0": self._y["k_a0"], "k_a1": self._y["k_a1"]}, form)
+
+
+def _one_line(text: str) -> str:
+    """JSON text with the Unicode line separators escaped too (json.dumps escapes only the ASCII ones)."""
+    return text.replace("\u2028", "\\u2028").replace("\u2029", "\\u2029").replace("\x85", "\\u0085")
 
 
 def _c_float(v) -> str:
