@@ -16,6 +16,64 @@ from .. import references as R
 from ..control.gains import BETA_F, BETA_F1, KA0, KA1, KI, KP, SYNC_KI, SYNC_KP, Gains, GainError
 from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_SYNC
 from .. import layout as L
+from ..errors import PiezoLabError
+
+#: the longest episode [s]: 300 000 ticks at 5 kHz; an episode is one reference run, and the batch
+#: holds its per-tick state for every stage
+MAX_DURATION_S = 60.0
+#: the largest sine amplitude A [µm]: the sine A + A sin(...) then spans 15 µm of the 16 µm travel (ch. 2.1)
+MAX_AMPLITUDE_UM = 7.5
+#: the highest reference frequency [Hz]: below the Nyquist frequency of the 5 kHz loop
+MAX_FREQ_HZ = 2500.0
+
+
+class EnvOptionError(PiezoLabError, ValueError):
+    """An invalid ``reset(options=...)`` value; the message names the option and its unit."""
+
+
+def _opt_number(options: dict, key: str, unit: str) -> float | None:
+    if key not in options or options[key] is None:
+        return None
+    v = options[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise EnvOptionError(f"reset options[{key!r}] = {v!r}: expected a number [{unit}]")
+    try:
+        v = float(v)
+    except OverflowError:
+        raise EnvOptionError(f"reset options[{key!r}]: too large [{unit}]") from None
+    if not math.isfinite(v):
+        raise EnvOptionError(f"reset options[{key!r}] = {v}: must be finite [{unit}]")
+    return v
+
+
+def check_options(options: dict, dist: dict) -> dict:
+    """The reference options of ``reset(options=...)``, each checked on its own (whichever others are
+    given): ``duration_s`` in (0, 60] s, ``amplitude_um`` in (0, 7.5] µm, ``frequency_hz`` in (0, 2500) Hz,
+    ``warmup_s`` in [0, duration_s), ``noise_seed`` a non-negative integer. Returns the numbers (None = not
+    given)."""
+    out = {k: _opt_number(options, k, u) for k, u in
+           (("duration_s", "s"), ("amplitude_um", "µm"), ("frequency_hz", "Hz"), ("warmup_s", "s"))}
+    d = out["duration_s"]
+    if d is not None and not 0 < d <= MAX_DURATION_S:
+        raise EnvOptionError(f"reset options['duration_s'] = {d} s: must be in (0, {MAX_DURATION_S:g}] s "
+                             f"(an episode holds at most {MAX_DURATION_S:g} s of 5 kHz ticks)")
+    a = out["amplitude_um"]
+    if a is not None and not 0 < a <= MAX_AMPLITUDE_UM:
+        raise EnvOptionError(f"reset options['amplitude_um'] = {a} µm: must be in (0, {MAX_AMPLITUDE_UM:g}] µm "
+                             "(the sine A + A sin(...) must stay inside the 16 µm travel)")
+    f = out["frequency_hz"]
+    if f is not None and not 0 < f < MAX_FREQ_HZ:
+        raise EnvOptionError(f"reset options['frequency_hz'] = {f} Hz: must be in (0, {MAX_FREQ_HZ:g}) Hz (Nyquist)")
+    w = out["warmup_s"]
+    dur = d if d is not None else dist["duration_s"]
+    if w is not None and not 0 <= w < dur:
+        raise EnvOptionError(f"reset options['warmup_s'] = {w} s: must be in [0, duration_s = {dur:g}) s")
+    if "reference" in options and options["reference"] is not None and (f is not None or a is not None):
+        raise EnvOptionError("reset options: give either 'reference' or 'frequency_hz'/'amplitude_um', not both")
+    seed = options.get("noise_seed")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63):
+        raise EnvOptionError(f"reset options['noise_seed'] = {seed!r}: expected an integer in [0, 2**63)")
+    return out
 
 #: gain name -> (index in the gain vector, default range (lo, hi), unit)
 GAIN_SPECS = {
@@ -124,8 +182,8 @@ class EnvConfig:
             raise ValueError(f"reference_dist amplitude_um = ({a_lo}, {a_hi}): need 0 < lo <= hi <= 7.5 µm (travel 16 µm)")
         if not (0.0 <= float(d["stair_prob"]) <= 1.0):
             raise ValueError(f"reference_dist stair_prob = {d['stair_prob']}: must be in [0, 1]")
-        if not (float(d["duration_s"]) > 0 and 0 <= float(d["warmup_s"]) < float(d["duration_s"])):
-            raise ValueError(f"reference_dist: need duration_s > 0 and 0 <= warmup_s < duration_s, got {d}")
+        if not (0 < float(d["duration_s"]) <= MAX_DURATION_S and 0 <= float(d["warmup_s"]) < float(d["duration_s"])):
+            raise ValueError(f"reference_dist: need 0 < duration_s <= {MAX_DURATION_S:g} s and 0 <= warmup_s < duration_s, got {d}")
         self.dist = {"freq_hz": (f_lo, f_hi), "amplitude_um": (a_lo, a_hi), "stair_prob": float(d["stair_prob"]),
                      "duration_s": float(d["duration_s"]), "warmup_s": float(d["warmup_s"])}
         w = {"max": 1.0, "a": 0.25, "b": 0.25, "sync": 0.25, "effort": 0.001}
@@ -186,9 +244,21 @@ class EnvConfig:
         return np.clip(a, -1.0, 1.0), clipped
 
     # -- references ---------------------------------------------------------
-    def draw_reference(self, rng: np.random.Generator) -> tuple[R.Reference, float, float]:
-        """One episode's reference from the distribution: (reference, frequency [Hz] (0 = stair), amplitude [µm])."""
-        d = self.dist
+    def draw_reference(self, rng: np.random.Generator, options: dict | None = None) -> tuple[R.Reference, float, float]:
+        """One episode's reference from the distribution: (reference, frequency [Hz] (0 = stair), amplitude [µm]).
+
+        ``options`` (checked by :func:`check_options`) may fix ``duration_s``, ``amplitude_um`` and
+        ``warmup_s`` of the drawn reference; the draws are the same with or without them."""
+        d = dict(self.dist)
+        o = check_options(options or {}, d)
+        if o["duration_s"] is not None:
+            d["duration_s"] = o["duration_s"]
+        if o["warmup_s"] is not None:
+            d["warmup_s"] = o["warmup_s"]
+        elif d["warmup_s"] >= d["duration_s"]:
+            d["warmup_s"] = 0.0
+        if o["amplitude_um"] is not None:
+            d["amplitude_um"] = (o["amplitude_um"], o["amplitude_um"])
         stair = rng.random() < d["stair_prob"]
         f_lo, f_hi = d["freq_hz"]
         f = float(math.exp(rng.uniform(math.log(f_lo), math.log(f_hi)))) if f_hi > f_lo else f_lo
@@ -202,12 +272,14 @@ class EnvConfig:
         """The reference of ``reset(options=...)``: ``reference`` = a name (``by_name``) or a
         :class:`Reference`, or ``frequency_hz`` [Hz] with optional ``amplitude_um``."""
         d = self.dist
+        o = check_options(options, d)
         ref = options.get("reference")
-        dur = float(options.get("duration_s", d["duration_s"]))
+        dur = o["duration_s"] if o["duration_s"] is not None else d["duration_s"]
         if ref is None:
-            f = float(options["frequency_hz"])
-            amp = float(options.get("amplitude_um", 1.2))
-            return R.sine(f, dur, amp, amp, float(options.get("warmup_s", d["warmup_s"]))), f, amp
+            f = o["frequency_hz"]
+            amp = o["amplitude_um"] if o["amplitude_um"] is not None else 1.2
+            w = o["warmup_s"] if o["warmup_s"] is not None else min(d["warmup_s"], 0.5 * dur)
+            return R.sine(f, dur, amp, amp, w), f, amp
         if isinstance(ref, str):
             ref = R.by_name(ref, dur)
         if not isinstance(ref, R.Reference):

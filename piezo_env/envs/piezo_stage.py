@@ -63,10 +63,10 @@ class _Stages:
         if unknown:
             raise ValueError(f"reset options: unknown key(s) {sorted(unknown)}; known: {sorted(_OPTION_KEYS)}")
         # draw order is fixed (reference, then noise seed) so that a seed reproduces the episode
-        if "reference" in options or "frequency_hz" in options:
+        if options.get("reference") is not None or options.get("frequency_hz") is not None:
             ref, f, a = self.cfg.fixed_reference(options)
         else:
-            ref, f, a = self.cfg.draw_reference(rng)
+            ref, f, a = self.cfg.draw_reference(rng, options)
         seed = int(rng.integers(0, 2**63 - 1))
         if options.get("noise_seed") is not None:
             seed = int(options["noise_seed"])
