@@ -51,12 +51,16 @@ def _ints(text: str) -> list[int]:
     return out
 
 
-from piezo_env.cli import positive_int as _pos_int  # noqa: E402  (argparse type, light import)
+from piezo_env.cli import _seed, positive_int as _pos_int  # noqa: E402  (argparse types, light import)
 
 
 # --------------------------------------------------------------------------- tune
 def cmd_tune(a) -> int:
+    from piezo_env.cli import check_outputs
+
     from .bo import TuneConfig, TuneError, tune
+
+    check_outputs(a, ("--out", a.out), inputs=(a.params, _sqlite_file(a.storage)))
 
     preset = PRESETS.get(a.preset, {}) if a.preset else {}
     pick = lambda k, v: v if v is not None else preset.get(k, DEFAULTS[k])  # noqa: E731
@@ -91,8 +95,17 @@ def cmd_tune(a) -> int:
 
 
 # --------------------------------------------------------------------------- export
+def _sqlite_file(url):
+    """The file of a ``sqlite:///`` storage URL (an input of tune), else None."""
+    return url[len("sqlite:///"):] if isinstance(url, str) and url.startswith("sqlite:///") else None
+
+
 def cmd_export(a) -> int:
+    from piezo_env.cli import check_outputs
+
     from .gaintable import GainTableError, fit_ka
+
+    check_outputs(a, ("--out", a.out), inputs=(None if a.table == "thesis" else a.table,))
 
     try:
         from .compare import load_table
@@ -130,6 +143,10 @@ def cmd_compare(a) -> int:
     from .compare import evaluate, format_table, load_table, plot, write_json
     from .gaintable import GainTableError
 
+    from piezo_env.cli import check_outputs
+
+    check_outputs(a, ("--json", a.json), ("--plots", a.plots, True),
+                  inputs=(a.params, *[t for t in a.tables if t != "thesis"]))
     params = None
     if a.params:
         from piezo_env.params import TwinParams
@@ -182,7 +199,7 @@ def register(sub) -> None:
                    help=f"Optuna storage URL (default {DEFAULT_STORAGE}; e.g. postgresql://user:pw@host:5432/db)")
     t.add_argument("--workers", type=_pos_int, default=1,
                    help="worker processes on the same studies (default 1: in this process)")
-    t.add_argument("--seed", type=int, default=0, help="sampler seed (reproducible with one worker; default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="sampler seed, 0 <= seed < 2**63 (reproducible with one worker; default 0)")
     t.add_argument("--seeds", type=_ints, default=[100, 101, 102, 103],
                    help="noise seeds of the repetitions per trial, one kernel batch (default 100,101,102,103; "
                         "compare uses 0,1,2, so tuning and evaluation noise differ)")
@@ -213,6 +230,8 @@ def register(sub) -> None:
     t.add_argument("--study-prefix", default="piezo", help="prefix of the study names (default piezo)")
     t.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     t.add_argument("--out", default="out/table.json", help="gain table to write (default out/table.json)")
+    t.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out file (a rerun that resumes the studies needs it)")
     t.set_defaults(func=cmd_tune)
 
     e = sub.add_parser("export", help="export a gain table as JSON, CSV or a C header; fit K_A(f)",
@@ -222,7 +241,8 @@ def register(sub) -> None:
     e.add_argument("--format", choices=("json", "csv", "c-header"), default="json",
                    help="json (canonical), csv (one row per breakpoint, units in the header), c-header "
                         "(static const float arrays for an embedded controller)")
-    e.add_argument("--out", help="output file")
+    e.add_argument("--out", help="output file (never the input table)")
+    e.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     e.add_argument("--prefix", default="PIEZO_GT", help="identifier prefix in the C header (default PIEZO_GT)")
     e.add_argument("--fit-ka", nargs="?", const="power", choices=("power", "hyperbolic"),
                    help="print a least-squares closed form K_A(f) per axis and its relative fit error: "
@@ -240,5 +260,6 @@ def register(sub) -> None:
     c.add_argument("--duration", type=float, default=1.0, help="sine duration [s] (default 1.0; first 0.1 s unscored)")
     c.add_argument("--params", help="twin parameter file (default: the embedded twin)")
     c.add_argument("--json", help="write the results as JSON")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     c.add_argument("--plots", help="directory for error_std_vs_frequency.png and ka_vs_frequency.png")
     c.set_defaults(func=cmd_compare)

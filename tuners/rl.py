@@ -33,6 +33,10 @@ import numpy as np
 from piezo_env.errors import PiezoLabError
 
 DEFAULT_ENV = "piezo_env/PiezoStageBandit-v0"
+#: the env ids of this lab (piezo_env.envs.VARIANTS), the only ones a provenance may name
+from piezo_env.envs import VARIANTS as _VARIANTS  # noqa: E402  (light: a dict of settings)
+
+LAB_ENV_IDS = frozenset(_VARIANTS)
 DEFAULT_BREAKPOINTS = (10.0, 20.0, 30.0, 50.0, 70.0, 100.0, 150.0, 200.0)
 ALGOS = ("sac", "ppo")
 VEC_MODES = ("auto", "dummy", "subproc", "native")
@@ -590,6 +594,8 @@ def load_policy(weights, provenance: dict):
     ``obs -> deterministic env action`` (as :meth:`TrainResult.predictor`), e.g. to export the policy at
     other breakpoints (``piezo-lab rl-export``).
     """
+    import pickle
+
     import torch
     from stable_baselines3 import PPO, SAC
 
@@ -598,6 +604,12 @@ def load_policy(weights, provenance: dict):
     if algo not in ALGOS:
         raise RLError(f"provenance tuner = {tuner!r}: not a table of piezo-lab train (rl-sac or rl-ppo)")
     env_id = provenance.get("env") or DEFAULT_ENV
+    # an id from a file is checked against the lab's registry before anything is imported: Gymnasium
+    # imports the module of a "module:Env" id on its own
+    if not isinstance(env_id, str) or env_id not in LAB_ENV_IDS:
+        raise RLError(f"provenance env = {env_id!r}: not an env of this lab (known: {sorted(LAB_ENV_IDS)})")
+    if not isinstance(provenance.get("env_kwargs") or {}, dict):
+        raise RLError("provenance env_kwargs: expected an object")
     env_kwargs = dict(provenance.get("env_kwargs") or {})
     am = {k: v for k, v in (provenance.get("action_map") or {}).items() if k not in _SETTINGS_ONLY and v is not None}
     amap = _action_map(env_id, env_kwargs, am)
@@ -612,6 +624,9 @@ def load_policy(weights, provenance: dict):
         model.policy.load_state_dict(state)
     except (RuntimeError, KeyError) as e:
         raise RLError(f"{weights}: these weights do not fit the network the provenance describes ({e})") from None
+    except (pickle.UnpicklingError, EOFError, ValueError, AttributeError, TypeError) as e:
+        raise RLError(f"{weights}: not a plain state_dict of tensors (torch.load weights_only refuses it: "
+                      f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
     finally:
         venv.close()
     return model_predictor(model, amap), amap

@@ -11,7 +11,7 @@ import math
 import sys
 import time
 
-from piezo_env.cli import _positive as _pos_float  # the argparse types the other commands use
+from piezo_env.cli import _positive as _pos_float, _seed  # the argparse types the other commands use
 
 from .cli import _pos_int
 
@@ -320,7 +320,7 @@ def register(sub) -> None:
     t.add_argument("--algo", choices=("sac", "ppo"), default="sac", help="SB3 algorithm (default sac)")
     t.add_argument("--timesteps", type=_pos_int, default=5000,
                    help="env steps in total (default 5000; one bandit step = one 0.5 s reference = 2500 ticks)")
-    t.add_argument("--seed", type=int, default=0, help="seed of SB3/torch and of the envs (default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="seed of SB3/torch and of the envs, 0 <= seed < 2**63 (default 0)")
     t.add_argument("--n-envs", type=_pos_int, default=DEFAULT_N_ENVS,
                    help=f"parallel env copies (default {DEFAULT_N_ENVS}: with --vec auto the native batched env; "
                         "SAC takes --gradient-steps gradient steps per vector step of n envs)")

@@ -7,6 +7,7 @@ imported inside :func:`cmd_run`.
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def _err(msg):
@@ -34,6 +35,39 @@ def _floats2(text: str) -> tuple[float, float]:
     return v
 
 
+#: the ratings of the thesis's rig (ch. 2): a limit beyond one of them needs --i-know
+RATINGS = {
+    "mechanics.travel_um": (16.0, "µm", "x/y travel of the flexure stage (ch. 2.1)"),
+    "sensing.daq_range_v": (10.0, "V", "±10 V span of the NI PCI-6229 (ch. 2.3)"),
+    "amplifier.v_max": (120.0, "V", "E-663 output −20 … 120 V (ch. 2.3)"),
+}
+
+
+def beyond_ratings(params, y_limit_um=None) -> list[str]:
+    """The limits (parameter file or --y-limit) that lie beyond the rig's ratings, one text each."""
+    out = []
+    for k, (rating, unit, why) in RATINGS.items():
+        if params[k] > rating:
+            out.append(f"{k} = {params[k]:g} {unit} > {rating:g} {unit}, the {why}")
+    if params["amplifier.v_min"] < -20.0:
+        out.append(f"amplifier.v_min = {params['amplifier.v_min']:g} V < -20 V, the E-663 output range (ch. 2.3)")
+    if y_limit_um is not None and y_limit_um > RATINGS["mechanics.travel_um"][0]:
+        out.append(f"--y-limit {y_limit_um:g} µm > 16 µm, the travel of the stage (ch. 2.1)")
+    return out
+
+
+def _bounded(lo, hi, what, unit, kind=float):
+    def conv(text):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if not (v == v and lo <= v <= hi):
+            raise argparse.ArgumentTypeError(f"{text!r}: {what} must be in [{lo:g}, {hi:g}] {unit}")
+        return v
+    return conv
+
+
 def cmd_run(a) -> int:
     import json
     import math
@@ -50,7 +84,18 @@ def cmd_run(a) -> int:
 
     from .pacing import set_realtime_priority
 
+    from piezo_env.cli import check_outputs
+
+    if a.record and Path(a.record).suffix != ".csv":
+        raise _err(f"--record {a.record}: the real-time recorder writes CSV (.csv)")
+    check_outputs(a, ("--record", a.record), ("--json", a.json), inputs=(a.params, a.gains))
     params = TwinParams.load(a.params) if a.params else TwinParams()
+    beyond = beyond_ratings(params, a.y_limit)
+    if beyond and not a.i_know:
+        raise _err("limits beyond the hardware's ratings: " + "; ".join(beyond) + ". Pass --i-know to run with them "
+                   "(the recording's metadata then says so)")
+    for b in beyond:
+        print(f"warning: {b} (--i-know)", file=sys.stderr)
     if a.rt_priority is not None and not 1 <= a.rt_priority <= 99:
         raise _err(f"--rt-priority {a.rt_priority}: must be 1..99 (SCHED_FIFO)")
     sched = set_realtime_priority(a.rt_priority)
@@ -60,9 +105,12 @@ def cmd_run(a) -> int:
     except ValueError as e:
         raise _err(f"--reference {a.reference!r}: {e}") from None
     if a.gains:
+        from piezo_env.files import read_json_object
+
+        d = read_json_object(a.gains, "--gains")
         try:
-            gains = Gains.from_dict(json.loads(Path(a.gains).read_text()))
-        except (OSError, json.JSONDecodeError, GainError, TypeError) as e:
+            gains = Gains.from_dict(d)
+        except (GainError, TypeError) as e:
             raise _err(f"--gains {a.gains}: {e}") from None
     elif ref.kind == "position":
         from baselines.thesis import thesis_gains
@@ -72,13 +120,9 @@ def cmd_run(a) -> int:
         gains = thesis_gains(row, "lin_sync")
     else:
         gains = Gains()
-    if a.record and Path(a.record).suffix != ".csv":
-        raise _err(f"--record {a.record}: the real-time recorder writes CSV (.csv)")
-    if a.record and Path(a.record).exists() and not a.overwrite:
-        raise _err(f"--record {a.record} exists; pass --overwrite to replace it")
     try:
         safety = SafetyConfig.from_params(params, ramp_time_s=a.ramp_ms * 1e-3, watchdog_periods=a.watchdog,
-                                          **({"y_limit_um": a.y_limit} if a.y_limit else {}),
+                                          **({"y_limit_um": a.y_limit} if a.y_limit is not None else {}),
                                           slew_v_per_ms=a.slew)
     except ValueError as e:
         raise _err(str(e)) from None
@@ -104,8 +148,9 @@ def cmd_run(a) -> int:
             else:
                 sensor = make_sensor("n1231a", board=a.n1231a_board)
             backend = NidaqBackend(a.device, a.ao, a.ai, sensor)
+        meta = {"limits_beyond_ratings": " | ".join(beyond)} if beyond else None
         res = run(backend, ref, gains, sim=sim, safety=safety, overrun=a.overrun, record=a.record,
-                  overwrite=a.overwrite, close_backend=True)
+                  overwrite=a.overwrite, close_backend=True, meta=meta)
     except (HardwareError, FileExistsError) as e:
         raise _err(f"{type(e).__name__}: {e}") from None
     m, t = res.metrics, res.timing
@@ -124,10 +169,21 @@ def cmd_run(a) -> int:
     if a.json:
         from piezo_env.cli import _jsonable
 
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable({"metrics": m, "reason": res.reason.value,
                                                       "message": res.message}), indent=2) + "\n")
     return 0 if res.ok else 1
+
+
+def _duration(text):
+    from piezo_env.cli import _duration as d
+
+    return d(text)
+
+
+def _seed(text):
+    from piezo_env.cli import _seed as s
+
+    return s(text)
 
 
 def register(sub) -> None:
@@ -138,24 +194,33 @@ def register(sub) -> None:
                    help="sim: the twin in this process; emulator: the twin in a separate process behind a local "
                         "socket, paced at 5 kHz; nidaqmx: an NI board (needs the nidaqmx package)")
     p.add_argument("--reference", default="sine30", help="reference: sineF (F in Hz, e.g. sine30) or stair (µm)")
-    p.add_argument("--duration", type=float, default=1.0, help="duration of a sine reference [s]")
+    p.add_argument("--duration", type=_duration, default=1.0, help="duration of a sine reference [s] (at most 600)")
     p.add_argument("--gains", help="JSON file of Gains (kp, ki, beta_f, k_a0, k_a1, beta_f1, sync_kp, sync_ki, ...); "
                                    "default: the thesis's Table 7-1 gains for the reference")
     p.add_argument("--params", help="TwinParams TOML/JSON of the twin (sim/emulator) and of the model used by the "
                                     "stability check and the controller's Preisach model")
-    p.add_argument("--seed", type=int, default=0, help="noise seed of the twin (sim/emulator)")
+    p.add_argument("--seed", type=_seed, default=0, help="noise seed of the twin (sim/emulator), 0 <= seed < 2**63")
     p.add_argument("--record", help="write the run to this CSV (recording format v1, chunked, fsync'd, renamed "
                                     "atomically at the end; a killed run leaves <file>.part)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --record file")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --record or --json file (never an input)")
     p.add_argument("--overrun", choices=("hold", "stop"), default="hold",
                    help="late sample: hold (count it; the output held its last value) or stop (end the run safely)")
     p.add_argument("--realtime", action="store_true", help="sim backend: pace at 5 kHz on the wall clock")
     p.add_argument("--clock", choices=("hold", "wait"), default="hold",
                    help="emulator clock: hold (hardware behaviour) or wait (the plant waits for each command)")
-    p.add_argument("--ramp-ms", type=float, default=20.0, help="ramp time to 0 V after a stop [ms]")
-    p.add_argument("--watchdog", type=int, default=250, help="watchdog: longest gap between samples [periods of 200 µs]")
-    p.add_argument("--y-limit", type=float, default=None, help="displacement limit |y| [µm] (default: the travel, 16 µm)")
-    p.add_argument("--slew", type=float, default=5.0, help="command slew-rate limit [V/ms, DAQ side] (0: off)")
+    p.add_argument("--ramp-ms", type=_bounded(0.2, 1000.0, "the ramp", "ms"), default=20.0,
+                   help="ramp time to 0 V after a stop [ms], 0.2 … 1000 (after a stop the outputs must reach 0 V "
+                        "within a second)")
+    p.add_argument("--watchdog", type=_bounded(1, 5000, "the watchdog", "periods", int), default=250,
+                   help="watchdog: longest gap between samples [periods of 200 µs], 1 … 5000 (1 s)")
+    p.add_argument("--y-limit", type=_bounded(1e-3, 1e6, "--y-limit", "µm"), default=None,
+                   help="displacement limit |y| [µm] (default: the travel, 16 µm; above 16 µm needs --i-know)")
+    p.add_argument("--slew", type=_bounded(0.0, 1e4, "--slew", "V/ms"), default=5.0,
+                   help="command slew-rate limit [V/ms, DAQ side] (0: off)")
+    p.add_argument("--i-know", action="store_true",
+                   help="accept limits beyond the rig's ratings (--y-limit or a parameter file's travel_um above "
+                        "16 µm, daq_range_v above 10 V, amplifier v_max above 120 V or v_min below -20 V); the "
+                        "recording's metadata names them")
     p.add_argument("--rt-priority", type=int, default=None,
                    help="run the loop (and the emulator process) under SCHED_FIFO at this priority 1..99 "
                         "(needs root/CAP_SYS_NICE; preempts other work on the machine)")

@@ -58,6 +58,12 @@ class StopReason(str, Enum):
         return self.value
 
 
+#: the longest safe ramp to 0 V after a stop [s]
+MAX_RAMP_TIME_S = 1.0
+#: the longest gap between two samples the watchdog accepts [sample periods] (1 s at 5 kHz)
+MAX_WATCHDOG_PERIODS = 5000
+
+
 class UnstableGainsError(PiezoLabError, ValueError):
     """A gain set whose nominal closed loop is unstable (the message gives the spectral radius)."""
 
@@ -107,6 +113,12 @@ class SafetyConfig:
         for k in ("y_limit_um", "ramp_time_s", "growth_factor", "growth_floor_um", "error_limit_um"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"safety.{k} = {getattr(self, k)}: must be positive")
+        if self.ramp_time_s > MAX_RAMP_TIME_S:
+            raise ValueError(f"safety.ramp_time_s = {self.ramp_time_s} s: at most {MAX_RAMP_TIME_S:g} s (after a "
+                             "stop the outputs must reach the safe state promptly)")
+        if int(self.watchdog_periods) > MAX_WATCHDOG_PERIODS:
+            raise ValueError(f"safety.watchdog_periods = {self.watchdog_periods}: at most {MAX_WATCHDOG_PERIODS} "
+                             "(1 s at 5 kHz: a longer silence is a lost rig)")
         if self.slew_v_per_ms < 0:
             raise ValueError(f"safety.slew_v_per_ms = {self.slew_v_per_ms}: must be >= 0 (0 disables)")
         for k in ("watchdog_periods", "growth_window", "growth_windows"):
@@ -200,13 +212,15 @@ class Guard:
         return u0, u1, reason
 
     def ramp(self, u_from, n_ticks: int):
-        """The safe ramp: n_ticks commands from ``u_from`` (exclusive) to safe_v (inclusive), linear."""
+        """The safe ramp: n_ticks commands from ``u_from`` (exclusive) to safe_v (inclusive), linear.
+
+        A generator (one command per tick, nothing held): the ramp is bounded by
+        ``MAX_RAMP_TIME_S`` anyway, and a caller that stops early allocates nothing."""
         safe = self.cfg.safe_v
-        out = []
+        n_ticks = max(int(n_ticks), 1)
         for i in range(1, n_ticks + 1):
             a = i / n_ticks
-            out.append((u_from[0] + a * (safe - u_from[0]), u_from[1] + a * (safe - u_from[1])))
-        return out
+            yield (u_from[0] + a * (safe - u_from[0]), u_from[1] + a * (safe - u_from[1]))
 
 
 @dataclass
