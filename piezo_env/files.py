@@ -41,7 +41,7 @@ def read_text(path, what: str = "file") -> str:
     """The UTF-8 text of ``path`` (a BOM is dropped), or :class:`InputError` naming it."""
     p = Path(path)
     if not p.exists():
-        raise InputError(f"{what} {p}: not found")
+        raise InputError(f"{what} {p}: not found (No such file)")
     if p.is_dir():
         raise InputError(f"{what} {p}: is a directory, not a file")
     try:
@@ -65,7 +65,7 @@ def parse_json_object(text: str, where: str):
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
-        raise InputError(f"{where}: invalid JSON ({e})") from None
+        raise InputError(f"{where}: not valid JSON ({e})") from None
     except RecursionError:
         raise InputError(f"{where}: JSON nested too deeply (deeper than Python's recursion limit)") from None
     if not isinstance(d, dict):

@@ -8,7 +8,9 @@ import hashlib
 import inspect
 import json
 import math
+import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,7 +102,7 @@ def test_identify_loop_refuses_non_finite_results(tmp_path, capsys):
     rec = _recording(tmp_path / "loop.csv", n=3000, y_scale=1e300)
     assert main(["identify", "--loop", str(rec)]) == 2
     line = _one_error_line(capsys.readouterr().err, "identify")
-    assert "finite" in line or "numerically" in line
+    assert "rescale" in line and "y0" in line
 
 
 # ------------------------------------------------------------------ gain tables
@@ -284,3 +286,122 @@ def test_rl_export_checks_the_env_id_before_importing(tmp_path):
     with pytest.raises(RLError, match="not an env of this lab"):
         load_policy(tmp_path / "w.pt", {"tuner": "rl-sac", "env": "this:Foo-v0"})
     assert "this" not in sys.modules
+
+
+# ------------------------------------------------------------------ processes and concurrency
+def test_two_copies_of_one_tune_on_one_sqlite_file_are_detected(tmp_path):
+    pytest.importorskip("optuna")
+    from tuners.bo import TuneConfig, TuneError, claim_run
+
+    cfg = TuneConfig(storage=f"sqlite:///{tmp_path / 'tune.db'}")
+    first = claim_run(cfg)
+    try:
+        with pytest.raises(TuneError, match="another tune"):
+            claim_run(cfg)
+        other = claim_run(TuneConfig(storage=cfg.storage, study_prefix="other"))   # another prefix is fine
+        other.close()
+    finally:
+        first.close()
+    claim_run(cfg).close()                     # released with the first
+
+
+def test_worker_argv_holds_no_storage_password(monkeypatch):
+    from tuners import bo
+
+    seen = []
+
+    class FakeProc:
+        returncode = 0
+        stdout = None
+
+        def __init__(self, args, env=None, **kw):
+            seen.append((args, env))
+
+        def poll(self):
+            return 0
+
+        def wait(self, timeout=None):
+            return 0
+
+    monkeypatch.setattr(bo.subprocess, "Popen", FakeProc)
+    monkeypatch.setattr(bo, "make_storage", lambda *a, **k: None)
+    monkeypatch.setattr(bo, "_count_all", lambda *a, **k: 0)
+    cfg = bo.TuneConfig(storage="postgresql://lab:s3cret-pw@db.example:5432/tune")
+    bo.spawn_workers(cfg, 2, progress_bar=False, poll_s=0.0)
+    assert len(seen) == 2
+    for args, env in seen:
+        assert not any("s3cret-pw" in str(x) for x in args), args
+        assert "s3cret-pw" in env[bo.CONFIG_ENV] and env[bo.PARENT_ENV] == str(os.getpid())
+
+
+def test_two_machines_on_one_server_storage_get_different_sampler_seeds():
+    from tuners.bo import derived_seed
+
+    assert derived_seed(0, 30.0, 0) == derived_seed(0, 30.0, 0, "")
+    assert derived_seed(0, 30.0, 0, "hostA/11") != derived_seed(0, 30.0, 0, "hostB/11")
+
+
+GRANDCHILD = """
+import os, subprocess, sys, time
+if sys.argv[1] == "middle":
+    child = subprocess.Popen([sys.executable, __file__, "worker", str(os.getpid())])
+    print(child.pid, flush=True)
+    time.sleep(600)
+else:
+    from tuners.bo import die_with_parent
+    die_with_parent(int(sys.argv[2]))
+    time.sleep(600)
+"""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(") ")[1][0] not in "ZX"
+    except OSError:
+        return False
+
+
+def test_a_worker_dies_with_its_parent(tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    script = tmp_path / "gc.py"
+    script.write_text(GRANDCHILD)
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": root}
+    middle = subprocess.Popen([sys.executable, str(script), "middle"], stdout=subprocess.PIPE, text=True, env=env)
+    worker = int(middle.stdout.readline())
+    assert _alive(worker)
+    os.kill(middle.pid, signal.SIGKILL)
+    middle.wait()
+    deadline = time.monotonic() + 30.0          # the worker's death is certain; this only bounds the wait
+    while _alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    alive = _alive(worker)
+    if alive:
+        os.kill(worker, signal.SIGKILL)
+    assert not alive
+
+
+def test_emulator_leaves_no_temp_folder_and_times_out_at_the_watchdog():
+    import signal
+
+    from piezo_env.hardware.backend import BackendTimeoutError
+    from piezo_env.hardware.emulator import EmulatorBackend
+
+    b = EmulatorBackend(seed=0, mode="hold")
+    assert b.timeout_s == pytest.approx(250 / 5000.0)         # the 50 ms watchdog, not 1 s
+    try:
+        b.reset()
+        assert b._dir is None                                 # removed as soon as the server connected
+        b.exchange(0.0, 0.0)
+        os.kill(b.proc.pid, signal.SIGSTOP)
+        with pytest.raises(BackendTimeoutError):
+            for _ in range(100):                             # samples already queued are read first
+                b.exchange(0.0, 0.0)
+    finally:
+        proc = b.proc
+        b.close()
+    assert proc.poll() is not None                            # the stopped server was killed

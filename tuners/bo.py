@@ -34,6 +34,7 @@ import hashlib
 import json
 import math
 import os
+import socket
 import subprocess
 import sys
 import threading
@@ -532,8 +533,10 @@ def thesis_gains_at(cfg: TuneConfig, freq_hz: float):
                               if k not in ("sync_mode", "compensation")}, cfg.sync_mode)
 
 
-def derived_seed(seed: int, freq_hz: float, worker: int) -> int:
-    h = hashlib.sha256(f"{seed}/{freq_hz:g}/{worker}".encode()).digest()
+def derived_seed(seed: int, freq_hz: float, worker: int, salt: str = "") -> int:
+    """The sampler seed of one worker at one frequency; ``salt`` (host and pid of a worker on a
+    server storage) keeps copies of one command on several machines apart."""
+    h = hashlib.sha256(f"{seed}/{freq_hz:g}/{worker}{'/' + salt if salt else ''}".encode()).digest()
     return int.from_bytes(h[:4], "little") & 0x7FFFFFFF
 
 
@@ -545,7 +548,9 @@ def open_study(cfg: TuneConfig, freq_hz: float, storage=None, worker: int = 0, p
     storage = storage if storage is not None else make_storage(cfg.storage, cfg.heartbeat_s)
     n_startup = max(3, min(10, cfg.n_trials // 3))
     x0 = prev if prev is not None else (thesis_start(cfg, freq_hz) if cfg.enqueue_thesis else None)
-    sampler = make_sampler(cfg.sampler, derived_seed(cfg.seed, freq_hz, worker), n_startup, x0)
+    salt = "" if cfg.storage.startswith(("sqlite:", "memory")) or "://" not in cfg.storage else \
+        f"{socket.gethostname()}/{os.getpid()}"
+    sampler = make_sampler(cfg.sampler, derived_seed(cfg.seed, freq_hz, worker, salt), n_startup, x0)
     pruner = optuna.pruners.MedianPruner(n_startup_trials=max(5, n_startup), n_warmup_steps=0) if cfg.prune \
         else optuna.pruners.NopPruner()
     study = optuna.create_study(storage=storage, sampler=sampler, pruner=pruner, study_name=cfg.study_name(freq_hz),
@@ -651,8 +656,49 @@ def _better_start(obj: Objective, prev: dict, cfg: TuneConfig, freq_hz: float) -
     return obj.evaluate(g_prev)[0] < obj.evaluate(g_th)[0]
 
 
+#: environment variable that carries a worker's configuration (the storage URL may hold a password:
+#: the environment of a process is readable by its user only, its argv by every local user)
+CONFIG_ENV = "PIEZO_LAB_TUNE_CONFIG"
+#: environment variable with the pid of the ``tune`` process that started a worker
+PARENT_ENV = "PIEZO_LAB_TUNE_PARENT"
+
+
+def die_with_parent(parent_pid: int | None) -> None:
+    """Make this worker die with the process that started it: ``PR_SET_PDEATHSIG`` (Linux) plus a
+    check that the parent is still the one that started us (it may have died before the prctl), and a
+    watcher thread that polls the parent elsewhere (0.5 s)."""
+    import signal
+    import threading
+
+    if parent_pid is None:
+        return
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)          # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent_pid:
+        os._exit(3)
+
+    def watch():
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent_pid:
+                os._exit(3)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _worker_main(argv) -> int:
-    cfg = TuneConfig(**json.loads(argv[0]))
+    text = os.environ.pop(CONFIG_ENV, None) if argv and argv[0] == "-" else argv[0]
+    if text is None:
+        print(f"tuners.bo worker -: no configuration in ${CONFIG_ENV}", file=sys.stderr)
+        return 2
+    parent = os.environ.pop(PARENT_ENV, None)
+    die_with_parent(int(parent) if parent else None)
+    cfg = TuneConfig(**json.loads(text))
     worker = int(argv[1]) if len(argv) > 1 else 0
     ran = run_worker(cfg, worker)
     print(json.dumps({"worker": worker, "ran": {f"{f:g}": n for f, n in ran.items()}}), flush=True)
@@ -664,11 +710,12 @@ def spawn_workers(cfg: TuneConfig, k: int, progress_bar: bool = True, poll_s: fl
 
     Returns ``(exit code, {"worker", "ran": {freq: trials run}})`` per worker.
     """
-    payload = json.dumps(asdict(cfg))
     env = dict(os.environ)
+    env[CONFIG_ENV] = json.dumps(asdict(cfg))      # not in argv: the storage URL may hold a password
+    env[PARENT_ENV] = str(os.getpid())
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    procs = [subprocess.Popen([sys.executable, "-m", "tuners.bo", "worker", payload, str(w)], env=env,
+    procs = [subprocess.Popen([sys.executable, "-m", "tuners.bo", "worker", "-", str(w)], env=env,
                               stdout=subprocess.PIPE, text=True) for w in range(k)]
     total = cfg.n_trials * len(cfg.breakpoints())
     bar = None
@@ -763,9 +810,47 @@ def build_table(cfg: TuneConfig, wall_s: float | None = None, storage=None):
     return GainTable(cfg.breakpoints(), rows, cfg.sync_mode, prov, None, params=params)
 
 
+def claim_run(cfg: TuneConfig):
+    """Refuse a second copy of one tune on one SQLite file: both would run the same sampler seeds
+    and so trials with identical parameters. Returns the open lock file (keep it until the end), or
+    None for a server storage (PostgreSQL: copies on several machines are meant to share the studies;
+    their workers then mix the host and pid into the sampler seed, see :func:`derived_seed`)."""
+    import fcntl
+
+    url = cfg.storage
+    if not url.startswith("sqlite:///"):
+        return None
+    db = Path(url[len("sqlite:///"):])
+    lock = db.with_name(db.name + f".{cfg.study_prefix}.lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(lock, "a+")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        who = fh.read().strip() or "another process"
+        fh.close()
+        raise TuneError(f"storage {db}: another tune with study prefix {cfg.study_prefix!r} is running on it ({who}); "
+                        "wait for it, or add workers to it with --workers, or use another --study-prefix") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()}\n")
+    fh.flush()
+    return fh
+
+
 def tune(cfg: TuneConfig, workers: int = 1, progress_bar: bool = True):
     """Run (or resume) the tune and return ``(GainTable, wall_s)``."""
     cfg.validate()
+    lock = claim_run(cfg)
+    try:
+        return _tune(cfg, workers, progress_bar)
+    finally:
+        if lock is not None:
+            lock.close()
+
+
+def _tune(cfg: TuneConfig, workers: int, progress_bar: bool):
     t0 = time.perf_counter()
     if workers <= 1:
         bar = None

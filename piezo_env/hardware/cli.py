@@ -135,7 +135,7 @@ def cmd_run(a) -> int:
             from .emulator import EmulatorBackend
 
             backend = EmulatorBackend(params, seed=a.seed, n_ticks=ref.n, mode=a.clock, sim=sim,
-                                      rt_priority=a.rt_priority)
+                                      rt_priority=a.rt_priority, watchdog_periods=a.watchdog)
         else:
             from .nidaq import NidaqBackend, make_sensor
 

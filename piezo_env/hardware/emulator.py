@@ -93,6 +93,12 @@ class _Conn:
         return out
 
 
+#: the shortest default wait for a sample [s] (the default is the watchdog's time, 50 ms at 250 periods)
+MIN_TIMEOUT_S = 0.05
+#: how long a closing client waits for the server to exit before it kills it [s]
+CLOSE_GRACE_S = 0.5
+
+
 def serve(sock_path: str, config: dict) -> int:
     """Run the emulator server on a connected Unix socket until the client closes it."""
     from .pacing import wait_until
@@ -120,7 +126,15 @@ def serve(sock_path: str, config: dict) -> int:
     plant.read()
     plant.write(0.0, 0.0)  # compile / load before the clock starts
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    s.connect(sock_path)
+    try:
+        s.connect(sock_path)
+    except OSError:  # the client is gone (killed while we loaded): leave no /tmp/piezo-emu-* folder behind
+        for f in (lambda: os.unlink(sock_path), lambda: os.rmdir(os.path.dirname(sock_path))):
+            try:
+                f()
+            except OSError:
+                pass
+        return 1
     conn = _Conn(s)
     conn.send(T_HELLO, 0, fs, 0.0, 0.0, 0.0, os.getpid(), 1 if sched.startswith("SCHED_FIFO") else 0)
     running = False
@@ -224,7 +238,9 @@ class EmulatorBackend(Backend):
     :param params: TwinParams of the emulated stage (default: the calibrated twin).
     :param seed: noise seed; with ``n_ticks`` the noise equals ``Simulator.run``'s draws.
     :param mode: ``"hold"`` (hardware behaviour) or ``"wait"`` (deterministic plant), see the module.
-    :param timeout_s: longest wait for a sample once running [s] (then :class:`BackendTimeoutError`).
+    :param timeout_s: longest wait for a sample once running [s] (then :class:`BackendTimeoutError`);
+        default the watchdog's time ``watchdog_periods / sample_rate_hz`` (at least 50 ms), so a stalled
+        or SIGSTOPped server is found as fast as the safety watchdog would.
     :param start_timeout_s: longest wait for the server to start (numba cache load) [s].
     :param watchdog_periods: the server's own watchdog [periods].
     :param rt_priority: run the server under SCHED_FIFO at this priority (opt-in, see
@@ -242,7 +258,7 @@ class EmulatorBackend(Backend):
     clocked = True
 
     def __init__(self, params=None, seed: int = 0, n_ticks: int | None = None, *, mode: str = "hold",
-                 sample_rate_hz: float = SAMPLE_RATE_HZ, timeout_s: float = 1.0, start_timeout_s: float = 180.0,
+                 sample_rate_hz: float = SAMPLE_RATE_HZ, timeout_s: float | None = None, start_timeout_s: float = 180.0,
                  watchdog_periods: int = 250, spin_us: int = 0, rt_priority: int | None = None,
                  channels: ChannelConfig | None = None, sim=None, stage: str | None = None):
         super().__init__(sample_rate_hz, channels or ChannelConfig(("emu/u0", "emu/u1"), ("emu/ve0", "emu/ve1"),
@@ -271,8 +287,11 @@ class EmulatorBackend(Backend):
         self.params = params
         self._sim = sim
         self.seed, self.n_ticks, self.mode = int(seed), n_ticks, mode
-        self.timeout_s, self.start_timeout_s = float(timeout_s), float(start_timeout_s)
         self.watchdog_periods = int(watchdog_periods)
+        # a stalled (e.g. SIGSTOPped) server is detected after the watchdog's time, not a longer timeout
+        self.timeout_s = (max(self.watchdog_periods / self.sample_rate_hz, MIN_TIMEOUT_S) if timeout_s is None
+                          else float(timeout_s))
+        self.start_timeout_s = float(start_timeout_s)
         self.spin_us = int(spin_us)
         self.rt_priority = rt_priority
         self.server_rt = False
@@ -320,6 +339,8 @@ class EmulatorBackend(Backend):
                         raise BackendTimeoutError(f"emulator did not connect within {self.start_timeout_s} s") from None
         finally:
             lst.close()
+            self._remove_dir()   # connected (or failed): the socket's name is not needed any more, and a
+            #                      client killed later leaves no /tmp/piezo-emu-* folder behind
         self.sock.settimeout(None)
         msg = self._recv(self.start_timeout_s)
         if msg[0] != T_HELLO:
@@ -336,7 +357,10 @@ class EmulatorBackend(Backend):
             r, _, _ = select.select([self.sock], [], [], rest)
             if not r:
                 continue
-            chunk = self.sock.recv(65536)
+            try:
+                chunk = self.sock.recv(65536)
+            except OSError as e:   # ConnectionResetError when the server was killed mid-message
+                raise HardwareError(f"emulator: the connection to the server was lost ({e.strerror or e})") from None
             if not chunk:
                 raise HardwareError("emulator: the server closed the connection")
             self._buf += chunk
@@ -358,7 +382,7 @@ class EmulatorBackend(Backend):
     def _reset(self):
         self._buf.clear()
         self._send(T_RESET, self.seed)
-        m = self._recv(self.timeout_s)
+        m = self._recv(max(self.timeout_s, 1.0))
         self.tick = 0
         self.server_late = 0
         return m[2], m[3], m[4], m[5]
@@ -394,22 +418,25 @@ class EmulatorBackend(Backend):
         finally:
             self.sock = None
             if self.proc is not None:
-                try:
-                    self.proc.wait(timeout=5)
+                try:   # the server exits when the socket closes; a stopped or hung one is killed
+                    self.proc.wait(timeout=CLOSE_GRACE_S)
                 except subprocess.TimeoutExpired:
                     self.proc.kill()
                     self.proc.wait()
                 self.proc = None
-            if self._dir:
-                try:
-                    os.unlink(os.path.join(self._dir, "sock"))
-                except OSError:
-                    pass
-                try:
-                    os.rmdir(self._dir)
-                except OSError:
-                    pass
-                self._dir = None
+            self._remove_dir()
+
+    def _remove_dir(self):
+        if self._dir:
+            try:
+                os.unlink(os.path.join(self._dir, "sock"))
+            except OSError:
+                pass
+            try:
+                os.rmdir(self._dir)
+            except OSError:
+                pass
+            self._dir = None
 
     def describe(self) -> dict:
         d = super().describe()
