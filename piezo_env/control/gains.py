@@ -63,7 +63,11 @@ class Gains:
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
                 raise GainError(f"gain {f.name} = {v!r}: expected a number")
-            if not math.isfinite(float(v)):
+            try:
+                fv = float(v)
+            except OverflowError:
+                raise GainError(f"gain {f.name}: an integer of {len(str(v))} digits is too large") from None
+            if not math.isfinite(fv):
                 raise GainError(f"gain {f.name} = {v}: must be finite")
         for name in ("beta_f", "beta_f1"):
             v = getattr(self, name)

@@ -281,9 +281,12 @@ class EnvConfig:
             w = o["warmup_s"] if o["warmup_s"] is not None else min(d["warmup_s"], 0.5 * dur)
             return R.sine(f, dur, amp, amp, w), f, amp
         if isinstance(ref, str):
-            ref = R.by_name(ref, dur)
+            try:
+                ref = R.by_name(ref, dur)
+            except ValueError as e:
+                raise EnvOptionError(f"options['reference'] = {ref!r}: {e}") from None
         if not isinstance(ref, R.Reference):
-            raise ValueError(f"options['reference'] = {ref!r}: a name such as 'sine30' or 'stair', or a Reference")
+            raise EnvOptionError(f"options['reference'] = {ref!r}: a name such as 'sine30' or 'stair', or a Reference")
         if ref.name == "stair" or ref.name.startswith("stair"):
             amp = float(ref.meta.get("step_um", 0.4) * ref.meta.get("n_steps", 6) / 2)
             return ref, 0.0, amp

@@ -17,6 +17,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 
 from ..control.gains import Gains
+from .core import EnvOptionError
 from .. import layout as L
 from ..metrics import new_accumulators, summarize
 from ..params import TwinParams
@@ -61,7 +62,7 @@ class _Stages:
         options = dict(options or {})
         unknown = set(options) - _OPTION_KEYS
         if unknown:
-            raise ValueError(f"reset options: unknown key(s) {sorted(unknown)}; known: {sorted(_OPTION_KEYS)}")
+            raise EnvOptionError(f"reset options: unknown key(s) {sorted(unknown)}; known: {sorted(_OPTION_KEYS)}")
         # draw order is fixed (reference, then noise seed) so that a seed reproduces the episode
         if options.get("reference") is not None or options.get("frequency_hz") is not None:
             ref, f, a = self.cfg.fixed_reference(options)
@@ -75,6 +76,10 @@ class _Stages:
         self.ema[s] = 0.0
         self.period[s] = self.cfg.period_ticks(ref.n)
         g = options.get("gains", self.cfg.base_gains)
+        if g is None:
+            g = self.cfg.base_gains
+        if not isinstance(g, (Gains, dict)):
+            raise EnvOptionError(f"reset options['gains'] = {g!r}: expected a Gains or a dict of gains")
         g = g if isinstance(g, Gains) else Gains.from_dict(dict(g))
         self.gainvec[s] = g.vector()
         self.action[s] = np.clip(self.cfg.values_to_action(self.gainvec[s, self.cfg.idx]), -1.0, 1.0)
