@@ -18,14 +18,14 @@ $(STAMP): $(BIN)/python pyproject.toml
 install: $(STAMP)
 
 # the lab's main job: reproduce the thesis, a short Bayesian tune (a few minutes; SQLite in
-# out/tune.db, a rerun resumes), export the table (C header, CSV, K_A(f) fit), compare tables
+# out/tune.db, a rerun resumes and --overwrite replaces the table), export the table (C header, CSV, K_A(f) fit), compare tables
 demo: $(STAMP)
-	$(BIN)/piezo-lab evaluate --baseline thesis --json out/thesis.json --plots out/plots
-	$(BIN)/piezo-lab tune --preset demo --out out/table.json
-	$(BIN)/piezo-lab export out/table.json --format c-header --out out/gains.h
-	$(BIN)/piezo-lab export out/table.json --format csv --out out/gains.csv --fit-ka
+	$(BIN)/piezo-lab evaluate --baseline thesis --json out/thesis.json --plots out/plots --overwrite
+	$(BIN)/piezo-lab tune --preset demo --out out/table.json --overwrite
+	$(BIN)/piezo-lab export out/table.json --format c-header --out out/gains.h --overwrite
+	$(BIN)/piezo-lab export out/table.json --format csv --out out/gains.csv --fit-ka --overwrite
 	$(BIN)/piezo-lab compare thesis out/table.json tuners/data/bo_table.json tuners/data/rl_ppo_table.json \
-		--json out/compare.json --plots out/plots
+		--json out/compare.json --plots out/plots --overwrite
 
 # the shipped RL table's training run (docs/RL.md: PPO, 1.8M bandit episodes, ~25 min on 2 cores)
 rl: $(STAMP)
@@ -34,8 +34,8 @@ rl: $(STAMP)
 		--min-margin 0.2 --margin-penalty 20 --margin-slack 0.005 --gain-range sync_ki=0:0.4 --gain-range k_a0=2:100 \
 		--gain-range k_a1=2:100 --amplitude 1.2:1.2 --reward-weight sync=0.1 --stair-hz 1 \
 		--breakpoints 10,15,20,30,45,60,80,100,150,200 --progress-every 100000 --seed 2 \
-		--out out/rl_ppo_table.json --weights out/rl_ppo_policy.pt --json out/rl_ppo_eval.json
-	$(BIN)/piezo-lab compare thesis tuners/data/bo_table.json out/rl_ppo_table.json --json out/compare_rl.json
+		--out out/rl_ppo_table.json --weights out/rl_ppo_policy.pt --json out/rl_ppo_eval.json --overwrite
+	$(BIN)/piezo-lab compare thesis tuners/data/bo_table.json out/rl_ppo_table.json --json out/compare_rl.json --overwrite
 
 # numba's disk cache does not notice edits to inlined helpers in other files: start clean
 clear-numba-cache:
@@ -45,7 +45,7 @@ test: $(STAMP) clear-numba-cache
 	$(BIN)/python -m pytest
 
 bench: $(STAMP)
-	$(BIN)/piezo-lab bench --json out/bench.json
+	$(BIN)/piezo-lab bench --json out/bench.json --overwrite
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -464,7 +464,7 @@ def test_load_policy_and_rl_export_reproduce_the_table(tmp_path):
     t2 = GainTable.load(out2)
     assert t2.breakpoints_hz == [20.0, 30.0, 60.0, 100.0] and min(t2.margins) >= 0.2
     assert np.allclose(t2.gains_at(30.0).vector(), t.gains_at(30.0).vector(), rtol=1e-6)
-    assert main(["rl-export", str(w), "--like", "tuners/data/bo_table.json", "--out", str(out2)]) == 2
+    assert main(["rl-export", str(w), "--like", "tuners/data/bo_table.json", "--out", str(out2), "--overwrite"]) == 2
     # validation_reward against the env stepped by hand
     ek = t.provenance["env_kwargs"]
     env = make_env(env_kwargs=ek)

@@ -154,7 +154,9 @@ def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None,
 
 
 def cmd_train(a) -> int:
-    from piezo_env.cli import CliError
+    from piezo_env.cli import CliError, check_outputs
+
+    check_outputs(a, ("--out", a.out), ("--weights", a.weights), ("--json", a.json), inputs=(a.params,))
 
     from .rl import RLError, train
 
@@ -250,9 +252,11 @@ def cmd_rl_export(a) -> int:
     """``piezo-lab rl-export``: a trained policy (state_dict + its table's provenance) as a new gain table."""
     from pathlib import Path
 
-    from piezo_env.cli import CliError
+    from piezo_env.cli import CliError, check_outputs
 
     from tuners.gaintable import GainTable, GainTableError
+
+    check_outputs(a, ("--out", a.out), ("--json", a.json), inputs=(a.weights, a.like))
 
     from .rl import RLError, load_policy
 
@@ -408,6 +412,7 @@ def register(sub) -> None:
     t.add_argument("--out", default="out/rl_table.json", help="gain table JSON to write (default out/rl_table.json)")
     t.add_argument("--weights", help="write the policy's state_dict here (torch.save, e.g. policy.pt)")
     t.add_argument("--json", help="write the evaluation and the training history as JSON")
+    t.add_argument("--overwrite", action="store_true", help="replace existing --out/--weights/--json files")
     _add_export_options(t)
     t.add_argument("--progress-every", type=_pos_int, default=500,
                    help="print progress every this many steps (default 500)")
@@ -426,5 +431,6 @@ def register(sub) -> None:
     e.add_argument("--min-margin", type=_unit_float, default=None,
                    help="robust-margin constraint [1] of the exported rows (default: the --like table's)")
     e.add_argument("--json", help="write the evaluation as JSON")
+    e.add_argument("--overwrite", action="store_true", help="replace existing --out/--json files (never an input)")
     _add_export_options(e)
     e.set_defaults(func=cmd_rl_export)
