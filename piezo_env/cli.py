@@ -194,12 +194,18 @@ def _read_identify_input(a, path):
         rec = read_recording(path, a.mapping, sample_rate_hz=a.sample_rate, header=not a.no_header, t_rtol=a.t_rtol)
     except RecordingError as e:
         raise CliError(with_path(path, e)) from None
+    check_magnitudes(rec, path)
+    return rec
+
+
+def check_magnitudes(rec, path, option: str = "--mapping") -> None:
+    """Refuse a recording column beyond MAX_SAMPLE_MAGNITUDE (the fits square the samples)."""
     for name, col in rec.data.items():
+        col = np.asarray(col)
         big = float(np.max(np.abs(col))) if col.size and col.dtype.kind in "fiu" else 0.0
         if big > MAX_SAMPLE_MAGNITUDE:
             raise CliError(f"{path}: column {name} reaches |{big:.3g}|, beyond {MAX_SAMPLE_MAGNITUDE:g} (its squares "
-                           "overflow float64 in the fits); rescale it with --mapping")
-    return rec
+                           f"overflow float64 in the fits); rescale it with {option}")
 
 
 #: the largest |sample| the identification accepts: the least-squares fits square the samples,

@@ -405,3 +405,20 @@ def test_emulator_leaves_no_temp_folder_and_times_out_at_the_watchdog():
         proc = b.proc
         b.close()
     assert proc.poll() is not None                            # the stopped server was killed
+
+
+class _NotATensor:
+    pass
+
+
+def test_rl_export_of_a_pickle_is_a_named_error(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    import pickle
+
+    from tuners.rl import RLError, load_policy
+
+    w = tmp_path / "evil.pt"
+    w.write_bytes(pickle.dumps({"policy": _NotATensor()}))
+    prov = GainTable.load("tuners/data/rl_ppo_table.json").provenance
+    with pytest.raises(RLError, match="state_dict"):
+        load_policy(w, prov)

@@ -62,7 +62,7 @@ def cmd_diagnose(a) -> int:
     import json
     from pathlib import Path
 
-    from ..cli import CliError, check_outputs, with_path
+    from ..cli import CliError, check_magnitudes, check_outputs, with_path
     from ..params import ParameterError, TwinParams
     from ..recording import RecordingError, read_recording
     from . import DiagnosisError, diagnose
@@ -83,6 +83,7 @@ def cmd_diagnose(a) -> int:
         rec = read_recording(a.recording, mapping=a.map, header=not a.no_header, sample_rate_hz=a.sample_rate, **kw)
     except (RecordingError, FileNotFoundError) as e:
         raise CliError(with_path(a.recording, e)) from None
+    check_magnitudes(rec, a.recording, "--map")
     try:
         res = diagnose(rec, params, train_frac=a.train_frac, quick=a.quick)
     except DiagnosisError as e:
