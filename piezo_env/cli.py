@@ -103,7 +103,8 @@ def cmd_simulate(a) -> int:
         try:
             vals = np.loadtxt(a.reference_file, delimiter=",", ndmin=1)
         except (OSError, ValueError) as e:
-            raise CliError(f"--reference-file {a.reference_file}: {e}") from None
+            raise CliError(f"--reference-file {a.reference_file}: "
+                           f"{(e.strerror or e) if isinstance(e, OSError) else e}") from None
         ref = references.from_array(vals, kind=a.kind, name=Path(a.reference_file).stem)
         row = "sine30"
     else:

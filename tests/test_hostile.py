@@ -422,3 +422,13 @@ def test_rl_export_of_a_pickle_is_a_named_error(tmp_path):
     prov = GainTable.load("tuners/data/rl_ppo_table.json").provenance
     with pytest.raises(RLError, match="state_dict"):
         load_policy(w, prov)
+
+
+def test_i_know_names_the_widened_limits_in_the_recording(tmp_path, capsys):
+    p = tmp_path / "wide.json"
+    p.write_text(json.dumps({"mechanics": {"travel_um": 20.0}}))
+    rec = tmp_path / "run.csv"
+    assert main(["run", "--params", str(p), "--duration", "0.2", "--record", str(rec), "--i-know"]) in (0, 1)
+    assert "travel_um = 20 µm > 16 µm" in capsys.readouterr().err
+    meta = read_recording(rec).meta
+    assert "mechanics.travel_um = 20 µm > 16 µm" in meta["limits_beyond_ratings"]

@@ -51,7 +51,7 @@ def _ints(text: str) -> list[int]:
     return out
 
 
-from piezo_env.cli import _seed, positive_int as _pos_int  # noqa: E402  (argparse types, light import)
+from piezo_env.cli import _duration, _seed, positive_int as _pos_int  # noqa: E402  (argparse types, light import)
 
 
 # --------------------------------------------------------------------------- tune
@@ -203,7 +203,7 @@ def register(sub) -> None:
     t.add_argument("--seeds", type=_ints, default=[100, 101, 102, 103],
                    help="noise seeds of the repetitions per trial, one kernel batch (default 100,101,102,103; "
                         "compare uses 0,1,2, so tuning and evaluation noise differ)")
-    t.add_argument("--duration", type=float, default=0.5, help="simulated sine per trial [s] (default 0.5; first 0.1 s unscored)")
+    t.add_argument("--duration", type=_duration, default=0.5, help="simulated sine per trial [s] (default 0.5; first 0.1 s unscored)")
     t.add_argument("--alpha", type=float, default=0.25,
                    help="CVaR level: mean of the worst alpha fraction of seeds (default 0.25 = worst of 4; 1 = mean)")
     t.add_argument("--w-sync", type=float, help="weight of the sync error std y0-y1 in the cost (default 0.25)")
@@ -257,7 +257,7 @@ def register(sub) -> None:
     c.add_argument("--frequencies", type=_freqs, default=[20.0, 45.0, 80.0, 150.0],
                    help="extra sine frequencies [Hz] between breakpoints (default 20,45,80,150)")
     c.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="noise seeds, results averaged (default 0,1,2)")
-    c.add_argument("--duration", type=float, default=1.0, help="sine duration [s] (default 1.0; first 0.1 s unscored)")
+    c.add_argument("--duration", type=_duration, default=1.0, help="sine duration [s] (default 1.0; first 0.1 s unscored)")
     c.add_argument("--params", help="twin parameter file (default: the embedded twin)")
     c.add_argument("--json", help="write the results as JSON")
     c.add_argument("--overwrite", action="store_true", help="replace an existing --json file")

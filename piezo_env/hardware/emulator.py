@@ -239,8 +239,9 @@ class EmulatorBackend(Backend):
     :param seed: noise seed; with ``n_ticks`` the noise equals ``Simulator.run``'s draws.
     :param mode: ``"hold"`` (hardware behaviour) or ``"wait"`` (deterministic plant), see the module.
     :param timeout_s: longest wait for a sample once running [s] (then :class:`BackendTimeoutError`);
-        default the watchdog's time ``watchdog_periods / sample_rate_hz`` (at least 50 ms), so a stalled
-        or SIGSTOPped server is found as fast as the safety watchdog would.
+        default in clock mode "hold" the watchdog's time ``watchdog_periods / sample_rate_hz`` (at least
+        50 ms), so a stalled or SIGSTOPped server is found as fast as the safety watchdog would; 1 s in
+        mode "wait" (the plant waits for each command).
     :param start_timeout_s: longest wait for the server to start (numba cache load) [s].
     :param watchdog_periods: the server's own watchdog [periods].
     :param rt_priority: run the server under SCHED_FIFO at this priority (opt-in, see
@@ -289,8 +290,10 @@ class EmulatorBackend(Backend):
         self.seed, self.n_ticks, self.mode = int(seed), n_ticks, mode
         self.watchdog_periods = int(watchdog_periods)
         # a stalled (e.g. SIGSTOPped) server is detected after the watchdog's time, not a longer timeout
-        self.timeout_s = (max(self.watchdog_periods / self.sample_rate_hz, MIN_TIMEOUT_S) if timeout_s is None
-                          else float(timeout_s))
+        # (clock mode "hold", the hardware's behaviour; "wait" waits for each command by design: 1 s)
+        if timeout_s is None:
+            timeout_s = max(self.watchdog_periods / self.sample_rate_hz, MIN_TIMEOUT_S) if mode == "hold" else 1.0
+        self.timeout_s = float(timeout_s)
         self.start_timeout_s = float(start_timeout_s)
         self.spin_us = int(spin_us)
         self.rt_priority = rt_priority
