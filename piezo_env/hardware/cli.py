@@ -211,8 +211,8 @@ def register(sub) -> None:
     p.add_argument("--ramp-ms", type=_bounded(0.2, 1000.0, "the ramp", "ms"), default=20.0,
                    help="ramp time to 0 V after a stop [ms], 0.2 … 1000 (after a stop the outputs must reach 0 V "
                         "within a second)")
-    p.add_argument("--watchdog", type=_bounded(1, 5000, "the watchdog", "periods", int), default=250,
-                   help="watchdog: longest gap between samples [periods of 200 µs], 1 … 5000 (1 s)")
+    p.add_argument("--watchdog", type=_bounded(1, 2**62, "the watchdog", "periods", int), default=250,
+                   help="watchdog: longest gap between samples [periods of 200 µs], >= 1 (a huge value switches it off)")
     p.add_argument("--y-limit", type=_bounded(1e-3, 1e6, "--y-limit", "µm"), default=None,
                    help="displacement limit |y| [µm] (default: the travel, 16 µm; above 16 µm needs --i-know)")
     p.add_argument("--slew", type=_bounded(0.0, 1e4, "--slew", "V/ms"), default=5.0,

@@ -60,8 +60,6 @@ class StopReason(str, Enum):
 
 #: the longest safe ramp to 0 V after a stop [s]
 MAX_RAMP_TIME_S = 1.0
-#: the longest gap between two samples the watchdog accepts [sample periods] (1 s at 5 kHz)
-MAX_WATCHDOG_PERIODS = 5000
 
 
 class UnstableGainsError(PiezoLabError, ValueError):
@@ -116,9 +114,6 @@ class SafetyConfig:
         if self.ramp_time_s > MAX_RAMP_TIME_S:
             raise ValueError(f"safety.ramp_time_s = {self.ramp_time_s} s: at most {MAX_RAMP_TIME_S:g} s (after a "
                              "stop the outputs must reach the safe state promptly)")
-        if int(self.watchdog_periods) > MAX_WATCHDOG_PERIODS:
-            raise ValueError(f"safety.watchdog_periods = {self.watchdog_periods}: at most {MAX_WATCHDOG_PERIODS} "
-                             "(1 s at 5 kHz: a longer silence is a lost rig)")
         if self.slew_v_per_ms < 0:
             raise ValueError(f"safety.slew_v_per_ms = {self.slew_v_per_ms}: must be >= 0 (0 disables)")
         for k in ("watchdog_periods", "growth_window", "growth_windows"):
