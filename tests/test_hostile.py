@@ -123,13 +123,19 @@ def test_a_stated_margin_above_the_recomputed_one_is_refused():
     GainTable.from_dict(_thesis_dict())      # the shipped table itself passes
 
 
-def test_c_header_refuses_values_a_c_float_cannot_hold():
+def test_absurd_k_a_never_reaches_the_c_header():
     t = GainTable.from_thesis()
     rows = [Gains(**{**g.as_dict(), "k_a0": 1e300}) for g in t.gains]
-    big = GainTable(t.breakpoints_hz, rows, t.sync_mode, dict(t.provenance), t.margins)
+    with pytest.raises(GainTableError, match="at most"):
+        GainTable(t.breakpoints_hz, rows, t.sync_mode, dict(t.provenance), t.margins)
+    d = _thesis_dict()
+    d["gains"]["k_a0"]["values"] = [1e300] * len(d["breakpoints_hz"])
+    with pytest.raises(GainTableError, match="k_a0"):
+        GainTable.from_dict(d)
+    big = GainTable.from_thesis()
+    big._y["k_a0"] = np.full(len(big), 1e300)           # past every check: the header still refuses it
     with pytest.raises(GainTableError, match="C float"):
         big.to_c_header()
-    assert "1e+300f" not in GainTable.from_thesis().to_c_header()
 
 
 def test_provenance_cannot_inject_csv_rows():

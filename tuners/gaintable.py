@@ -65,6 +65,9 @@ REQUIRED_PROVENANCE = ("tuner", "seed", "study", "params_digest")
 #: relative tolerance between a stated margin and the recomputed one (the same small_gain on the same
 #: twin agrees to ~1e-12; this leaves room for another BLAS)
 MARGIN_RTOL = 1e-6
+#: largest |gain| of a table row [unit of the gain]: with more, a 1 mV (or 1 nm) difference already
+#: exceeds the ±10 V DAQ range; the search spaces of the tuners stay below 100
+MAX_GAIN = 1e4
 #: largest magnitude a C ``float`` holds [same unit as the value]; beyond it the literal is inf in C
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
@@ -179,6 +182,11 @@ class GainTable:
                 g = Gains(**g.as_dict())      # re-validate: NaN, β ∉ [0, 1)
             except GainError as e:
                 raise GainTableError(f"gain row {i} ({bp[i]:g} Hz): {e}") from None
+            for k in GAIN_FIELDS:
+                if abs(getattr(g, k)) > MAX_GAIN:
+                    raise GainTableError(f"gain row {i} ({bp[i]:g} Hz): {k} = {getattr(g, k):g}: |{k}| must be at most "
+                                         f"{MAX_GAIN:g} (a larger gain turns a 1 mV difference into more than the "
+                                         "±10 V DAQ range)")
             if g.sync_mode != sync_mode:
                 raise GainTableError(f"gain row {i} ({bp[i]:g} Hz) has sync_mode {g.sync_mode!r}, "
                                      f"the table {sync_mode!r}")
