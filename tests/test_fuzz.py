@@ -298,6 +298,7 @@ def test_fuzz_gain_tables(tmp_path):
 
         def check(tab):
             for g, m in zip(tab.gains, tab.margins):
+                assert all(abs(v) <= 1e4 for v in g.vector()[:8]), f"an absurd gain was accepted: {g}"
                 fresh = small_gain(g, None, with_margins=False)["max_relative_uncertainty"]
                 assert fresh > 0, "an unstable row was accepted"
                 assert m <= fresh * (1 + 1e-6) + 1e-12, f"stated margin {m} above the certified {fresh}"
