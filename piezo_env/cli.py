@@ -132,6 +132,7 @@ def cmd_simulate(a) -> int:
         p = write_recording_csv(res, a.out, params=params, overwrite=a.overwrite)
         print(f"  recording written to {p}")
     if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps({"reference": ref.name, "gains": gains.as_dict(), "seed": a.seed, **m,
                                             "verdict": verdict or "ok"}, indent=2) + "\n")
         print(f"  metrics written to {a.json}")
@@ -254,6 +255,7 @@ def cmd_identify(a) -> int:
         raise CliError(f"identification gave non-finite parameters {out}; check the recordings' units and ranges")
     new = TwinParams({**params.as_dict(), **out})
     if a.out:
+        Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         print(f"parameter set written to {new.save(a.out, overwrite=a.overwrite)}")
     else:
         print(json.dumps(out, indent=2))
@@ -296,6 +298,7 @@ def _identify_loop(a) -> int:
     if a.plots:
         print(f"plot: {plot_fit(fit, Path(a.plots) / (Path(a.loop).stem + '_loop.png'), Path(a.loop).name, unit=a.y_unit)}")
     if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable(out), indent=2, allow_nan=False) + "\n")
         print(f"JSON written to {a.json}")
     return 0
@@ -464,6 +467,7 @@ def cmd_stability(a) -> int:
     if sy:
         print(f"sync loop:  GM {sy['gain_margin']:.2f}, PM {sy['phase_margin_deg']:.1f}° at {sy['f_gain_crossover_hz']:.1f} Hz")
     if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable({k: v for k, v in r.items() if k != "poles"}), indent=2) + "\n")
         print(f"JSON written to {a.json}")
     return 0 if r["stable"] else 1

@@ -11,7 +11,7 @@ Writing: one rule for every output option of every command:
   resolved path), whatever ``--overwrite`` says;
 * two outputs of one command are never the same file;
 * a directory is not a file, and a file is not a directory;
-* the parent folder of a new file is created.
+* the parent folder of a new file is created when the file is written (not by the check).
 
 The commands check all their outputs with :func:`check_outputs` *before* they compute
 anything, so a refused output never costs a run and never leaves a half-written file.
@@ -119,10 +119,11 @@ def check_output(path, option: str, *, overwrite: bool = False, inputs: Iterable
         raise OutputError(f"{option} {p}: is a directory; give a file name")
     if (p.exists() or p.is_symlink()) and not overwrite:
         raise OutputError(f"{option} {p} exists; pass --overwrite to replace it")
-    parent = p.parent
-    if parent.exists() and not parent.is_dir():
-        raise OutputError(f"{option} {p}: {parent} is not a directory")
-    parent.mkdir(parents=True, exist_ok=True)
+    for parent in p.parents:                  # the first existing ancestor must be a folder
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputError(f"{option} {p}: {parent} is not a directory")
+            break
     return p
 
 

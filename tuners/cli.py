@@ -10,6 +10,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 
 #: presets of ``tune``: defaults that explicit options override
 PRESETS = {
@@ -122,6 +123,7 @@ def cmd_export(a) -> int:
                 print(f"{axis}: {r['formula']}; relative fit error RMS {100 * r['rms_rel_error']:.2f} %, "
                       f"max {100 * r['max_rel_error']:.2f} % over {r['n_points']} breakpoints")
         if a.out:
+            Path(a.out).parent.mkdir(parents=True, exist_ok=True)
             if a.format == "json":
                 table.save(a.out)
             elif a.format == "csv":

@@ -91,9 +91,11 @@ def cmd_diagnose(a) -> int:
     js = to_json(res)
     full = to_json(res, full=True)
     if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(js, indent=2) + "\n")
     if a.params_out:
         try:
+            Path(a.params_out).parent.mkdir(parents=True, exist_ok=True)
             TwinParams({**(params or TwinParams()).as_dict(), **full["effects"]}).save(a.params_out, overwrite=a.overwrite)
         except ParameterError as e:
             raise CliError(f"--params-out: {e}") from None

@@ -169,6 +169,7 @@ def cmd_run(a) -> int:
     if a.json:
         from piezo_env.cli import _jsonable
 
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable({"metrics": m, "reason": res.reason.value,
                                                       "message": res.message}), indent=2) + "\n")
     return 0 if res.ok else 1
