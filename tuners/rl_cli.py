@@ -12,7 +12,7 @@ import sys
 import time
 
 from piezo_env.control.gains import GAIN_BOUNDS
-from piezo_env.cli import _positive as _pos_float  # the argparse types the other commands use
+from piezo_env.cli import _positive as _pos_float, _seed  # the argparse types the other commands use
 
 from .cli import _pos_int
 
@@ -155,7 +155,9 @@ def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None,
 
 
 def cmd_train(a) -> int:
-    from piezo_env.cli import CliError
+    from piezo_env.cli import CliError, check_outputs
+
+    check_outputs(a, ("--out", a.out), ("--weights", a.weights), ("--json", a.json), inputs=(a.params,))
 
     from .rl import RLError, train
 
@@ -251,9 +253,11 @@ def cmd_rl_export(a) -> int:
     """``piezo-lab rl-export``: a trained policy (state_dict + its table's provenance) as a new gain table."""
     from pathlib import Path
 
-    from piezo_env.cli import CliError
+    from piezo_env.cli import CliError, check_outputs
 
     from tuners.gaintable import GainTable, GainTableError
+
+    check_outputs(a, ("--out", a.out), ("--json", a.json), inputs=(a.weights, a.like))
 
     from .rl import RLError, load_policy
 
@@ -321,7 +325,7 @@ def register(sub) -> None:
     t.add_argument("--algo", choices=("sac", "ppo"), default="sac", help="SB3 algorithm (default sac)")
     t.add_argument("--timesteps", type=_pos_int, default=5000,
                    help="env steps in total (default 5000; one bandit step = one 0.5 s reference = 2500 ticks)")
-    t.add_argument("--seed", type=int, default=0, help="seed of SB3/torch and of the envs (default 0)")
+    t.add_argument("--seed", type=_seed, default=0, help="seed of SB3/torch and of the envs, 0 <= seed < 2**63 (default 0)")
     t.add_argument("--n-envs", type=_pos_int, default=DEFAULT_N_ENVS,
                    help=f"parallel env copies (default {DEFAULT_N_ENVS}: with --vec auto the native batched env; "
                         "SAC takes --gradient-steps gradient steps per vector step of n envs)")
@@ -409,6 +413,7 @@ def register(sub) -> None:
     t.add_argument("--out", default="out/rl_table.json", help="gain table JSON to write (default out/rl_table.json)")
     t.add_argument("--weights", help="write the policy's state_dict here (torch.save, e.g. policy.pt)")
     t.add_argument("--json", help="write the evaluation and the training history as JSON")
+    t.add_argument("--overwrite", action="store_true", help="replace existing --out/--weights/--json files")
     _add_export_options(t)
     t.add_argument("--progress-every", type=_pos_int, default=500,
                    help="print progress every this many steps (default 500)")
@@ -427,5 +432,6 @@ def register(sub) -> None:
     e.add_argument("--min-margin", type=_unit_float, default=None,
                    help="robust-margin constraint [1] of the exported rows (default: the --like table's)")
     e.add_argument("--json", help="write the evaluation as JSON")
+    e.add_argument("--overwrite", action="store_true", help="replace existing --out/--json files (never an input)")
     _add_export_options(e)
     e.set_defaults(func=cmd_rl_export)

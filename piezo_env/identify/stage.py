@@ -48,12 +48,11 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 
 from ..params import ParameterError, TwinParams
-from .common import REF_GAIN, IdentificationError, InputDataError, RankDeficientError, as_signal, signal_of
+from .common import REF_GAIN, IdentificationError, InputDataError, as_signal, signal_of
 
 __all__ = ["identify_stage", "estimate_ve_row", "estimate_delay", "estimate_bandwidth", "charge_ratio",
            "AlignmentError", "TopologyError", "UnstableModelError", "NumericalError", "REQUIRED", "format_report"]
