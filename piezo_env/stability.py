@@ -577,6 +577,12 @@ def _peak(fun, ts, n_grid, f_min, poles=()):
     return float(best_s), float(best_f), f, s
 
 
+def _certified_residue(t_peak: float) -> float:
+    """1/‖T_I‖∞ of a stable loop. A loop without feedback (Kp = Ki = 0, sync off: an open-loop
+    voltage run) has T_I = 0 at every frequency, so the small-gain test certifies any residue: inf."""
+    return math.inf if t_peak == 0.0 else 1.0 / t_peak
+
+
 def small_gain(gains, params: TwinParams | None = None, psi=None, w: float = PSI_THESIS, *,
                psi_ref: float = PSI_THESIS, w_scale: str = "relative", sync_mode: str | None = None,
                extra_delay: int | None = None, plant=None, actuator_dynamics: bool | None = None,
@@ -590,7 +596,8 @@ def small_gain(gains, params: TwinParams | None = None, psi=None, w: float = PSI
       ``peak_sigma`` and ``f_peak_hz``: the sup over the unit circle and where it is
       (reported for unstable loops too); ``sigma_dc``: σ̄(M) at the lowest grid frequency;
     * ``robust``: stable and hinf < 1 (the small-gain certificate);
-      ``max_relative_uncertainty`` = 1/‖T_I‖∞, the largest w the test certifies;
+      ``max_relative_uncertainty`` = 1/‖T_I‖∞, the largest w the test certifies (inf for a
+      loop without feedback, whose T_I is 0: an open-loop voltage run);
     * ``w_rel``, ``psi_dc``: the weights and DC actuator gains used;
     * ``outer`` and ``sync``: :func:`margins` of the outer loop (sync closed) and of the sync
       loop (outer closed), each with ``open_loop_unstable_poles`` (poles of the cut loop
@@ -619,7 +626,7 @@ def small_gain(gains, params: TwinParams | None = None, psi=None, w: float = PSI
         "stable": bool(stable), "spectral_radius": rho, "poles": poles,
         "hinf": float(m_peak) if stable else math.inf, "peak_sigma": float(m_peak), "f_peak_hz": float(mf_peak),
         "sigma_dc": float(sdc), "robust": bool(stable and m_peak < 1.0),
-        "max_relative_uncertainty": (1.0 / t_peak) if stable else 0.0,
+        "max_relative_uncertainty": _certified_residue(t_peak) if stable else 0.0,
         "t_input_peak": float(t_peak), "f_t_input_peak_hz": float(f_peak),
         "w_rel": loop.w_rel.copy(), "psi_dc": loop.psi_dc.copy(), "sync_mode": loop.mode, "extra_delay": loop.delay,
         "outer": None, "sync": None,

@@ -685,3 +685,13 @@ def test_cli_run(tmp_path, capsys):
     g.write_text(json.dumps({"kp": 2.5}))
     assert main(["run", "--backend", "sim", "--duration", "0.2", "--gains", str(g), "--watchdog", str(NO_WD)]) == 1  # unstable: refused
     assert "unstable_gains" in capsys.readouterr().out
+
+
+def test_cli_run_open_loop_identification_signals(capsys):
+    """``run --reference chirp|zigzag|ramp`` is an open-loop voltage run: the gain pre-check
+    passes (Kp = Ki = 0 has nothing to destabilise) and the run completes."""
+    from piezo_env.cli import main
+
+    assert main(["run", "--backend", "sim", "--reference", "chirp", "--watchdog", str(NO_WD)]) == 0
+    out = capsys.readouterr().out
+    assert "ended: completed" in out

@@ -123,6 +123,21 @@ def test_hinf_equals_closed_form_siso_case(g):
     assert res["robust"] is (expect < 1.0)
 
 
+def test_loop_without_feedback_certifies_any_residue():
+    """Kp = Ki = 0, sync off (an open-loop voltage run): T_I = 0, so ‖M‖∞ = 0 and the
+    certified residue 1/‖T_I‖∞ is inf (it divided by zero before)."""
+    res = st.small_gain(Gains(kp=0.0, ki=0.0, beta_f=0.0, sync_mode="off"), psi=0.5, w=0.4, w_scale="absolute",
+                        plant=_siso_plant(2.0))
+    assert res["stable"] and res["hinf"] == 0.0 and res["robust"]
+    assert res["max_relative_uncertainty"] == math.inf
+    twin = st.small_gain(Gains(kp=0.0, ki=0.0, sync_mode="off"), with_margins=False)
+    assert twin["stable"] and twin["max_relative_uncertainty"] == math.inf
+    # with feedback the figure stays finite (the same plant, a small P gain)
+    fb = st.small_gain(Gains(kp=0.1, ki=0.0, beta_f=0.0, sync_mode="off"), psi=0.5, w=0.4, w_scale="absolute",
+                       plant=_siso_plant(2.0))
+    assert 0 < fb["max_relative_uncertainty"] < math.inf
+
+
 def test_hinf_lower_bound_at_dc_with_integrators():
     """With both integrators T_I(1) = I: σ̄(M) → w/ψ_ref at DC, so with W = ψ no correct M
     can have ‖M‖∞ = 0.847 < 1."""
