@@ -886,12 +886,16 @@ class RecordingWriter:
     :param float_format: printf format of every column but ``t`` (``t`` uses ``%.15g``); the
         default ``%.9g`` keeps 9 significant digits (µm data: far below any sensor's resolution),
         ``%.17g`` round-trips float64 exactly.
+    :param reserve: ``{key: width}``: metadata lines written now with the value ``pending`` padded
+        to ``width`` bytes (UTF-8), filled in later by :meth:`fill` (in place: a value known only at
+        the end of a run, such as why it stopped, while a killed run's ``.part`` still says
+        ``pending``).
     :raises FileExistsError: ``<path>`` or ``<path>.part`` exists and overwrite is False.
     """
 
     def __init__(self, path: str | Path, columns=None, meta: Mapping[str, Any] | None = None, *,
                  sample_rate_hz: float | None = None, overwrite: bool = False, chunk_rows: int = 5000,
-                 float_format: str = "%.9g"):
+                 float_format: str = "%.9g", reserve: Mapping[str, int] | None = None):
         self.path = Path(path)
         if _container_of(self.path, write=True) != "csv":
             raise ValueError(f"{self.path}: RecordingWriter writes CSV (.csv) only; write other containers whole "
@@ -913,9 +917,25 @@ class RecordingWriter:
         self._closed = False
         _refuse_existing(self.path, overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._reserved: dict[str, tuple[int, int]] = {}
+        res = dict(reserve or {})
+        for k, w in res.items():
+            if k in self.meta:
+                raise ValueError(f"reserved metadata key {k!r} is also in meta")
+            _writer_meta({k: "pending"})  # the key's rules
+            if not (isinstance(w, int) and 7 <= w <= 4096):
+                raise ValueError(f"reserve[{k!r}] = {w!r}: width must be an integer in 7..4096 characters")
         self._fd: int | None = _claim_part(self.path, overwrite)
         try:
-            self._write("".join(f"# {k}: {v}\n" for k, v in self.meta.items()))
+            head = "".join(f"# {k}: {v}\n" for k, v in self.meta.items())
+            pos = len(head.encode("utf-8"))
+            for k, w in res.items():
+                line = f"# {k}: "
+                self._reserved[k] = (pos + len(line.encode("utf-8")), w)
+                line += "pending".ljust(w) + "\n"
+                head += line
+                pos += len(line.encode("utf-8"))
+            self._write(head)
             if columns is not None:
                 self._set_columns(columns)
             os.fsync(self._fd)
@@ -991,6 +1011,19 @@ class RecordingWriter:
         self.rows_appended += len(block)
         if self._nbuf >= self.chunk_rows:
             self._drain(everything=False)
+
+    def fill(self, key: str, value: Any) -> None:
+        """Set a reserved metadata value (one line; longer than its width: cut, ending in '...')."""
+        if self._closed:
+            raise ValueError(f"{self.path}: the writer is closed")
+        if key not in self._reserved:
+            raise ValueError(f"metadata {key!r} was not reserved (reserved: {', '.join(self._reserved) or 'none'})")
+        off, w = self._reserved[key]
+        v = " ".join(str(value).split())
+        b = v.encode("utf-8")
+        if len(b) > w:
+            b = b[:w - 3].decode("utf-8", "ignore").encode("utf-8") + b"..."
+        os.pwrite(self._fd, b.ljust(w), off)
 
     def flush(self) -> None:
         """Write all buffered rows now (a short chunk) and fsync."""

@@ -267,10 +267,15 @@ def test_growing_error_caught_online(sim):
     """With the pre-check off (a model that misjudged the gains), the detector ends the run."""
     ref = references.sine(30.0, 0.5)
     b = SimBackend(sim, seed=0, n_ticks=ref.n)
-    out = run(b, ref, Gains(kp=2.5), safety=safe(sim, check_gains=False))
+    out = run(b, ref, Gains(kp=2.5), safety=safe(sim, check_gains=False, oscillation=False))
     assert out.reason == StopReason.ERROR_GROWTH
     assert out.metrics["ticks"] < ref.n
     _ramped_to_zero(out, b)
+    # the oscillation detector (on by default) sees the same instability earlier
+    b = SimBackend(sim, seed=0, n_ticks=ref.n)
+    osc = run(b, ref, Gains(kp=2.5), safety=safe(sim, check_gains=False))
+    assert osc.reason == StopReason.OSCILLATION and osc.metrics["stop_tick"] < out.metrics["stop_tick"]
+    _ramped_to_zero(osc, b)
 
 
 def test_guard_command_limits():

@@ -34,19 +34,52 @@ def _floats2(text: str) -> tuple[float, float]:
     return v
 
 
-def cmd_run(a) -> int:
-    import json
-    import math
-    from pathlib import Path
+def _safety(a, params):
+    from .safety import SafetyConfig
 
-    from piezo_env import references
-    from piezo_env.control.gains import GainError, Gains
+    try:
+        return SafetyConfig.from_params(params, ramp_time_s=a.ramp_ms * 1e-3, watchdog_periods=a.watchdog,
+                                        **({"y_limit_um": a.y_limit} if a.y_limit else {}),
+                                        slew_v_per_ms=a.slew, oscillation=not a.no_oscillation_stop)
+    except ValueError as e:
+        raise _err(str(e)) from None
+
+
+def _make_backend(a, sim, n_ticks):
+    """The backend of ``--backend`` (a ``ConfigurationError`` names a bad ``--stage``)."""
+    if a.stage is not None and a.backend not in ("emulator", "foreign"):
+        raise _err(f"--stage {a.stage}: a stage is emulated by --backend emulator or foreign, not {a.backend}")
+    if a.backend == "foreign" and a.stage is None:
+        raise _err("--backend foreign needs --stage foreign:SEED[:key=value,...] (docs/FOREIGN.md)")
+    if a.backend == "sim":
+        from .sim_backend import SimBackend
+
+        return SimBackend(sim, seed=a.seed, n_ticks=n_ticks, realtime=a.realtime)
+    if a.backend == "foreign":
+        from piezo_env.foreign import ForeignBackend
+
+        return ForeignBackend(a.stage, seed=a.seed)
+    if a.backend == "emulator":
+        from .emulator import EmulatorBackend
+
+        return EmulatorBackend(sim.params, seed=a.seed, n_ticks=n_ticks, mode=a.clock, sim=sim,
+                               rt_priority=a.rt_priority, stage=a.stage)
+    from .nidaq import NidaqBackend, make_sensor
+
+    if a.sensor == "analog":
+        sensor = make_sensor("analog", channels=a.position_channels or ("ai2", "ai3"),
+                             scale_um_per_v=a.sensor_scale or (1.6, 1.6))
+    elif a.sensor == "encoder":
+        sensor = make_sensor("encoder", counters=a.position_channels or ("ctr0", "ctr1"),
+                             um_per_count=(a.sensor_scale or (3e-4, 3e-4))[0])
+    else:
+        sensor = make_sensor("n1231a", board=a.n1231a_board)
+    return NidaqBackend(a.device, a.ao, a.ai, sensor)
+
+
+def _setup(a):
     from piezo_env.params import TwinParams
     from piezo_env.simulator import Simulator
-
-    from .backend import HardwareError
-    from .realtime import run
-    from .safety import SafetyConfig
 
     from .pacing import set_realtime_priority
 
@@ -54,7 +87,72 @@ def cmd_run(a) -> int:
     if a.rt_priority is not None and not 1 <= a.rt_priority <= 99:
         raise _err(f"--rt-priority {a.rt_priority}: must be 1..99 (SCHED_FIFO)")
     sched = set_realtime_priority(a.rt_priority)
-    sim = Simulator(params)
+    return params, Simulator(params), sched
+
+
+def _check_out(path, overwrite, what):
+    from pathlib import Path
+
+    if path and Path(path).suffix != ".csv":
+        raise _err(f"{what} {path}: the real-time recorder writes CSV (.csv)")
+    if path and Path(path).exists() and not overwrite:
+        raise _err(f"{what} {path} exists; pass --overwrite to replace it")
+
+
+def _run_on_backend(a, sim, ref, gains, safety, record=None, drive_axis=None, meta=None):
+    from .backend import HardwareError
+    from .realtime import run
+
+    try:
+        backend = _make_backend(a, sim, ref.n)
+        return run(backend, ref, gains, sim=sim, safety=safety, overrun=a.overrun, record=record,
+                   overwrite=a.overwrite, close_backend=True, drive_axis=drive_axis, meta=meta, seed=a.seed)
+    except (HardwareError, FileExistsError) as e:
+        raise _err(f"{type(e).__name__}: {e}") from None
+
+
+def _fmt(x):
+    import math
+
+    return "nan" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"
+
+
+def _print_run(a, ref, res, sched, fs):
+    m, t = res.metrics, res.timing
+    f = _fmt
+    print(f"backend {a.backend}{' ' + a.stage if a.stage else ''}, reference {ref.name}, {t['ticks']} ticks "
+          f"({t['ticks'] / fs:.2f} s) in {t['wall_s']:.2f} s wall")
+    print(f"ended: {res.reason.value} ({res.message}); loop scheduler: {sched}")
+    print(f"error std [nm]: path A {f(m['error_std_nm']['a'])}, path B {f(m['error_std_nm']['b'])}; "
+          f"sync std {f(m['sync_std_nm'])} nm; effort rms [V] {f(m['effort_rms_v']['u0'])}, {f(m['effort_rms_v']['u1'])}")
+    print(f"counts: {m['counts']}; safety: {m['safety']}")
+    print(f"timing: late {t['late']} ({t['late_per_s']:.1f}/s), missed {t['missed']}, latency max "
+          f"{f(t.get('latency_max_us'))} µs (p99 {f(t.get('latency_p99_us'))} µs), period jitter std "
+          f"{f(t.get('jitter_std_us'))} µs, max {f(t.get('jitter_max_us'))} µs")
+    if res.recording:
+        print(f"recording: {res.recording}")
+
+
+def _write_json(path, obj):
+    import json
+    from pathlib import Path
+
+    from piezo_env.cli import _jsonable
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(_jsonable(obj), indent=2, allow_nan=True) + "\n")
+
+
+def cmd_run(a) -> int:
+    import json
+    from pathlib import Path
+
+    from piezo_env import references
+    from piezo_env.control.gains import GainError, Gains
+
+    params, sim, sched = _setup(a)
+    if a.table:
+        return _run_table(a, params, sim, sched)
     try:
         ref = references.by_name(a.reference, a.duration)
     except ValueError as e:
@@ -72,81 +170,142 @@ def cmd_run(a) -> int:
         gains = thesis_gains(row, "lin_sync")
     else:
         gains = Gains()
-    if a.record and Path(a.record).suffix != ".csv":
-        raise _err(f"--record {a.record}: the real-time recorder writes CSV (.csv)")
-    if a.record and Path(a.record).exists() and not a.overwrite:
-        raise _err(f"--record {a.record} exists; pass --overwrite to replace it")
-    try:
-        safety = SafetyConfig.from_params(params, ramp_time_s=a.ramp_ms * 1e-3, watchdog_periods=a.watchdog,
-                                          **({"y_limit_um": a.y_limit} if a.y_limit else {}),
-                                          slew_v_per_ms=a.slew)
-    except ValueError as e:
-        raise _err(str(e)) from None
-    try:
-        if a.backend == "sim":
-            from .sim_backend import SimBackend
-
-            backend = SimBackend(sim, seed=a.seed, n_ticks=ref.n, realtime=a.realtime)
-        elif a.backend == "emulator":
-            from .emulator import EmulatorBackend
-
-            backend = EmulatorBackend(params, seed=a.seed, n_ticks=ref.n, mode=a.clock, sim=sim,
-                                      rt_priority=a.rt_priority)
-        else:
-            from .nidaq import NidaqBackend, make_sensor
-
-            if a.sensor == "analog":
-                sensor = make_sensor("analog", channels=a.position_channels or ("ai2", "ai3"),
-                                     scale_um_per_v=a.sensor_scale or (1.6, 1.6))
-            elif a.sensor == "encoder":
-                sensor = make_sensor("encoder", counters=a.position_channels or ("ctr0", "ctr1"),
-                                     um_per_count=(a.sensor_scale or (3e-4, 3e-4))[0])
-            else:
-                sensor = make_sensor("n1231a", board=a.n1231a_board)
-            backend = NidaqBackend(a.device, a.ao, a.ai, sensor)
-        res = run(backend, ref, gains, sim=sim, safety=safety, overrun=a.overrun, record=a.record,
-                  overwrite=a.overwrite, close_backend=True)
-    except (HardwareError, FileExistsError) as e:
-        raise _err(f"{type(e).__name__}: {e}") from None
-    m, t = res.metrics, res.timing
-    f = lambda x: "nan" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.2f}"  # noqa: E731
-    print(f"backend {a.backend}, reference {ref.name}, {t['ticks']} ticks ({t['ticks'] / sim.params['timing.sample_rate_hz']:.2f} s) "
-          f"in {t['wall_s']:.2f} s wall")
-    print(f"ended: {res.reason.value} ({res.message}); loop scheduler: {sched}")
-    print(f"error std [nm]: path A {f(m['error_std_nm']['a'])}, path B {f(m['error_std_nm']['b'])}; "
-          f"sync std {f(m['sync_std_nm'])} nm; effort rms [V] {f(m['effort_rms_v']['u0'])}, {f(m['effort_rms_v']['u1'])}")
-    print(f"counts: {m['counts']}; safety: {m['safety']}")
-    print(f"timing: late {t['late']} ({t['late_per_s']:.1f}/s), missed {t['missed']}, latency max "
-          f"{f(t.get('latency_max_us'))} µs (p99 {f(t.get('latency_p99_us'))} µs), period jitter std "
-          f"{f(t.get('jitter_std_us'))} µs, max {f(t.get('jitter_max_us'))} µs")
-    if res.recording:
-        print(f"recording: {res.recording}")
+    _check_out(a.record, a.overwrite, "--record")
+    safety = _safety(a, params)
+    res = _run_on_backend(a, sim, ref, gains, safety, record=a.record)
+    _print_run(a, ref, res, sched, params["timing.sample_rate_hz"])
     if a.json:
-        from piezo_env.cli import _jsonable
-
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(_jsonable({"metrics": m, "reason": res.reason.value,
-                                                      "message": res.message}), indent=2) + "\n")
+        _write_json(a.json, {"metrics": res.metrics, "reason": res.reason.value, "message": res.message})
     return 0 if res.ok else 1
 
 
-def register(sub) -> None:
-    p = sub.add_parser("run", help="run the controller in real time on a backend (twin, emulator, NI-DAQmx)",
-                       description="Run the thesis controller at 5 kHz on a backend with the safety layer; print "
-                                   "metrics (error std in nm) and timing (late/missed samples, latency in µs).")
-    p.add_argument("--backend", choices=("sim", "emulator", "nidaqmx"), default="sim",
-                   help="sim: the twin in this process; emulator: the twin in a separate process behind a local "
-                        "socket, paced at 5 kHz; nidaqmx: an NI board (needs the nidaqmx package)")
-    p.add_argument("--reference", default="sine30", help="reference: sineF (F in Hz, e.g. sine30) or stair (µm)")
-    p.add_argument("--duration", type=float, default=1.0, help="duration of a sine reference [s]")
-    p.add_argument("--gains", help="JSON file of Gains (kp, ki, beta_f, k_a0, k_a1, beta_f1, sync_kp, sync_ki, ...); "
-                                   "default: the thesis's Table 7-1 gains for the reference")
+def table_references(table, names=None, duration_s: float = 1.0):
+    """The references a gain table is verified on: ``names`` (``--reference``, comma separated), or one per
+    row: ``stair`` for a row at ≤ 1 Hz (the shipped BO/RL tables tune their 1 Hz row on the stair),
+    ``sine<f>`` for the others."""
+    from piezo_env import references
+
+    if names:
+        out = []
+        for n in (x.strip() for x in names.split(",") if x.strip()):
+            try:
+                ref = references.by_name(n, duration_s)
+            except ValueError as e:
+                raise _err(f"--reference {n!r}: {e}") from None
+            if ref.kind != "position":
+                raise _err(f"--reference {n}: a gain table runs closed loop; {n} is an open-loop voltage signal")
+            out.append(ref)
+        return out
+    return [references.stair() if f <= 1.0 else references.sine(f, duration_s) for f in table.breakpoints_hz]
+
+
+def _run_table(a, params, sim, sched) -> int:
+    """``run --table``: every reference of the table on the backend, against the twin's prediction."""
+    import math
+
+    from tuners.gaintable import GainTable, GainTableError
+
+    try:
+        table = GainTable.load(a.table, params=params, check_stability=False)
+    except GainTableError as e:
+        raise _err(str(e)) from None
+    if a.gains:
+        raise _err("--table and --gains: give one of them")
+    if a.record:
+        raise _err("--record records one run; with --table use --record-dir")
+    refs = table_references(table, a.reference if a.reference_given else None, a.duration)
+    if a.record_dir:
+        from pathlib import Path
+
+        for ref in refs:
+            _check_out(str(Path(a.record_dir) / f"{ref.name}.csv"), a.overwrite, "--record-dir")
+    safety = _safety(a, params)
+    rows = []
+    for ref in refs:
+        g = table.gains_at(ref.freq_hz)
+        rec = None
+        if a.record_dir:
+            from pathlib import Path
+
+            rec = str(Path(a.record_dir) / f"{ref.name}.csv")
+        res = _run_on_backend(a, sim, ref, g, safety, record=rec, meta={"gain_table": str(a.table)})
+        pred = sim.run(ref, g, seed=a.seed).metrics
+        m = res.metrics
+
+        def trio(mm):
+            return {"a": mm["error_std_nm"]["a"], "b": mm["error_std_nm"]["b"], "sync": mm["sync_std_nm"]}
+
+        meas, twin = trio(m), trio(pred)
+        ratio = {k: (meas[k] / twin[k] if twin[k] and math.isfinite(twin[k]) and meas[k] == meas[k] else math.nan)
+                 for k in meas}
+        rows.append({"reference": ref.name, "freq_hz": ref.freq_hz, "gains": g.as_dict(), "reason": res.reason.value,
+                     "message": res.message, "stop_tick": m["stop_tick"] if not res.ok else None,
+                     "measured_std_nm": meas, "predicted_std_nm": twin, "ratio": ratio,
+                     "twin_diverged": bool(pred["diverged"]), "recording": str(res.recording) if res.recording else None})
+    f = _fmt
+    print(f"gain table {a.table} ({table.provenance.get('tuner')}, {len(table)} rows) on backend {a.backend}"
+          f"{' ' + a.stage if a.stage else ''}, seed {a.seed}; predicted = the twin ({params.digest()}), same gains "
+          f"and noise seed")
+    print(f"{'reference':10s} {'ended':14s} | {'measured std [nm]: A':>20s} {'B':>8s} {'sync':>8s} | "
+          f"{'predicted A':>11s} {'B':>8s} {'sync':>8s} | {'ratio A':>7s} {'B':>6s} {'sync':>6s}")
+    for r in rows:
+        ms, ps, q = r["measured_std_nm"], r["predicted_std_nm"], r["ratio"]
+        print(f"{r['reference']:10s} {r['reason']:14s} | {f(ms['a']):>20s} {f(ms['b']):>8s} {f(ms['sync']):>8s} | "
+              f"{f(ps['a']):>11s} {f(ps['b']):>8s} {f(ps['sync']):>8s} | {f(q['a']):>7s} {f(q['b']):>6s} "
+              f"{f(q['sync']):>6s}")
+    for r in rows:
+        if r["reason"] != "completed":
+            print(f"  {r['reference']}: {r['message']}")
+    if a.json:
+        _write_json(a.json, {"table": str(a.table), "backend": a.backend, "stage": a.stage, "seed": a.seed,
+                             "params_digest": params.digest(), "provenance": table.provenance, "runs": rows})
+        print(f"verify report written to {a.json}")
+    return 0 if all(r["reason"] == "completed" for r in rows) else 1
+
+
+RECORD_SIGNALS = ("ramp", "zigzag", "chirp")
+
+
+def cmd_record(a) -> int:
+    """``piezo-lab record``: one identification recording, open loop, one actuator driven."""
+    from piezo_env import references
+    from piezo_env.control.gains import Gains
+
+    params, sim, sched = _setup(a)
+    if a.signal not in RECORD_SIGNALS:
+        raise _err(f"--signal {a.signal!r}: use one of {', '.join(RECORD_SIGNALS)}")
+    ref = references.by_name(a.signal)
+    _check_out(a.out, a.overwrite, "--out")
+    safety = _safety(a, params)
+    axis = int(a.drive_axis)
+    res = _run_on_backend(a, sim, ref, Gains(compensation=False), safety, record=a.out, drive_axis=axis,
+                          meta={"signal": a.signal, "excitation": a.signal, "driven_axes": str(axis)})
+    t = res.timing
+    lim = res.metrics["safety"]
+    print(f"backend {a.backend}{' ' + a.stage if a.stage else ''}: {ref.name} on actuator {axis} (the other at 0 V), "
+          f"open loop, {t['ticks']} ticks ({t['ticks'] / params['timing.sample_rate_hz']:.2f} s) in {t['wall_s']:.2f} s "
+          f"wall; ended: {res.reason.value} ({res.message})")
+    if lim.get("slew_limited") or lim.get("range_clamped"):
+        print(f"  note: the safety layer shaped the command ({lim}); the recording holds the commands applied")
+    print(f"  late {t['late']}, missed {t['missed']}")
+    if res.recording:
+        print(f"  recording written to {res.recording}")
+    if a.json:
+        _write_json(a.json, {"metrics": res.metrics, "reason": res.reason.value, "message": res.message,
+                             "signal": a.signal, "drive_axis": axis})
+    return 0 if res.ok else 1
+
+
+def _backend_args(p, stage_help):
+    p.add_argument("--backend", choices=("sim", "emulator", "foreign", "nidaqmx"), default="sim",
+                   help="sim: the twin in this process; emulator: the twin (or --stage) in a separate process behind "
+                        "a local socket, paced at 5 kHz; foreign: a foreign stage (--stage) in this process; nidaqmx: "
+                        "an NI board (needs the nidaqmx package)")
+    p.add_argument("--stage", help=stage_help)
     p.add_argument("--params", help="TwinParams TOML/JSON of the twin (sim/emulator) and of the model used by the "
                                     "stability check and the controller's Preisach model")
-    p.add_argument("--seed", type=int, default=0, help="noise seed of the twin (sim/emulator)")
-    p.add_argument("--record", help="write the run to this CSV (recording format v1, chunked, fsync'd, renamed "
-                                    "atomically at the end; a killed run leaves <file>.part)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --record file")
+    p.add_argument("--seed", type=int, default=0, help="noise seed of the simulated stage (sim/emulator/foreign)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     p.add_argument("--overrun", choices=("hold", "stop"), default="hold",
                    help="late sample: hold (count it; the output held its last value) or stop (end the run safely)")
     p.add_argument("--realtime", action="store_true", help="sim backend: pace at 5 kHz on the wall clock")
@@ -156,6 +315,8 @@ def register(sub) -> None:
     p.add_argument("--watchdog", type=int, default=250, help="watchdog: longest gap between samples [periods of 200 µs]")
     p.add_argument("--y-limit", type=float, default=None, help="displacement limit |y| [µm] (default: the travel, 16 µm)")
     p.add_argument("--slew", type=float, default=5.0, help="command slew-rate limit [V/ms, DAQ side] (0: off)")
+    p.add_argument("--no-oscillation-stop", action="store_true",
+                   help="disarm the oscillation detector (a sustained oscillation then runs on; docs/HARDWARE.md)")
     p.add_argument("--rt-priority", type=int, default=None,
                    help="run the loop (and the emulator process) under SCHED_FIFO at this priority 1..99 "
                         "(needs root/CAP_SYS_NICE; preempts other work on the machine)")
@@ -174,4 +335,48 @@ def register(sub) -> None:
     g.add_argument("--sensor-scale", type=_floats2,
                    help="analog: gains [µm/V] per axis (default 1.6); encoder: resolution [µm/count] (default 3e-4)")
     g.add_argument("--n1231a-board", type=int, default=0, help="N1231A board index")
+
+
+class _RefAction(argparse.Action):
+    def __call__(self, parser, ns, values, option_string=None):
+        ns.reference = values
+        ns.reference_given = True
+
+
+def register(sub) -> None:
+    stage_help = ("a foreign stage for --backend emulator or foreign: foreign:SEED or foreign:SEED:key=value,... "
+                  "(family, n_stacks, extra_delay, ve_convention, effects; docs/FOREIGN.md)")
+    p = sub.add_parser("run", help="run the controller in real time on a backend (twin, emulator, foreign stage, NI-DAQmx)",
+                       description="Run the thesis controller at 5 kHz on a backend with the safety layer; print "
+                                   "metrics (error std in nm) and timing (late/missed samples, latency in µs). With "
+                                   "--table: run a gain table's references with its scheduled gains and report the "
+                                   "measured error std against the twin's prediction.")
+    _backend_args(p, stage_help)
+    p.add_argument("--reference", default="sine30", action=_RefAction,
+                   help="reference: sineF (F in Hz, e.g. sine30) or stair (µm); chirp, zigzag, ramp run open loop "
+                        "(V, both actuators; `record` drives one). With --table: comma-separated references "
+                        "(default: one per table row, stair for a row at <= 1 Hz)")
+    p.set_defaults(reference_given=False)
+    p.add_argument("--duration", type=float, default=1.0, help="duration of a sine reference [s]")
+    p.add_argument("--gains", help="JSON file of Gains (kp, ki, beta_f, k_a0, k_a1, beta_f1, sync_kp, sync_ki, ...); "
+                                   "default: the thesis's Table 7-1 gains for the reference")
+    p.add_argument("--table", help="a gain table (piezo-lab-gaintable/1 JSON, e.g. tuners/data/bo_table.json): run "
+                                   "each reference with the table's scheduled gains and print measured against "
+                                   "predicted (the twin of --params) error std per reference")
+    p.add_argument("--record", help="write the run to this CSV (recording format v1, chunked, fsync'd, renamed "
+                                    "atomically at the end; a killed run leaves <file>.part)")
+    p.add_argument("--record-dir", help="with --table: write each reference's run to DIR/<reference>.csv")
     p.set_defaults(func=cmd_run)
+
+    r = sub.add_parser("record", help="record an identification signal open loop on a backend, one actuator driven",
+                       description="Drive one actuator open loop with an identification signal (ramp: T_em, eq. 4.12; "
+                                   "zigzag: the Preisach model, Fig. 5-1; chirp: the plant, eq. 5.17), the other at "
+                                   "0 V, under the safety layer, and write the recording `piezo-lab identify` reads "
+                                   "(recording format v1: t, u0, y0, u1, y1, ve0, ve1).")
+    _backend_args(r, stage_help)
+    r.add_argument("--signal", required=True, choices=RECORD_SIGNALS,
+                   help="ramp (0 -> 5 -> 0 V at 5 V/s), zigzag (maxima 0.25..2.5 V at 10 V/s) or chirp (0.5 -> 1000 Hz "
+                        "in 0.5 s, 0..3 V, 300 Hz pre-filter)")
+    r.add_argument("--drive-axis", required=True, choices=("0", "1"), help="the actuator driven; the other stays at 0 V")
+    r.add_argument("--out", required=True, help="the recording (.csv); refused if it exists unless --overwrite")
+    r.set_defaults(func=cmd_record)

@@ -47,6 +47,9 @@ the row flag, and the compute latency [µs] from receiving the sample to writing
 _S = {n: i for i, n in enumerate(SIGNAL_NAMES)}
 RECORD_COLUMNS = ("t", "u0", "y0", "u1", "y1", "ve0", "ve1", "r", "flag", "latency_us")
 _REC_FROM = ("t", "u0", "y0_meas", "u1", "y1_meas", "v_e0", "v_e1", "r", "flag", "latency_us")
+STOP_META = {"stop_reason": 24, "stop_tick": 12, "stop_message": 480}
+"""Recording metadata filled in when the run ends (``pending`` in a killed run's ``.part``): the
+:class:`~piezo_env.hardware.safety.StopReason`, the tick of the stop and its message."""
 
 
 @dataclass
@@ -101,11 +104,14 @@ class RealtimeSession:
     :param chunk_rows: rows per fsync'd chunk of the recording.
     :param meta: extra recording metadata.
     :param seed: a new noise seed for a simulated backend (ignored by hardware).
+    :param open_loop: the recording has no ``r`` column (the recording format's ``r`` is the
+        reference of a closed-loop run).
     """
 
     def __init__(self, backend: Backend, *, sim=None, gains=None, safety: SafetyConfig | None = None,
                  overrun: str = "hold", record: str | Path | None = None, overwrite: bool = False,
-                 chunk_rows: int = 1000, meta: dict | None = None, seed: int | None = None):
+                 chunk_rows: int = 1000, meta: dict | None = None, seed: int | None = None,
+                 open_loop: bool = False):
         from ..control.gains import Gains
         from ..loop.stepper import ControllerStepper
 
@@ -151,14 +157,17 @@ class RealtimeSession:
         if record is not None:
             from ..recording import FORMAT, RecordingWriter
 
-            md = {"format": FORMAT, "source": f"piezo-lab real-time loop, backend {backend.name}",
-                  "amplifier_gain": f"{self.params['amplifier.gain']:g}", "c_e_uF": f"{self.params['charge.c_e_uF']:g}",
-                  "axes": "2", "overrun": overrun, "gains": json.dumps(self.gains.as_dict()),
-                  "params_digest": self.params.digest(), "flag": "0 ok, 1 late write, 2 missed clock, 3 safe ramp"}
+            md = {"format": FORMAT, "source": f"piezo-lab real-time loop, backend {backend.name}"}
+            if getattr(backend, "stage", None) is None:  # the twin's constants; a foreign stage's are hidden
+                md.update({"amplifier_gain": f"{self.params['amplifier.gain']:g}",
+                           "c_e_uF": f"{self.params['charge.c_e_uF']:g}"})
+            md.update({"axes": "2", "overrun": overrun, "gains": json.dumps(self.gains.as_dict()),
+                       "params_digest": self.params.digest(), "flag": "0 ok, 1 late write, 2 missed clock, 3 safe ramp"})
             md.update({f"backend_{k}": str(v) for k, v in backend.describe().items()})
             md.update({k: str(v) for k, v in (meta or {}).items()})
-            self._recorder = RecordingWriter(record, list(RECORD_COLUMNS), md, sample_rate_hz=self.fs,
-                                             overwrite=overwrite, chunk_rows=chunk_rows)
+            self._rec_cols = [(c, src) for c, src in zip(RECORD_COLUMNS, _REC_FROM) if not (open_loop and c == "r")]
+            self._recorder = RecordingWriter(record, [c for c, _ in self._rec_cols], md, sample_rate_hz=self.fs,
+                                             overwrite=overwrite, chunk_rows=chunk_rows, reserve=STOP_META)
             self.recording = Path(record)
         self._t_wall0 = time.perf_counter()
         if chk is not None and not chk.ok:
@@ -245,7 +254,8 @@ class RealtimeSession:
 
         :param gains: a new gain set for this chunk (checked first), or None to keep.
         :param mask: uint8 per tick, 1 where the tick counts in the metrics (default all).
-        :param u_ff: feed-forward command per tick [V] (added to the PI output).
+        :param u_ff: feed-forward command per tick [V] (added to the PI output), of both actuators, or
+            float[n, 2]: one column per actuator (a per-axis open-loop drive).
         :param closed_loop: False for an open-loop voltage run (no error-growth check).
         :returns: (metrics of this chunk, signals of this chunk as ``{name: array}``).
         """
@@ -256,8 +266,15 @@ class RealtimeSession:
         if not np.all(np.isfinite(r[:n])):
             raise ValueError("the reference contains NaN or inf")
         mk = np.ones(n, np.uint8) if mask is None else np.asarray(mask, dtype=np.uint8).ravel()[:n]
-        ff = np.zeros(n) if u_ff is None else np.ascontiguousarray(np.asarray(u_ff, dtype=float).ravel()[:n])
-        if mk.size != n or ff.size != n:
+        ff = np.zeros(n) if u_ff is None else np.asarray(u_ff, dtype=float)
+        if ff.ndim == 2:  # one column per actuator
+            if ff.shape[1] != 2:
+                raise ValueError(f"u_ff: expected {n} values or {n} rows of 2 (per actuator), got shape {ff.shape}")
+            ff, ff1 = np.ascontiguousarray(ff[:n, 0]), np.ascontiguousarray(ff[:n, 1])
+        else:
+            ff = np.ascontiguousarray(ff.ravel()[:n])
+            ff1 = ff
+        if mk.size != n or ff.size != n or ff1.size != n:
             raise ValueError(f"mask and u_ff need {n} values")
         rows = np.zeros((n, len(SIGNAL_NAMES)))
         extra: list = []
@@ -267,7 +284,7 @@ class RealtimeSession:
             self.set_gains(gains, extra, float(r[0]) if n else 0.0)
         i = 0
         if not self.stopped:
-            i = self._loop(r, n, mk, ff, rows, extra, closed_loop)
+            i = self._loop(r, n, mk, ff, ff1, rows, extra, closed_loop)
         done = rows[:i]
         if extra:
             done = np.vstack([done, np.array(extra)])
@@ -283,18 +300,19 @@ class RealtimeSession:
             self._counts[k] += v
         self._chunk_acc = self._kernel_acc(acc, counts, i, clamp0)
         if self._recorder is not None and len(done):
-            self._recorder.append({c: done[:, _S[s]] for c, s in zip(RECORD_COLUMNS, _REC_FROM)})
+            self._recorder.append({c: done[:, _S[s]] for c, s in self._rec_cols})
         metrics = self._metrics(acc, counts, ticks=i)
         metrics["timing"] = {"late": self.backend.late_count - late0, "missed": self.backend.missed_count - missed0}
         signals = {name: done[:, j].copy() for j, name in enumerate(SIGNAL_NAMES)}
         return metrics, signals
 
-    def _loop(self, r, n, mk, ff, rows, extra, closed_loop):
+    def _loop(self, r, n, mk, ff, ff1, rows, extra, closed_loop):
         b, g, st = self.backend, self.guard, self.stepper
         clock = time.perf_counter_ns
         ts = self._ts
         wd = self._wd_ns
         stop_on_late = self.overrun == "stop"
+        osc = g.osc is not None
         y0, y1, ve0, ve1 = self._sample
         t_recv = self._t_recv
         t_lat = clock()  # compute latency of the first tick from now (the chunk's bookkeeping is not compute)
@@ -321,7 +339,7 @@ class RealtimeSession:
             if reason is not None:
                 msg = f"tick {self.tick}: sample y0={y0}, y1={y1} µm, V_e=({ve0}, {ve1}) V"
                 break
-            u0, u1 = st.step(y0, y1, rk, ff[i])
+            u0, u1 = st.step(y0, y1, rk, ff[i], ff1[i])
             u0, u1, reason = g.command(u0, u1)
             if reason is not None:
                 msg = f"tick {self.tick}: command ({u0:.4g}, {u1:.4g}) V"
@@ -331,6 +349,11 @@ class RealtimeSession:
                 if reason is not None:
                     msg = f"tick {self.tick}: error r - y0 = {rk - y0:.4g} µm growing or beyond {self.safety.error_limit_um} µm"
                     break
+                if osc:
+                    reason, msg = g.oscillation(rk, y0, y1)
+                    if reason is not None:
+                        msg = f"tick {self.tick}: {msg}"
+                        break
             row = rows[i]
             out = st._out
             row[0] = self.tick * ts
@@ -487,11 +510,14 @@ class RealtimeSession:
             self._stop(StopReason.COMPLETED, "completed", extra, 0.0)
             if self._recorder is not None and extra:
                 a = np.array(extra)
-                self._recorder.append({c: a[:, _S[s]] for c, s in zip(RECORD_COLUMNS, _REC_FROM)})
+                self._recorder.append({c: a[:, _S[s]] for c, s in self._rec_cols})
         m = self.metrics()
         if self._recorder is not None:
             rec, self._recorder = self._recorder, None
             if rec.rows_appended:
+                rec.fill("stop_reason", self.reason.value)
+                rec.fill("stop_tick", self.tick)
+                rec.fill("stop_message", self.message)
                 rec.close()
             else:  # the run never ran (e.g. refused gains): no empty file
                 rec._abandon()
@@ -541,8 +567,12 @@ def run_chunk(backend: Backend, state: RealtimeSession, reference_chunk, gains=N
 def run(backend: Backend, reference, gains=None, *, sim=None, safety: SafetyConfig | None = None,
         overrun: str = "hold", record: str | Path | None = None, overwrite: bool = False,
         chunk_ticks: int = 1000, chunk_rows: int = 1000, close_backend: bool = False,
-        meta: dict | None = None, seed: int | None = None) -> RunResult:
+        meta: dict | None = None, seed: int | None = None, drive_axis: int | None = None) -> RunResult:
     """Run a whole reference (``piezo_env.references.Reference``) on a backend.
+
+    A ``voltage`` reference runs open loop (no PI, no sync, the detector of oscillations off: no
+    feedback): the reference is the command of both actuators, or with ``drive_axis`` (0 or 1)
+    of that actuator only, the other at 0 V (the identification runs of ch. 4.3 and 5.2).
 
     :param gains: Gains or ``piezo_env.simulator.GainSchedule`` (each segment checked).
     :param seed: a new noise seed for a simulated backend (see :meth:`Backend.reset`).
@@ -565,13 +595,23 @@ def run(backend: Backend, reference, gains=None, *, sim=None, safety: SafetyConf
         glist = [dataclasses.replace(g, kp=0.0, ki=0.0, sync_mode="off") for g in glist]
         r = np.zeros(reference.n)
         uff = np.asarray(reference.values, dtype=float)
+        if drive_axis is not None:
+            if drive_axis not in (0, 1):
+                raise ValueError(f"drive_axis = {drive_axis!r}: must be 0 or 1 (or None: both actuators)")
+            two = np.zeros((reference.n, 2))
+            two[:, drive_axis] = uff
+            uff = two
+    elif drive_axis is not None:
+        raise ValueError(f"drive_axis needs a voltage reference (open loop); {reference.name} is a position reference")
     else:
         r = np.asarray(reference.values, dtype=float)
         uff = np.zeros(reference.n)
-    md = {"reference": reference.name}
+    md = {"reference": reference.name, "loop": "closed" if closed else "open"}
+    if drive_axis is not None:
+        md["driven_axis"] = str(drive_axis)
     md.update(meta or {})
     sess = RealtimeSession(backend, sim=sim, gains=glist[0], safety=safety, overrun=overrun, record=record,
-                           overwrite=overwrite, chunk_rows=chunk_rows, meta=md, seed=seed)
+                           overwrite=overwrite, chunk_rows=chunk_rows, meta=md, seed=seed, open_loop=not closed)
     bounds = sorted(set(range(0, reference.n, max(1, int(chunk_ticks)))) | set(int(s) for s in starts))
     bounds.append(reference.n)
     parts = []
@@ -594,7 +634,7 @@ def run(backend: Backend, reference, gains=None, *, sim=None, safety: SafetyConf
                 a = np.array(extra)
                 parts.append({name: a[:, j].copy() for j, name in enumerate(SIGNAL_NAMES)})
                 if sess._recorder is not None:
-                    sess._recorder.append({c: a[:, _S[s]] for c, s in zip(RECORD_COLUMNS, _REC_FROM)})
+                    sess._recorder.append({c: a[:, _S[s]] for c, s in sess._rec_cols})
     finally:
         metrics = sess.close(close_backend=close_backend)
     signals = {name: np.concatenate([p[name] for p in parts]) if parts else np.zeros(0) for name in SIGNAL_NAMES}

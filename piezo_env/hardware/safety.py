@@ -21,9 +21,18 @@ error growth                 RMS of r − y0 over windows of ``growth_window`` t
                              grows ``growth_factor``× for ``growth_windows`` windows
                              in a row above ``growth_floor_um``, or ``|r − y0| >
                              error_limit_um``
+oscillation                  closed loop: RMS of the 400 Hz high-passed error r − y   trip ``oscillation``
+                             (either path) over ``osc_window`` ticks above
+                             ``osc_floor_um`` + ``osc_allowance``·(held reference
+                             curvature) and not decaying (≥ ``osc_sustain``× the
+                             window before): :mod:`piezo_env.control.oscillation`
 gains                        nominal closed-loop poles inside the unit circle         the gains never reach the
                              (:func:`piezo_env.stability.small_gain`), before use    actuator; trip ``unstable_gains``
 ============================ ======================================================= ===========
+
+The oscillation detector stops a limit cycle within a few milliseconds of its onset, where
+the range, slew and growth checks do not (a slew-limited limit cycle stays inside the range;
+its error does not grow once it saturates). Thresholds and their reasons: docs/HARDWARE.md.
 
 The slew limit is a limiter by default, not a trip: the stair reference's edges ask for
 steps that a limiter should shape, and the twin's amplifier has a slew limit of its own.
@@ -51,6 +60,7 @@ class StopReason(str, Enum):
     WATCHDOG_STALL = "watchdog_stall"
     UNSTABLE_GAINS = "unstable_gains"
     ERROR_GROWTH = "error_growth"
+    OSCILLATION = "oscillation"
     OVERRUN = "overrun"
     BACKEND_ERROR = "backend_error"
 
@@ -77,6 +87,10 @@ class SafetyConfig:
     :param growth_window, growth_windows, growth_factor, growth_floor_um: online error-growth detector.
     :param error_limit_um: largest |r − y0| [µm] at any tick.
     :param trip_on_range, trip_on_slew: end the run on a range / slew violation (else clamp and count).
+    :param oscillation: arm the oscillation detector in closed-loop runs (open loop has no feedback
+        to oscillate: the detector is off there).
+    :param osc_highpass_hz, osc_window, osc_floor_um, osc_allowance, osc_memory_ticks, osc_sustain: the
+        detector's settings (:class:`piezo_env.control.oscillation.OscillationDetector`).
     """
 
     u_min_v: float = -2.0
@@ -95,6 +109,13 @@ class SafetyConfig:
     error_limit_um: float = 8.0
     trip_on_range: bool = True
     trip_on_slew: bool = False
+    oscillation: bool = True
+    osc_highpass_hz: float = 400.0
+    osc_window: int = 40
+    osc_floor_um: float = 0.05
+    osc_allowance: float = 1.5
+    osc_memory_ticks: float = 80.0
+    osc_sustain: float = 0.8
 
     def __post_init__(self):
         for k, v in asdict(self).items():
@@ -109,6 +130,13 @@ class SafetyConfig:
                 raise ValueError(f"safety.{k} = {getattr(self, k)}: must be positive")
         if self.slew_v_per_ms < 0:
             raise ValueError(f"safety.slew_v_per_ms = {self.slew_v_per_ms}: must be >= 0 (0 disables)")
+        for k in ("osc_highpass_hz", "osc_floor_um", "osc_memory_ticks", "osc_sustain"):
+            if getattr(self, k) <= 0:
+                raise ValueError(f"safety.{k} = {getattr(self, k)}: must be positive")
+        if self.osc_allowance < 0:
+            raise ValueError(f"safety.osc_allowance = {self.osc_allowance}: must be >= 0")
+        if not 2 <= int(self.osc_window) <= 5000:
+            raise ValueError(f"safety.osc_window = {self.osc_window}: must be an integer number of ticks in 2..5000")
         for k in ("watchdog_periods", "growth_window", "growth_windows"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"safety.{k} = {getattr(self, k)}: must be an integer >= 1")
@@ -144,10 +172,38 @@ class Guard:
         self._s2 = 0.0
         self._last_rms = math.inf
         self._rising = 0
+        self.osc = None
+        if cfg.oscillation:
+            from ..control.oscillation import OscillationDetector
+
+            if not cfg.osc_highpass_hz < sample_rate_hz / 2:
+                raise ValueError(f"safety.osc_highpass_hz = {cfg.osc_highpass_hz} Hz: must be below Nyquist "
+                                 f"({sample_rate_hz / 2:g} Hz)")
+            self.osc = OscillationDetector(cfg.osc_highpass_hz, cfg.osc_window, cfg.osc_floor_um, cfg.osc_allowance,
+                                           cfg.osc_memory_ticks, cfg.osc_sustain, sample_rate_hz)
 
     def reset(self) -> None:
         self.prev = (self.cfg.safe_v, self.cfg.safe_v)
         self._n, self._s2, self._last_rms, self._rising = 0, 0.0, math.inf, 0
+        if self.osc is not None:
+            self.osc.reset()
+
+    def oscillation(self, r_um: float, y0_um: float, y1_um: float):
+        """Feed a closed-loop tick (reference, laser readings [µm]); returns (OSCILLATION, message) when a
+        sustained oscillation is detected, else (None, "")."""
+        d = self.osc
+        if d is None:
+            return None, ""
+        path = d.update(r_um, y0_um, y1_um)
+        if not path:
+            return None, ""
+        c = self.cfg
+        e = d.rms_um[path - 1]
+        ep = d.previous_rms_um[path - 1]
+        return StopReason.OSCILLATION, (
+            f"sustained oscillation on path {'AB'[path - 1]}: RMS of the {c.osc_highpass_hz:g} Hz high-passed error over "
+            f"{c.osc_window} ticks {1e3 * e:.1f} nm > {1e3 * d.threshold_um:.1f} nm (floor {1e3 * c.osc_floor_um:g} nm "
+            f"+ reference allowance), {e / ep if ep > 0 else math.inf:.2f}x the window before (not decaying)")
 
     def measurement(self, y0, y1, ve0, ve1):
         if not (math.isfinite(y0) and math.isfinite(y1) and math.isfinite(ve0) and math.isfinite(ve1)):
