@@ -129,7 +129,7 @@ class OscillationDetector:
     """
 
     def __init__(self, highpass_hz: float = 400.0, window: int = 40, floor_um: float = 0.05, allowance: float = 1.5,
-                 memory_ticks: float = 80.0, sustain: float = 0.8, fs_hz: float = 5000.0):
+                 memory_ticks: float = 80.0, sustain: float = 0.9, fs_hz: float = 5000.0):
         self.settings = dict(highpass_hz=highpass_hz, window=int(window), floor_um=floor_um, allowance=allowance,
                              memory_ticks=memory_ticks, sustain=sustain, fs_hz=fs_hz)
         self.reset()

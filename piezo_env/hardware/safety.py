@@ -115,7 +115,7 @@ class SafetyConfig:
     osc_floor_um: float = 0.05
     osc_allowance: float = 1.5
     osc_memory_ticks: float = 80.0
-    osc_sustain: float = 0.8
+    osc_sustain: float = 0.9
 
     def __post_init__(self):
         for k, v in asdict(self).items():
