@@ -172,7 +172,7 @@ def test_oscillation_stop_reason_in_the_recording(tmp_path):
     rec = tmp_path / "osc.csv"
     out = run(ForeignBackend(stage, seed=0), references.sine(30.0, 0.4), g, record=rec,
               safety=SafetyConfig(watchdog_periods=NO_WD, check_gains=False))
-    assert out.reason == StopReason.OSCILLATION
+    assert out.reason == StopReason.OSCILLATION and out.metrics["diverged"]
     r = read_recording(rec)
     assert r.meta["stop_reason"] == "oscillation" and int(r.meta["stop_tick"]) == out.metrics["stop_tick"]
     assert r.meta["stop_message"].startswith(f"tick {out.metrics['stop_tick']}: sustained oscillation")

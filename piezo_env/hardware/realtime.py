@@ -469,7 +469,7 @@ class RealtimeSession:
         m["counts"].update(counts)
         m["counts"]["amplifier_limit"] = self.guard.counts["range_clamped"] + self.guard.counts["slew_limited"]
         m["ticks"] = int(ticks)
-        m["diverged"] = self.reason in (StopReason.ERROR_GROWTH, StopReason.DISPLACEMENT_LIMIT)
+        m["diverged"] = self.reason in (StopReason.ERROR_GROWTH, StopReason.DISPLACEMENT_LIMIT, StopReason.OSCILLATION)
         m["stop_tick"] = self.tick if self.stopped else None
         m["stopped"] = self.stopped
         m["reason"] = self.reason.value if self.stopped else "running"
