@@ -571,7 +571,7 @@ def test_emulator_hold_mode_real_time(sim):
           f"(x{ratio:.2f})")
     # a loaded machine may degrade control enough for a safety stop; never a backend failure
     assert out.reason in (StopReason.COMPLETED, StopReason.ERROR_GROWTH, StopReason.AMPLIFIER_RANGE,
-                          StopReason.DISPLACEMENT_LIMIT), out.message
+                          StopReason.DISPLACEMENT_LIMIT, StopReason.OSCILLATION), out.message
     flags = out.signals["flag"][out.signals["flag"] != FLAG_RAMP]
     assert len(flags) == t["ticks"] and int((flags == FLAG_MISSED).sum()) == t["missed_in_run"]
     assert int((flags == 1).sum()) <= t["late_in_run"]

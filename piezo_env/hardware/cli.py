@@ -191,8 +191,6 @@ def _write_json(path, obj):
 
 
 def cmd_run(a) -> int:
-    import json
-    from pathlib import Path
 
     from piezo_env import references
     from piezo_env.control.gains import GainError, Gains
