@@ -97,7 +97,7 @@ SPECS: list[ParamSpec] = [
     ParamSpec("mechanics.travel_um", 16.0, "µm", "ch. 2.1: x/y travel 16 µm", "positive", "displacement limit per path (|y| beyond it counts as a limit hit)"),
     ParamSpec("mechanics.g10_ratio", 1.23, "", "G10 is missing (eq. 5.23 repeats G01): G10 = g10_ratio·G01, ratio calibrated (docs/CALIBRATION.md)", "positive", "gain of G10 relative to G01 (same dynamics)"),
     # --- sensing (ch. 2.2-2.3) ---
-    ParamSpec("sensing.daq_bits", 16, "bit", "ch. 2.3: NI PCI-6229, 16-bit", "int_pos", "DAQ resolution (AO and AI)", 32, "converters have at most 32 bits"),
+    ParamSpec("sensing.daq_bits", 16, "bit", "ch. 2.3: NI PCI-6229, 16-bit", "int_pos", "DAQ resolution (AO and AI)", 53, "a float64 resolves 53 bits: more cannot be simulated (52 turns the quantiser into rounding, for linear checks)"),
     ParamSpec("sensing.daq_range_v", 10.0, "V", "ch. 2.3: ±10 V (305 µV LSB)", "positive", "DAQ full scale, symmetric"),
     ParamSpec("sensing.ai_noise_v", 3e-4, "V", "assumption: ~1 LSB rms input noise of the PCI-6229 at ±10 V", "nonnegative", "white noise on V_e readings (std)"),
     ParamSpec("sensing.laser_resolution_nm", 0.3, "nm", "Table 2-2: 10705A / N1231A", "positive", "interferometer quantum"),
@@ -108,7 +108,7 @@ SPECS: list[ParamSpec] = [
     ParamSpec("effects.slew_v_per_ms", 0.0, "V/ms", "diagnosis", "nonnegative", "amplifier slew limit found, 0 = off (kernel: amplifier.slew_v_per_ms)"),
     ParamSpec("effects.v_max_v", 0.0, "V", "diagnosis", "nonnegative", "amplifier output saturation found, 0 = off (kernel: amplifier.v_max)"),
     ParamSpec("effects.relax_tau_ms", 0.0, "ms", "diagnosis", "nonnegative", "rate-dependence time constant found, 0 = as hysteresis.relax_tau_ms (kernel: that key)"),
-    ParamSpec("effects.daq_bits", 0, "bit", "diagnosis", "int_nonneg", "DAQ output resolution found, 0 = as sensing.daq_bits (kernel: that key)", 32, "converters have at most 32 bits"),
+    ParamSpec("effects.daq_bits", 0, "bit", "diagnosis", "int_nonneg", "DAQ output resolution found, 0 = as sensing.daq_bits (kernel: that key)", 53, "a float64 resolves 53 bits"),
     ParamSpec("effects.creep_per_decade", 0.0, "", "diagnosis", "finite", "creep: equal weight of the three creep elements (≈ fraction of the displacement per decade of time between 50 ms and 5 s); shorthand for the creep_w_* keys (set one or the other) (kernel: plant/effects.py)"),
     ParamSpec("effects.creep_w_50ms", 0.0, "", "diagnosis", "finite", "creep: weight of the Kelvin-Voigt element τ = 50 ms, creep = Σ w_j (lag_j(y) − y) (kernel: plant/effects.py)"),
     ParamSpec("effects.creep_w_500ms", 0.0, "", "diagnosis", "finite", "creep: weight of the element τ = 500 ms"),
