@@ -347,7 +347,10 @@ def cmd_bench(a) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).")
+    ap.add_argument("--version", action="version", version=f"piezo-lab {__version__}")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("simulate", help="run one closed-loop (or open-loop) episode of the twin",
@@ -449,6 +452,14 @@ def main(argv=None) -> int:
         return a.func(a)
     except (PiezoLabError, FileExistsError) as err:  # every error the lab raises on purpose (errors.py)
         print(f"piezo-lab {a.cmd}: error: {err}", file=sys.stderr)
+        return 2
+    except ImportError as err:  # a module of an optional extra (tune, rl, io, ...) is not installed
+        from .extras import missing_extra_message
+
+        msg = missing_extra_message(err)
+        if msg is None:
+            raise
+        print(f"piezo-lab {a.cmd}: error: {msg}", file=sys.stderr)
         return 2
 
 
