@@ -27,9 +27,15 @@ recommends):
   calls as its constraint), and ``small_gain_vs_episode``: that time ÷ one episode through the
   kernel (so the check's share of a trial can be read off).
 
-Targets: ``closed_loop_ticks_per_s ≥ 2e7`` and ``speedup ≥ 200``. ``quick=True`` runs
+* ``csv_read_s`` / ``csv_pandas_s`` / ``csv_read_vs_pandas`` — :func:`piezo_env.recording.read_recording`
+  of a 60 s two-axis CSV recording (300,000 rows of t, u0, y0, u1, y1, ve0, ve1, r as the
+  writer writes them) against ``pandas.read_csv(path, comment="#")`` of the same file, both in
+  this process (the reader's strict checks included; the ratio is the figure, the seconds
+  depend on the machine).
+
+Targets: ``closed_loop_ticks_per_s ≥ 2e7``, ``speedup ≥ 200`` and ``csv_read_vs_pandas ≤ 2``. ``quick=True`` runs
 shorter episodes (a smoke test; numbers less precise): 1 s episodes, 500 reference ticks,
-10^5 Preisach samples, 8 stages in the batch, best of 2 unless ``repeat`` is given; the keys stay the same and
+10^5 Preisach samples, 8 stages in the batch, a 6 s CSV, best of 2 unless ``repeat`` is given; the keys stay the same and
 ``setup`` records the sizes used.
 """
 
@@ -47,6 +53,8 @@ from pathlib import Path
 import numpy as np
 
 TARGETS = {"closed_loop_ticks_per_s": 2e7, "speedup": 200.0}
+#: upper bounds (the others are lower bounds)
+MAX_TARGETS = {"csv_read_vs_pandas": 2.0}
 
 
 def _best_of(fn, repeat: int = 3, budget_s: float = 1.0, max_runs: int = 2000) -> float:
@@ -114,6 +122,38 @@ def _random_walk(n: int, u_lo: float, u_hi: float, seed: int = 0) -> np.ndarray:
     w = 0.5 * span + np.cumsum(rng.normal(0.0, 0.05, n))
     w = np.mod(w, 2 * span)
     return u_lo + np.where(w > span, 2 * span - w, w)
+
+
+def _csv_bench(duration_s: float, repeat: int) -> tuple[float, float, int]:
+    """(read_recording [s], pandas.read_csv [s], rows) on a two-axis CSV of ``duration_s``."""
+    import tempfile
+
+    import pandas as pd
+
+    from .recording import Recording, read_recording, write_recording
+
+    n = int(round(duration_s * 5000))
+    rng = np.random.default_rng(0)
+    k = np.arange(n)
+    data = {"t": k / 5000.0, "u0": 3 * np.sin(k / 50), "y0": 12 * np.sin(k / 50) + rng.normal(0, 1e-3, n),
+            "u1": 2.5 * np.cos(k / 40), "y1": 11 * np.cos(k / 40) + rng.normal(0, 1e-3, n),
+            "ve0": rng.normal(0, 0.5, n), "ve1": rng.normal(0, 0.5, n), "r": 10 * np.sin(k / 50)}
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "bench.csv"
+        write_recording(Recording(data, {"axes": "2", "source": "piezo-lab bench"}), path)
+
+        def ours():
+            t = time.perf_counter()
+            read_recording(path)
+            return time.perf_counter() - t
+
+        def theirs():
+            t = time.perf_counter()
+            pd.read_csv(path, comment="#")
+            return time.perf_counter() - t
+
+        ours(), theirs()  # warm the page cache and both code paths
+        return _best_of(ours, repeat, budget_s=0.0), _best_of(theirs, repeat, budget_s=0.0), n
 
 
 def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, repeat: int | None = None) -> dict:
@@ -214,6 +254,9 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, r
 
     small_gain_s = _best_of(small_gain_once, repeat)
 
+    # ---- reading a recording: ours against pandas.read_csv on the same file ----
+    csv_s, pandas_s, csv_rows = _csv_bench(6.0 if quick else 60.0, min(repeat, 5))
+
     # ---- memory of one recorded episode ----
     tracemalloc.start()
     tracemalloc.reset_peak()
@@ -234,12 +277,16 @@ def run_bench(json_path: str | os.PathLike | None = None, quick: bool = False, r
         "realtime_factor": closed / fs_hz,
         "small_gain_ms": small_gain_s * 1e3,
         "small_gain_vs_episode": small_gain_s / (nt / closed),
-        "targets": dict(TARGETS),
+        "csv_read_s": csv_s,
+        "csv_pandas_s": pandas_s,
+        "csv_read_vs_pandas": csv_s / pandas_s,
+        "targets": {**TARGETS, **MAX_TARGETS},
         "pass": {"closed_loop_ticks_per_s": bool(closed >= TARGETS["closed_loop_ticks_per_s"]),
-                 "speedup": bool(speedup >= TARGETS["speedup"])},
+                 "speedup": bool(speedup >= TARGETS["speedup"]),
+                 "csv_read_vs_pandas": bool(csv_s / pandas_s <= MAX_TARGETS["csv_read_vs_pandas"])},
         "setup": {
             "quick": quick, "episode_s": episode_s, "episode_ticks": nt, "reference_ticks": n_ref,
-            "preisach_samples": n_preisach, "batch_stages": n_batch, "best_of": repeat, "warmup_s": warmup_s,
+            "preisach_samples": n_preisach, "batch_stages": n_batch, "csv_rows": csv_rows, "best_of": repeat, "warmup_s": warmup_s,
             "reference": ref.name, "gains": gains.as_dict(), "python": sys.version.split()[0],
             "numpy": np.__version__, "numba": numba.__version__, "machine": platform.machine(),
             "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
@@ -271,6 +318,9 @@ def _print_table(out: dict, n_batch: int, quick: bool) -> None:
         ("real-time factor", f"{out['realtime_factor']:.0f} x", "vs the 5 kHz loop"),
         ("robust-stability check", f"{out['small_gain_ms']:.2f} ms/call",
          f"small_gain(with_margins=False), = {out['small_gain_vs_episode']:.2f} x one {s['episode_s']:g} s episode"),
+        (f"read_recording, {s['csv_rows']} CSV rows", f"{out['csv_read_s']:.3f} s",
+         f"= {out['csv_read_vs_pandas']:.2f} x pandas.read_csv ({out['csv_pandas_s']:.3f} s); target <= "
+         f"{MAX_TARGETS['csv_read_vs_pandas']:g}: {'PASS' if out['pass']['csv_read_vs_pandas'] else 'FAIL'}"),
     ]
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)

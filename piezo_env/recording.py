@@ -25,7 +25,10 @@ and MATLAB ``.mat``, optionally through a column mapping with scale factors
 (``"t=time,u0=voltage*0.1,y0=disp"``). Every defect (missing column, NaN, non-numeric cell,
 non-uniform or non-increasing ``t``, half of a second axis, an unknown format version) raises
 :class:`RecordingError` naming the column and the row (the 1-based line number in a text file);
-implausible magnitudes only warn (:class:`RecordingWarning`).
+implausible magnitudes only warn (:class:`RecordingWarning`). A plainly numeric text table is
+parsed by pandas' C reader (a 60 s two-axis CSV in ~1.5× the time of ``pandas.read_csv``,
+``piezo-lab bench``); any other is read cell by cell, which names the first bad line and cell:
+both give the same numbers and the same errors.
 
 Writing (:func:`write_recording`, :class:`RecordingWriter`) never replaces an existing file unless
 ``overwrite=True``. All containers are written to ``<path>.part`` and renamed to ``<path>``
@@ -351,43 +354,20 @@ def _is_number(s: str) -> bool:
     return True
 
 
-def _load_text(path: Path, *, header: bool | None, sep: str | None, partial: bool) -> _Raw:
-    blob = path.read_bytes()
-    try:
-        text = blob.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        text = blob.decode("latin-1")
-    lines = text.split("\n")
-    if lines and lines[-1] == "":
-        lines.pop()  # the file ends with a newline
-    elif partial and lines:
-        dropped = lines.pop()
-        warnings.warn(f"{path}: dropped the unterminated last line {len(lines) + 1} "
-                      f"({dropped[:40]!r}…), cut off when the writer was interrupted", RecordingWarning, stacklevel=3)
-    lines = [ln[:-1] if ln.endswith("\r") else ln for ln in lines]
+def _text_lines(text: str):
+    """(0-based line index, line without its ``\\n``/``\\r\\n``, offset of the line, offset of the
+    next) for each line of ``text``, lazily (as ``text.split("\\n")`` without a final empty piece)."""
+    pos, k, n = 0, 0, len(text)
+    while pos < n:
+        end = text.find("\n", pos)
+        if end < 0:
+            end = n
+        ln = text[pos:end]
+        yield k, (ln[:-1] if ln.endswith("\r") else ln), pos, end + 1
+        pos, k = end + 1, k + 1
 
-    meta: dict[str, str] = {}
-    i = 0
-    while i < len(lines):
-        s = lines[i].strip()
-        if not s:
-            i += 1
-            continue
-        if s.startswith("#"):
-            body = s[1:].strip()
-            if ":" in body:
-                k, v = body.split(":", 1)
-                if k.strip():
-                    meta[k.strip()] = v.strip()
-            i += 1
-            continue
-        break
-    if i >= len(lines):
-        raise RecordingError(f"{path}: no header row and no data (only {len(lines)} metadata/blank lines)")
 
-    first = lines[i]
-    if sep is None:
-        sep = "," if "," in first else (";" if ";" in first else "whitespace")
+def _splitter(sep: str):
     if sep in ("whitespace", " "):
         def split_all(ls):
             return [ln.split() for ln in ls]
@@ -397,8 +377,44 @@ def _load_text(path: Path, *, header: bool | None, sep: str | None, partial: boo
     else:
         def split_all(ls):
             return [ln.split(sep) for ln in ls]
+    return split_all
 
-    first_fields = split_all([first])[0]
+
+@dataclass
+class _Head:
+    meta: dict
+    names: list
+    header_line: int | None  # 1-based line of the header, None without one
+    start: int               # 0-based index of the first body line
+    body_at: int             # offset of the first body line in the text
+    sep: str
+
+
+def _text_head(path: Path, text: str, *, header: bool | None, sep: str | None) -> _Head:
+    """The metadata lines, the separator and the header (or the column names of a header-less
+    file) at the top of a text table; reads only as far as the header."""
+    meta: dict[str, str] = {}
+    count = 0
+    for i, line, at, nxt in _text_lines(text):
+        count = i + 1
+        s = line.strip()
+        if not s:
+            continue
+        if s.startswith("#"):
+            body = s[1:].strip()
+            if ":" in body:
+                k, v = body.split(":", 1)
+                if k.strip():
+                    meta[k.strip()] = v.strip()
+            continue
+        break
+    else:
+        raise RecordingError(f"{path}: no header row and no data (only {count} metadata/blank lines)")
+
+    first = line
+    if sep is None:
+        sep = "," if "," in first else (";" if ";" in first else "whitespace")
+    first_fields = _splitter(sep)([first])[0]
     nonempty = [f for f in first_fields if f.strip()]
     looks_numeric = bool(nonempty) and all(_is_number(f) for f in nonempty)
     if header is None:
@@ -406,7 +422,6 @@ def _load_text(path: Path, *, header: bool | None, sep: str | None, partial: boo
     elif header and looks_numeric:
         raise RecordingError(f"{path}: line {i + 1} ({first[:60]!r}) looks like data, not a header row; pass "
                              "header=False for a header-less file (its columns are then named col0, col1, …)")
-
     if header:
         names = []
         for j, f in enumerate(first_fields):
@@ -415,20 +430,48 @@ def _load_text(path: Path, *, header: bool | None, sep: str | None, partial: boo
         dup = sorted({nm for nm in names if names.count(nm) > 1})
         if dup:
             raise RecordingError(f"{path}: line {i + 1}: the header names column(s) {', '.join(map(repr, dup))} twice")
-        header_line = i + 1
-        start = i + 1
-    else:
-        names = [f"col{j}" for j in range(len(first_fields))]
-        header_line = None
-        start = i
+        return _Head(meta, names, i + 1, i + 1, nxt, sep)
+    return _Head(meta, [f"col{j}" for j in range(len(first_fields))], None, i, at, sep)
 
+
+def _decode(blob: bytes) -> str:
+    try:
+        return blob.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        return blob.decode("latin-1")
+
+
+def _load_text(path: Path, *, header: bool | None, sep: str | None, partial: bool) -> _Raw:
+    blob = path.read_bytes()
+    if partial and blob and not blob.endswith(b"\n"):
+        cut = blob.rfind(b"\n") + 1
+        dropped = _decode(blob[cut:])
+        blob = blob[:cut]
+        lineno = blob.count(b"\n") + 1
+        warnings.warn(f"{path}: dropped the unterminated last line {lineno} "
+                      f"({dropped[:40]!r}…), cut off when the writer was interrupted", RecordingWarning, stacklevel=3)
+    raw = _load_text_fast(path, blob, header=header, sep=sep)
+    return raw if raw is not None else _load_text_exact(path, _decode(blob), header=header, sep=sep)
+
+
+def _load_text_exact(path: Path, text: str, *, header: bool | None, sep: str | None) -> _Raw:
+    """Every cell kept as a string (through ``float()`` later), so that each defect is named by its
+    line and cell."""
+    h = _text_head(path, text, header=header, sep=sep)
+    names, header_line = h.names, h.header_line
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()  # the file ends with a newline
     linenos = []
     body = []
-    for k in range(start, len(lines)):
-        if lines[k].strip():
+    for k in range(h.start, len(lines)):
+        ln = lines[k]
+        if ln.endswith("\r"):
+            ln = ln[:-1]
+        if ln.strip():
             linenos.append(k + 1)
-            body.append(lines[k])
-    rows = split_all(body)
+            body.append(ln)
+    rows = _splitter(h.sep)(body)
     ncol = len(names)
     for r, ln in zip(rows, linenos):
         if len(r) != ncol:
@@ -438,7 +481,75 @@ def _load_text(path: Path, *, header: bool | None, sep: str | None, partial: boo
     cols = list(zip(*rows)) if rows else [() for _ in names]
     columns = {nm: list(c) for nm, c in zip(names, cols)}
     aliases = {f"col{j}": nm for j, nm in enumerate(names) if f"col{j}" not in columns}
-    return _Raw(columns, meta, lambda r: f"line {linenos[r]}", aliases, n=len(rows))
+    return _Raw(columns, h.meta, lambda r: f"line {linenos[r]}", aliases, n=len(rows))
+
+
+def _load_text_fast(path: Path, blob: bytes, *, header: bool | None, sep: str | None) -> _Raw | None:
+    """A plainly numeric text table parsed by pandas' C reader, or None: then
+    :func:`_load_text_exact` reads it and names the bad line and cell.
+
+    Taken only when nothing can differ from the exact path: UTF-8 (or ASCII) text, a
+    one-character separator (or runs of whitespace), no blank line in the body (it would read
+    as empty cells), no bare carriage return, one row per line (no quoted newlines), exactly as
+    many fields in every row as the header has, and every cell a number (an empty cell, NaN,
+    text or a boolean sends the whole file down the exact path). Each number is the float64
+    ``float()`` gives (pandas' round-trip conversion); an integer column's ``-0`` reads as 0.
+    """
+    try:
+        import pandas as pd
+    except ImportError:  # a core dependency, but the exact path needs nothing beyond NumPy
+        return None
+    # the lines up to the header (or the first data line), decoded alone
+    pos = 3 if blob.startswith(b"\xef\xbb\xbf") else 0
+    while True:
+        end = blob.find(b"\n", pos)
+        if end < 0:
+            return None
+        s = blob[pos:end].strip()
+        pos = end + 1
+        if s and not s.startswith(b"#"):
+            break
+    try:
+        head_text = blob[:pos].decode("utf-8-sig")
+        h = _text_head(path, head_text, header=header, sep=sep)
+    except (UnicodeDecodeError, RecordingError):
+        return None  # the exact path decodes the whole file and raises its own error
+    at = len(head_text[:h.body_at].encode("utf-8")) + (3 if blob.startswith(b"\xef\xbb\xbf") else 0)
+    whitespace = h.sep in ("whitespace", " ")
+    ncol = len(h.names)
+    if (not whitespace and len(h.sep) != 1) or ncol < 1:
+        return None
+    body = blob[at:]
+    if not body or body.isspace():
+        return None
+    if b"\r" in body and body.count(b"\r") != body.count(b"\r\n"):
+        return None  # a bare CR: pandas would end a line there, the exact path does not
+    # a blank line stays a row of empty cells (skip_blank_lines=False), which sends the file to the
+    # exact path; only a quoted newline could make pandas' rows differ from the lines
+    rows = (body.count(b"\n") + (0 if body.endswith(b"\n") else 1)) if b'"' in body else None
+    kw = {} if int(pd.__version__.split(".")[0]) >= 3 else {"float_precision": "round_trip"}  # 3.x: exact by default
+    try:
+        df = pd.read_csv(io.BytesIO(body), sep=r"\s+" if whitespace else h.sep, header=None, engine="c",
+                         encoding="utf-8", na_filter=False, skip_blank_lines=False, index_col=False,
+                         quoting=csv.QUOTE_NONE if whitespace else csv.QUOTE_MINIMAL, low_memory=False, **kw)
+    except Exception:  # any tokenising or decoding problem: the exact path says which line
+        return None
+    if df.shape[1] != ncol or (rows is not None and df.shape[0] != rows):
+        return None
+    cols = []
+    for c in df.columns:
+        col = df[c]
+        if col.dtype.kind not in "fiu":
+            return None
+        a = col.to_numpy(dtype=np.float64)
+        if np.isnan(a).any():
+            return None
+        cols.append(a)
+    names = h.names
+    aliases = {f"col{j}": nm for j, nm in enumerate(names) if f"col{j}" not in names}
+    start = h.start
+    # no blank lines: data row r is on line start + 1 + r
+    return _Raw(dict(zip(names, cols)), h.meta, lambda r: f"line {start + 1 + r}", aliases, n=len(df))
 
 
 def _str_of(v) -> str:

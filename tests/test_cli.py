@@ -1,6 +1,7 @@
 """The console entry point: subcommands, recordings, JSON, and clean errors."""
 
 import json
+import sys
 import math
 
 import numpy as np
@@ -86,9 +87,59 @@ def test_bench_quick_reports_every_figure(tmp_path, capsys):
     out = json.loads((tmp_path / "b.json").read_text())
     for key in ("closed_loop_ticks_per_s", "simulator_run_ticks_per_s", "reference_ticks_per_s", "speedup",
                 "preisach_samples_per_s", "batch64_ticks_per_s", "peak_memory_mb_10s_episode", "small_gain_ms",
-                "small_gain_vs_episode"):
+                "small_gain_vs_episode", "csv_read_s", "csv_pandas_s", "csv_read_vs_pandas"):
         assert math.isfinite(out[key]) and out[key] > 0, key
     assert out["speedup"] == pytest.approx(out["closed_loop_ticks_per_s"] / out["reference_ticks_per_s"])
+    assert out["csv_read_vs_pandas"] == pytest.approx(out["csv_read_s"] / out["csv_pandas_s"])
+    assert out["setup"]["csv_rows"] == 30000
     for key, target in out["targets"].items():
-        assert out["pass"][key] == (out[key] >= target)
-    assert "robust-stability check" in capsys.readouterr().out
+        assert out["pass"][key] == (out[key] <= target if key == "csv_read_vs_pandas" else out[key] >= target), key
+    text = capsys.readouterr().out
+    assert "robust-stability check" in text and "x pandas.read_csv" in text
+
+
+def test_version(capsys):
+    import piezo_env
+
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0
+    assert capsys.readouterr().out.strip() == f"piezo-lab {piezo_env.__version__}"
+
+
+def test_missing_extra_is_one_line_naming_the_extra(tmp_path, monkeypatch, capsys):
+    """A command whose extra is not installed: exit 2 and one line naming the extra, no traceback
+    (.ci/minimal-install.sh checks the same on a real core-only install)."""
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_optuna(name, *args, **kw):
+        if name == "optuna" or name.startswith("optuna."):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return real_import(name, *args, **kw)
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(builtins, "__import__", no_optuna)
+    for mod in [m for m in sys.modules if m == "optuna" or m.startswith("optuna.")]:
+        monkeypatch.delitem(sys.modules, mod)
+    assert main(["tune", "--frequencies", "30", "--trials", "2", "--out", "t.json", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    errors = [ln for ln in err.splitlines() if "error" in ln]
+    assert len(errors) == 1 and "Traceback" not in err and not (tmp_path / "t.json").exists()
+    assert errors[0].startswith("piezo-lab tune: error:") and "pip install 'piezo-lab[tune]'" in errors[0]
+    assert "optuna" in errors[0]
+
+
+def test_missing_extra_message_follows_a_reraised_import_error():
+    from piezo_env.extras import missing_extra_message
+
+    try:
+        try:
+            import torch_not_there  # noqa: F401
+        except ModuleNotFoundError as e:
+            e.name = "torch"
+            raise ImportError("reading this needs torch") from None
+    except ImportError as err:
+        assert "pip install 'piezo-lab[rl]'" in missing_extra_message(err)
+    assert missing_extra_message(ModuleNotFoundError("x", name="no_such_module")) is None

@@ -366,3 +366,70 @@ def test_mat_matrix_and_v73_files_from_other_labs(tmp_path):
         f.write(b"MATLAB 7.3 MAT-file, Platform: GLNXA64, HDF5 schema 1.00 .".ljust(116) + b"\0" * 8 + b"\0\x02IM")
     rec = read_recording(q, "t=t,u0=u0*0.1,y0=y0")
     assert rec.n == 100 and rec.meta == {"rig": "B2"}
+
+
+# ---------------------------------------------------------------------------- the fast CSV parse
+
+def _exact(monkeypatch, path, **kw):
+    """read_recording through the exact (cell by cell) text path only."""
+    import piezo_env.recording as R
+
+    with monkeypatch.context() as m:
+        m.setattr(R, "_load_text_fast", lambda *a, **k: None)
+        return read_recording(path, **kw)
+
+
+def _fast_calls(monkeypatch):
+    """Count the text reads that the fast (pandas) path answered."""
+    import piezo_env.recording as R
+
+    calls, real = [], R._load_text_fast
+
+    def spy(*a, **k):
+        out = real(*a, **k)
+        calls.append(out is not None)
+        return out
+
+    monkeypatch.setattr(R, "_load_text_fast", spy)
+    return calls
+
+
+@pytest.mark.parametrize("name, text, kw, fast", [
+    ("format.csv", None, {}, True),
+    ("crlf_bom.csv", "\ufeff# sample_rate_hz: 1000\r\nt,u0,y0\r\n0,1,2\r\n0.001,-0,3e-3\r\n0.002,5e0,.5\r\n", {}, True),
+    ("semicolon.csv", "t;u0;y0\n0;1.5;2\n0.001;\"2.5\";3\n", {"sample_rate_hz": 1000}, True),
+    ("spaces.dat", "  0   0.1 1\n0.001\t0.2  2 \n", {"header": False, "mapping": "t=col0,u0=col1,y0=col2"}, True),
+    ("text_column.csv", "t,u0,y0,label\n0,1,2,a\n0.001,1,2,b\n", {"sample_rate_hz": 1000}, False),
+    ("blank_line.csv", "t,u0,y0\n0,1,2\n\n0.001,1,2\n", {"sample_rate_hz": 1000}, False),
+    ("nan_extra.csv", "t,u0,y0,x\n0,1,2,nan\n0.001,1,2,1\n", {"sample_rate_hz": 1000}, False),
+    ("no_newline.csv", "t,u0,y0\n0,1,2\n0.001,1,2", {"sample_rate_hz": 1000}, True),
+])
+def test_fast_and_exact_text_paths_read_the_same(tmp_path, monkeypatch, name, text, kw, fast):
+    p = tmp_path / name
+    if text is None:
+        write_recording(_two_axis(), p, float_format="%.17g")
+    else:
+        p.write_bytes(text.encode("utf-8"))
+    want = _exact(monkeypatch, p, **kw)
+    calls = _fast_calls(monkeypatch)
+    got = read_recording(p, **kw)
+    assert calls == [fast]
+    assert got.meta == want.meta and list(got.data) == list(want.data)
+    for k in want.data:
+        assert np.array_equal(got[k], want[k], equal_nan=True) and got[k].dtype == np.float64, k
+    if text is None:  # %.17g: the fast path's numbers are float()'s, bit for bit
+        assert all(np.array_equal(got[k], _two_axis()[k]) for k in _two_axis().data)
+
+
+@pytest.mark.parametrize("replace, pattern", [
+    ({5: ""}, r"'t' is not uniformly sampled at line 6: step 0.002 s from line 4"),   # a blank line counts
+    ({8: "0.004,0.5,1.4,9"}, r"line 8 has 4 fields, the header \(line 3\) has 3"),
+    ({8: "0.004,0.5,inf"}, r"column 'y0', line 8: infinite value"),
+    ({4: "0,True,1.0"}, r"column 'u0', line 4: non-numeric cell 'True'"),
+])
+def test_fast_path_errors_name_the_same_line(tmp_path, monkeypatch, replace, pattern):
+    p = _bad(tmp_path, replace)
+    with pytest.raises(RecordingError, match=pattern):
+        _exact(monkeypatch, p)
+    with pytest.raises(RecordingError, match=pattern):
+        read_recording(p)
