@@ -309,3 +309,54 @@ def test_env_runs_unchanged_on_the_emulator_backend():
         hw_env.close()
         hw_env.close()          # safe twice
         sim_env.close()
+
+
+def _small_gain_margin(gains: dict) -> float:
+    from piezo_env.control.gains import Gains
+    from piezo_env.stability import small_gain
+
+    return small_gain(Gains.from_dict(gains), with_margins=False)["max_relative_uncertainty"]
+
+
+def test_info_robust_margin_is_the_small_gain_margin_of_the_gains_in_force():
+    env = PiezoStageEnv(action_gains=("sync_kp", "sync_ki", "kp", "ki"), gain_ranges={"kp": (0.2, 6.0)})
+    _, info = env.reset(seed=0, options={"reference": "sine30", "duration_s": 0.2})
+    m0 = info["robust_margin"]
+    assert m0 == pytest.approx(_small_gain_margin(info["gains"]), rel=1e-12) and m0 > 0
+    _, _, _, _, info = env.step(np.array([0.9, 0.9, -0.5, -0.5], np.float32))
+    m1 = info["robust_margin"]
+    assert m1 == pytest.approx(_small_gain_margin(info["gains"]), rel=1e-12)
+    assert m1 != pytest.approx(m0, rel=1e-3)  # the step's gains, not the starting ones
+    # a nominally unstable loop (Kp = 6 V/µm) has no margin
+    _, _, _, _, info = env.step(np.array([0.0, 0.0, 1.0, 1.0], np.float32))
+    assert info["gains"]["kp"] == pytest.approx(6.0) and info["robust_margin"] == 0.0
+    assert "robust_margin" not in PiezoStageEnv(robust_margin=False).reset(seed=0)[1]
+
+
+def test_vector_info_has_masks_and_reset_gives_the_step_keys():
+    n = 3
+    venv = gym.make_vec("piezo_env/PiezoStage-v0", num_envs=n, vectorization_mode="vector_entry_point",
+                        max_episode_steps=2)
+    single = gym.make("piezo_env/PiezoStage-v0")
+    _, rinfo = venv.reset(seed=4)
+    _, sinfo = single.reset(seed=4 + 1)
+    assert rinfo["robust_margin"][1] == pytest.approx(sinfo["robust_margin"], rel=1e-12)
+    assert rinfo["frequency_hz"][1] == sinfo["frequency_hz"] and rinfo["reference"][1] == sinfo["reference"]
+    assert np.isnan(rinfo["error_std_nm_a"]).all() and (rinfo["termination"] == "").all()
+    a = np.linspace(-0.8, 0.8, 5 * n).reshape(n, 5).astype(np.float32)
+    _, _, _, _, info = venv.step(a)
+    _, _, _, _, s_info = single.step(a[1])
+    assert set(info) == set(rinfo)                     # no episode ended yet: the same keys
+    for k in (k for k in info if not k.startswith("_")):
+        assert info[f"_{k}"].dtype == bool and info[f"_{k}"].shape == (n,) and info[f"_{k}"].all(), k
+        assert len(info[k]) == n, k
+    assert info["robust_margin"][1] == pytest.approx(s_info["robust_margin"], rel=1e-12)
+    assert info["tick"][1] == s_info["tick"] == 100 and info["noise_seed"][1] == s_info["noise_seed"]
+    assert info["robust_margin"][0] != pytest.approx(info["robust_margin"][2], rel=1e-3)  # per stage
+    _, _, te, tr, info = venv.step(a)                  # the 2-step limit: every stage ends
+    assert (tr & ~te).all()
+    fin = info["final_info"]
+    assert info["_final_info"].all() and all(fin[f"_{k}"].all() for k in fin if not k.startswith("_"))
+    assert (info["tick"] == 0).all() and (fin["tick"] == 200).all()   # reset entries vs the ended episode's
+    venv.close()
+    single.close()

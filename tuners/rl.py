@@ -341,7 +341,19 @@ def make_env(env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None):
 
     import piezo_env  # noqa: F401  (registers the ids)
 
-    return gym.make(env_id, **(env_kwargs or {}))
+    return gym.make(env_id, **_training_kwargs(env_id, env_kwargs))
+
+
+def _training_kwargs(env_id: str, env_kwargs: dict | None) -> dict:
+    """``env_kwargs`` for a learner's env: the lab's envs without ``info["robust_margin"]`` unless
+    asked for (the exact margin costs ~4 ms for each new gain set, i.e. every step of a learner;
+    the margin penalty uses :class:`FastMargin` instead)."""
+    from piezo_env.envs import VARIANTS
+
+    kw = dict(env_kwargs or {})
+    if env_id in VARIANTS:
+        kw.setdefault("robust_margin", False)
+    return kw
 
 
 class _EnvFactory:
@@ -364,7 +376,8 @@ def native_vec_env(env_id: str = DEFAULT_ENV, n_envs: int = 1, seed: int = 0, en
 
     import piezo_env  # noqa: F401
 
-    venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point", **(env_kwargs or {}))
+    venv = gym.make_vec(env_id, num_envs=n_envs, vectorization_mode="vector_entry_point",
+                        **_training_kwargs(env_id, env_kwargs))
 
     class NativeVecEnv(VecEnv):
         def __init__(self):

@@ -8,6 +8,7 @@ the simulation of one decision period is the env's :meth:`_advance`.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -16,7 +17,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 
-from ..control.gains import Gains
+from ..control.gains import BETA_F, KI, KP, SYNC_KI, SYNC_KP, SYNC_MODE, SYNC_MODES, Gains
 from .. import layout as L
 from ..metrics import new_accumulators, summarize
 from ..params import TwinParams
@@ -38,6 +39,46 @@ def _check_backend(backend, vector: bool = False) -> None:
                                   "use gymnasium.make_vec(..., vectorization_mode='sync') over single envs for hardware")
     if backend not in BACKENDS:
         raise ValueError(f"backend = {backend!r}: must be one of {BACKENDS}")
+
+
+class _RobustMargins:
+    """``info["robust_margin"]``: the robust margin 1/‖T_I‖∞ of the gains in force, as
+    :func:`piezo_env.stability.small_gain` computes it (``max_relative_uncertainty``, with
+    ``with_margins=False``: the constraint of the Bayesian optimisation, ``piezo-lab stability``'s
+    "largest certified hysteresis residue"); 0 for a nominally unstable loop, NaN for
+    ``sync_mode="master_slave"`` (outside the linear analysis). The margin depends on Kp, Ki,
+    β_f, Dp, Di and the sync mode only (K_A and β1 do not enter the linear loop), so each
+    distinct set is computed once (~4 ms) and kept (up to ``maxsize`` sets per env).
+    """
+
+    _MODE_NAMES = {v: k for k, v in SYNC_MODES.items()}
+
+    def __init__(self, sim: Simulator, maxsize: int = 4096):
+        self.params = sim.params
+        self.maxsize = maxsize
+        self._cache: dict[tuple, float] = {}
+
+    def __call__(self, gainvecs: np.ndarray) -> np.ndarray:
+        """Margins float64[n] of gain vectors float64[n, NG]."""
+        from ..stability import small_gain
+
+        out = np.empty(len(gainvecs))
+        for s, vec in enumerate(gainvecs):
+            key = (float(vec[KP]), float(vec[KI]), float(vec[BETA_F]), float(vec[SYNC_KP]), float(vec[SYNC_KI]),
+                   int(vec[SYNC_MODE]))
+            m = self._cache.get(key)
+            if m is None:
+                mode = self._MODE_NAMES.get(key[5], "")
+                if mode not in ("off", "stage2", "both"):
+                    m = math.nan
+                else:
+                    g = Gains(kp=key[0], ki=key[1], beta_f=key[2], sync_kp=key[3], sync_ki=key[4], sync_mode=mode)
+                    m = float(small_gain(g, self.params, with_margins=False)["max_relative_uncertainty"])
+                if len(self._cache) >= self.maxsize:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[key] = m
+            out[s] = m
+        return out
 
 
 class _Stages:
@@ -221,7 +262,7 @@ class PiezoStageEnv(gym.Env):
     gymnasium.make("piezo_env/PiezoStage-v0", render_mode=None, params=None, decision_period=100,
                    action_gains=("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki"), gain_ranges=None,
                    base_gains=None, reference_dist=None, reward_weights=None, safety_penalty=10.0,
-                   sat_limit=0.5, sat_tau_s=0.05, backend="sim")
+                   sat_limit=0.5, sat_tau_s=0.05, backend="sim", robust_margin=True)
     ```
 
     * `params`: `TwinParams` (or a path to a TOML/JSON file) of the twin; default the calibrated twin.
@@ -236,10 +277,18 @@ class PiezoStageEnv(gym.Env):
       real-time episode takes its real duration. The vector env supports `"sim"` only.
     * `backend_options`: keyword options of that backend (`piezo_env.hardware.make_backend`),
       e.g. `{"mode": "wait"}` for a deterministic emulator, NI channel names.
+    * `robust_margin`: put the robust margin of the gains in force into `info` (default True;
+      ~4 ms for each new set of Kp, Ki, β_f, Dp, Di, so an agent that moves Dp/Di every step
+      pays that per step: False leaves the key out).
 
     `info` (a fresh dict every step): `metrics` (the `piezo_env.metrics.summarize` dict of the
     period; statistics are `None` instead of NaN for a period without scored ticks), `episode_metrics` (of the episode so far, at its end), `gains` (dict), `action_clipped`,
-    `tick`, `reference`, `frequency_hz`, `amplitude_um`, `noise_seed`, `termination`.
+    `tick`, `reference`, `frequency_hz`, `amplitude_um`, `noise_seed`, `termination`, and
+    `robust_margin`: 1/‖T_I‖∞ of the gains in force (after `reset`: the starting gains; after a
+    step: the gains of that period), the small-gain margin of `piezo_env.stability.small_gain`
+    (`max_relative_uncertainty`; > 0 certifies robust stability against that relative
+    hysteresis residue, 0 for a nominally unstable loop), the quantity the tuners constrain
+    (`--min-margin`), exposed as safe-RL envs expose their constraints.
 
     ## Version History
 
@@ -252,7 +301,8 @@ class PiezoStageEnv(gym.Env):
                  decision_period: int | str = 100, action_gains=None, gain_ranges: dict | None = None,
                  base_gains: Gains | dict | None = None, reference_dist: dict | None = None,
                  reward_weights: dict | None = None, safety_penalty: float = 10.0, sat_limit: float = 0.5,
-                 sat_tau_s: float = 0.05, backend: str = "sim", backend_options: dict | None = None):
+                 sat_tau_s: float = 0.05, backend: str = "sim", backend_options: dict | None = None,
+                 robust_margin: bool = True):
         _check_backend(backend)
         self.backend = backend if isinstance(backend, str) else "custom"
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -263,6 +313,7 @@ class PiezoStageEnv(gym.Env):
         self.sim = _make_sim(params)
         self.action_space, self.observation_space = _spaces(self.cfg)
         self._st = _Stages(self.sim, self.cfg, 1)
+        self._margins = _RobustMargins(self.sim) if robust_margin else None
         self._started = False
         self._signals: list[np.ndarray] = []
         self._hw = self._session = None
@@ -336,10 +387,13 @@ class PiezoStageEnv(gym.Env):
         vec = st.gainvec[0]
         for name, (i, _, _) in GAIN_SPECS.items():
             g[name] = float(vec[i])
-        return {"metrics": _metrics(m) if m is not None else None, "gains": g, "action_clipped": clipped,
+        info = {"metrics": _metrics(m) if m is not None else None, "gains": g, "action_clipped": clipped,
                 "tick": int(st.batch.pos[0]), "reference": st.names[0], "frequency_hz": float(st.freq[0]),
                 "amplitude_um": float(st.amp[0]), "noise_seed": int(st.noise_seed[0]),
                 "termination": why or None}
+        if self._margins is not None:
+            info["robust_margin"] = float(self._margins(st.gainvec[:1])[0])
+        return info
 
     def render(self):
         if self.render_mode != "rgb_array":
@@ -426,11 +480,19 @@ class PiezoStageVectorEnv(VectorEnv):
     ``num_envs`` and ``max_episode_steps`` (truncation, as ``TimeLimit`` does for the single
     env). Autoreset is ``AutoresetMode.SAME_STEP``: a stage that ends is reset within the same
     ``step``; its last observation is in ``info["final_obs"]`` and its info in
-    ``info["final_info"]`` (masks ``info["_final_obs"]``). ``reset(seed=s)`` seeds stage i with
+    ``info["final_info"]`` (masks ``info["_final_obs"]``, ``info["_final_info"]``), while its
+    entries of ``info`` are those of its reset. ``reset(seed=s)`` seeds stage i with
     ``s + i``, so stage i reproduces ``PiezoStageEnv`` reset with seed ``s + i`` bit for bit.
-    ``info`` holds arrays [num_envs]: ``error_std_nm_a``, ``error_std_nm_b``, ``sync_std_nm``,
-    ``effort_rms_v_u0``, ``effort_rms_v_u1``, ``amplifier_limit``, ``diverged``,
-    ``action_clipped``, ``frequency_hz``, ``tick``. No rendering.
+
+    ``info`` (from ``reset`` and from ``step``, the same keys) holds arrays [num_envs], each with
+    its boolean mask ``_key`` (Gymnasium's vector convention; every stage has every key, so the
+    masks are all True): ``error_std_nm_a``, ``error_std_nm_b``, ``sync_std_nm`` [nm],
+    ``effort_rms_v_u0``, ``effort_rms_v_u1`` [V] (NaN for a period without scored ticks, and
+    after ``reset``), ``amplifier_limit``, ``diverged``, ``action_clipped``, ``frequency_hz``
+    [Hz], ``amplitude_um`` [µm], ``noise_seed``, ``tick``, ``reference``, ``termination`` (""
+    while running) and ``robust_margin`` (as :class:`PiezoStageEnv`'s; left out with
+    ``robust_margin=False``). ``final_info`` holds the same keys with masks True for the stages
+    that ended. No rendering.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -439,7 +501,8 @@ class PiezoStageVectorEnv(VectorEnv):
                  params: TwinParams | str | None = None, decision_period: int | str = 100, action_gains=None,
                  gain_ranges: dict | None = None, base_gains: Gains | dict | None = None,
                  reference_dist: dict | None = None, reward_weights: dict | None = None,
-                 safety_penalty: float = 10.0, sat_limit: float = 0.5, sat_tau_s: float = 0.05, backend: str = "sim"):
+                 safety_penalty: float = 10.0, sat_limit: float = 0.5, sat_tau_s: float = 0.05, backend: str = "sim",
+                 robust_margin: bool = True):
         _check_backend(backend, vector=True)
         if render_mode is not None:
             raise ValueError("PiezoStageVectorEnv does not render; use PiezoStageEnv(render_mode='rgb_array')")
@@ -455,6 +518,7 @@ class PiezoStageVectorEnv(VectorEnv):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
         self.max_episode_steps = max_episode_steps
         self._st = _Stages(self.sim, self.cfg, self.num_envs)
+        self._margins = _RobustMargins(self.sim) if robust_margin else None
         self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
         self._steps = np.zeros(self.num_envs, np.int64)
         self._started = False
@@ -473,7 +537,17 @@ class PiezoStageVectorEnv(VectorEnv):
             self._st.start(s, self._rngs[s], options)
         self._steps[:] = 0
         self._started = True
-        return self._st.first_obs(np.arange(self.num_envs)), {}
+        n = self.num_envs
+        info = self._info(new_accumulators(n), np.zeros(n, np.int64), np.full(n, "", dtype=object))
+        return self._st.first_obs(np.arange(n)), info
+
+    def _info(self, m: np.ndarray, clipped: np.ndarray, why: np.ndarray) -> dict[str, Any]:
+        """The batched info of a period's accumulators, each key with its ``_key`` mask."""
+        info = _batch_info(m, clipped, self._st)
+        info["termination"] = why
+        if self._margins is not None:
+            info["robust_margin"] = self._margins(self._st.gainvec)
+        return _with_masks(info, np.ones(self.num_envs, bool))
 
     def step(self, actions):
         if not self._started:
@@ -486,26 +560,40 @@ class PiezoStageVectorEnv(VectorEnv):
         self._steps += 1
         if self.max_episode_steps is not None:
             trunc = trunc | ((self._steps >= self.max_episode_steps) & ~term)
-        info = _batch_info(m, clipped, st)
-        info["termination"] = why
+        info = self._info(m, clipped, why.astype(object))
         done = term | trunc
         if done.any():
             idx = np.flatnonzero(done)
             final_obs = np.full(self.num_envs, None, dtype=object)
             for i in idx:
                 final_obs[i] = obs[i].copy()
+            info["final_info"] = _with_masks({k: v.copy() for k, v in info.items() if not k.startswith("_")}, done)
+            info["_final_info"] = done.copy()
             info["final_obs"] = final_obs
             info["_final_obs"] = done.copy()
-            info["final_info"] = {k: v.copy() for k, v in info.items() if not k.startswith("final")}
-            info["_final_info"] = done.copy()
             for i in idx:
                 st.start(int(i), self._rngs[i], None)
                 self._steps[i] = 0
             obs[idx] = st.first_obs(idx)
+            # same-step autoreset: the reset stages' entries are their reset info (Gymnasium's rule)
+            fresh = self._info(new_accumulators(self.num_envs), np.zeros(self.num_envs, np.int64),
+                               np.full(self.num_envs, "", dtype=object))
+            for k, v in fresh.items():
+                if not k.startswith("_"):
+                    info[k][idx] = v[idx]
         return obs, rew.astype(np.float64), term, trunc, info
 
     def close_extras(self, **kwargs):
         pass
+
+
+def _with_masks(info: dict, mask: np.ndarray) -> dict:
+    """``info`` with a boolean mask ``_key`` (a copy of ``mask``) after each key."""
+    out = {}
+    for k, v in info.items():
+        out[k] = v
+        out[f"_{k}"] = mask.copy()
+    return out
 
 
 def _batch_info(m: np.ndarray, clipped: np.ndarray, st: _Stages) -> dict[str, Any]:
@@ -526,5 +614,8 @@ def _batch_info(m: np.ndarray, clipped: np.ndarray, st: _Stages) -> dict[str, An
         "diverged": m[:, L.M_STATUS] != L.STATUS_OK,
         "action_clipped": np.asarray(clipped, np.int64),
         "frequency_hz": st.freq.copy(),
+        "amplitude_um": st.amp.copy(),
+        "noise_seed": st.noise_seed.copy(),
         "tick": st.batch.pos.copy(),
+        "reference": np.array(st.names, dtype=object),
     }
