@@ -63,7 +63,7 @@ def seed_average(ms: list[dict]) -> dict:
 
 
 def acceptance(results: list[dict]) -> dict:
-    """The issue's targets: final config within ±50 % of the published std; no-sync edge ≥ 2.5× sync."""
+    """The reproduction targets: final config within ±50 % of the published std; no-sync edge ≥ 2.5× sync."""
     by = {(r["config"], r["reference"]): r for r in results}
     out = {}
     for ref in REFERENCES:

@@ -143,3 +143,16 @@ def test_missing_extra_message_follows_a_reraised_import_error():
     except ImportError as err:
         assert "pip install 'piezo-lab[rl]'" in missing_extra_message(err)
     assert missing_extra_message(ModuleNotFoundError("x", name="no_such_module")) is None
+
+
+def test_help_names_no_issue_numbers():
+    """Users do not have the issue tracker: help texts name what a target measures instead."""
+    import re
+
+    from piezo_env.cli import build_parser
+
+    ap = build_parser()
+    sub = next(a for a in ap._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+    assert {"simulate", "evaluate", "tune", "compare", "train"} <= set(sub.choices)
+    for name, p in sub.choices.items():
+        assert not re.search(r"issue[- ]?\d", p.format_help(), re.I), name

@@ -218,7 +218,7 @@ def episode_cost(metrics: dict, w_sync: float, paths: str = "max", base: dict | 
     * ``mean``: J = (std_A + std_B)/2 + w_sync·sync_std [nm];
     * ``rel``: J = max(std_A/std_A⁰, std_B/std_B⁰) + w_sync·sync_std/sync_std⁰ [1], relative to
       ``base`` = the thesis gains' metrics on the same seed (common random numbers): the
-      issue's target "≥ 30 % lower on both paths" is J ≤ 0.7 (+ the sync term).
+      tuning target "≥ 30 % lower on both paths" is J ≤ 0.7 (+ the sync term).
 
     A diverged or NaN run costs FAILED_COST_NM.
     """

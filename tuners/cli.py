@@ -193,7 +193,7 @@ def register(sub) -> None:
     t.add_argument("--paths", choices=("max", "mean", "rel"),
                    help="cost of a run: max = max(std A, std B) + w_sync*sync [nm] (default); mean = their mean; "
                         "rel = max(std A/thesis, std B/thesis) + w_sync*sync/thesis, ratios to the thesis table's "
-                        "gains on the same seed (the issue's target is <= 0.7)")
+                        "gains on the same seed (the tuning target, 30 %% lower on both paths, is <= 0.7)")
     t.add_argument("--min-margin", type=float, default=0.2,
                    help="constraint: certified relative hysteresis residue 1/||T_I||inf >= this (W/psi, "
                         "default 0.2; the thesis gains reach 0.236)")
@@ -232,7 +232,9 @@ def register(sub) -> None:
     c = sub.add_parser("compare", help="evaluate gain tables side by side on the twin",
                        description="Runs each table at the thesis's references (stair, 30, 60, 100 Hz) and at "
                                    "--frequencies between the breakpoints; prints error std per laser path and "
-                                   "the sync std [nm], and the issue-4 targets of every table against the first.")
+                                   "the sync std [nm], and the tuning targets of every table against the first "
+                                   "(>= 30 % lower error std on both paths at 30/60/100 Hz, no worse at the stair; "
+                                   "an RL table within 15 % of a BO table).")
     c.add_argument("tables", nargs="+", help="gain table JSON files, or 'thesis' (put the baseline first)")
     c.add_argument("--frequencies", type=_freqs, default=[20.0, 45.0, 80.0, 150.0],
                    help="extra sine frequencies [Hz] between breakpoints (default 20,45,80,150)")

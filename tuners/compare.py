@@ -8,7 +8,7 @@ stair gets ``gains_at(0)``, the lowest row (the thesis runs its stair with the 3
 Metrics are the seed means of the error std per laser path (A centre, B edge) and of the
 sync error std, in nm. The robust margin of the interpolated gains is reported too.
 
-Targets of issue 4 (§6), checked for every table against the first one (normally the
+The tuning targets, checked for every table against the first one (normally the
 thesis): ≥ 30 % lower error std on both paths at 30, 60 and 100 Hz, and no worse at the
 stair. And for every RL table (provenance ``tuner`` rl-…) against every BO table (optuna-…)
 in the same run: within 15 % (ratio ≤ 1.15) on both paths at the stair, 30, 60 and 100 Hz.
@@ -26,7 +26,7 @@ import numpy as np
 THESIS_REFS = ("stair", "sine30", "sine60", "sine100")
 BETWEEN_HZ = (20.0, 45.0, 80.0, 150.0)
 TARGET_REDUCTION = 0.30
-#: issue 4 §6: "the RL table comes within 15 % of BO"
+#: the RL target: "the RL table comes within 15 % of BO" (error std, both paths, the thesis's references)
 RL_WITHIN = 0.15
 
 
@@ -87,7 +87,8 @@ def evaluate(tables: dict, between_hz: Sequence[float] = BETWEEN_HZ, seeds=(0, 1
 
 
 def targets(results: list[dict], names: list[str]) -> dict:
-    """Issue 4 §6 for every table against the first: ratios per path and pass/fail."""
+    """The tuning targets for every table against the first (≥ 30 % lower error std on both paths at
+    30/60/100 Hz, no worse at the stair): ratios per path and pass/fail."""
     by = {(r["table"], r["reference"]): r for r in results}
     base = names[0]
     out = {}
@@ -110,7 +111,7 @@ def targets(results: list[dict], names: list[str]) -> dict:
 
 
 def rl_vs_bo(results: list[dict], provenance: dict) -> dict:
-    """Issue 4 §6's RL target: every RL table (``tuner`` rl-…) against every BO table (``tuner`` optuna-…),
+    """The RL target: every RL table (``tuner`` rl-…) against every BO table (``tuner`` optuna-…),
     ratio RL/BO per path at the thesis's references, met when ≤ 1 + :data:`RL_WITHIN` on both paths everywhere."""
     by = {(r["table"], r["reference"]): r for r in results}
     kind = {n: str((p or {}).get("tuner", "")) for n, p in provenance.items()}
@@ -154,14 +155,14 @@ def format_table(report: dict) -> str:
                      + " ".join(f"{r['reference']}={r['margin']:.3f}" for r in rows))
     for n, t in report["targets"].items():
         lines.append("")
-        lines.append(f"{n} against {t['against']} (issue 4 §6 targets):")
+        lines.append(f"{n} against {t['against']} (tuning targets: >= {TARGET_REDUCTION:.0%} lower error std at 30/60/100 Hz, no worse at the stair):")
         for ref, c in t["per_reference"].items():
             lines.append(f"  {ref:8s} ratio A {c['ratio_a']:.3f}  B {c['ratio_b']:.3f}  target {c['target']}: "
                          f"{'met' if c['met'] else 'NOT met'}")
         lines.append(f"  all targets {'met' if t['all_met'] else 'NOT met'}")
     for key, t in report.get("rl_vs_bo", {}).items():
         lines.append("")
-        lines.append(f"{t['rl']} against {t['bo']} (issue 4 §6: RL within {RL_WITHIN:.0%} of BO, ratio <= "
+        lines.append(f"{t['rl']} against {t['bo']} (RL target: within {RL_WITHIN:.0%} of BO, ratio <= "
                      f"{1 + RL_WITHIN:.2f} on both paths):")
         for ref, c in t["per_reference"].items():
             lines.append(f"  {ref:8s} ratio A {c['ratio_a']:.3f}  B {c['ratio_b']:.3f}: {'met' if c['met'] else 'NOT met'}")

@@ -1,4 +1,4 @@
-"""Reinforcement learning of the gains with Stable-Baselines3 (issue 4 §5), exported as a gain table.
+"""Reinforcement learning of the gains with Stable-Baselines3, exported as a gain table.
 
 :func:`train` trains SAC or PPO on a piezo-stage env over randomised reference frequencies
 (default the contextual bandit ``piezo_env/PiezoStageBandit-v0``: one set of gains per
