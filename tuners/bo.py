@@ -659,6 +659,45 @@ def _worker_main(argv) -> int:
     return 0
 
 
+class LineProgress:
+    """Progress for a log file: one line per ``every`` of the total (default 10 %), with tqdm's
+    ``update``, ``n``, ``refresh`` and ``close`` (no carriage returns)."""
+
+    def __init__(self, total: int, desc: str, unit: str = "trial", every: float = 0.1, file=None):
+        self.total, self.desc, self.unit, self.file = max(int(total), 1), desc, unit, file or sys.stderr
+        self.step = max(1, int(math.ceil(self.total * every)))
+        self.n = 0
+        self._shown = 0
+        self._t0 = time.perf_counter()
+
+    def update(self, k: int = 1) -> None:
+        self.n += k
+        self.refresh()
+
+    def refresh(self) -> None:
+        if self.n >= self._shown + self.step or (self.n >= self.total > self._shown):
+            self._shown = self.n - (self.n % self.step) if self.n < self.total else self.n
+            el = time.perf_counter() - self._t0
+            print(f"{self.desc}: {self.n}/{self.total} {self.unit}s ({100 * self.n / self.total:.0f} %), {el:.0f} s",
+                  file=self.file, flush=True)
+
+    def close(self) -> None:
+        if self.n > self._shown:
+            self._shown = self.n
+            print(f"{self.desc}: {self.n}/{self.total} {self.unit}s, {time.perf_counter() - self._t0:.0f} s",
+                  file=self.file, flush=True)
+
+
+def progress_bar_of(total: int, desc: str, unit: str = "trial"):
+    """A tqdm bar on a terminal; :class:`LineProgress` (a line every 10 %) when stderr is not one
+    (a log file gets no carriage-return updates)."""
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=desc, unit=unit)
+    return LineProgress(total, desc, unit)
+
+
 def spawn_workers(cfg: TuneConfig, k: int, progress_bar: bool = True, poll_s: float = 1.0) -> list[tuple[int, dict]]:
     """Start k worker processes (``python -m tuners.bo worker CONFIG W``) and wait; a tqdm bar polls the storage.
 
@@ -673,9 +712,7 @@ def spawn_workers(cfg: TuneConfig, k: int, progress_bar: bool = True, poll_s: fl
     total = cfg.n_trials * len(cfg.breakpoints())
     bar = None
     if progress_bar:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, desc=f"tune ({k} workers)", unit="trial")
+        bar = progress_bar_of(total, f"tune ({k} workers)")
     storage = make_storage(cfg.storage, None)
     try:
         while any(p.poll() is None for p in procs):
@@ -770,9 +807,7 @@ def tune(cfg: TuneConfig, workers: int = 1, progress_bar: bool = True):
     if workers <= 1:
         bar = None
         if progress_bar:
-            from tqdm import tqdm
-
-            bar = tqdm(total=cfg.n_trials * len(cfg.breakpoints()), desc="tune", unit="trial")
+            bar = progress_bar_of(cfg.n_trials * len(cfg.breakpoints()), "tune")
             storage = make_storage(cfg.storage, None)
             bar.n = _count_all(cfg, storage)
             bar.refresh()

@@ -211,7 +211,7 @@ def register(sub) -> None:
                    help="trial heartbeat [s]; a worker silent for 2x this is failed and its trial re-queued (default 10)")
     t.add_argument("--params", help="twin parameter file (.toml/.json; default: the embedded twin)")
     t.add_argument("--study-prefix", default="piezo", help="prefix of the study names (default piezo)")
-    t.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    t.add_argument("--no-progress", action="store_true", help="no progress output (default: a tqdm bar on a terminal, a line every 10 %% of the trials when stderr is a file or pipe)")
     t.add_argument("--out", default="out/table.json", help="gain table to write (default out/table.json)")
     t.set_defaults(func=cmd_tune)
 
