@@ -336,7 +336,7 @@ def cmd_stability(a) -> int:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable({k: v for k, v in r.items() if k != "poles"}), indent=2) + "\n")
         print(f"JSON written to {a.json}")
-    return 0 if r["stable"] else 1
+    return 0 if r["robust"] else 1  # 1: nominally unstable, or stable but not certified robust
 
 
 def cmd_bench(a) -> int:

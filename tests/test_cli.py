@@ -51,11 +51,15 @@ def test_help_names_units(capsys):
 
 
 def test_stability_command(tmp_path, capsys):
-    assert main(["stability", "--json", str(tmp_path / "s.json")]) == 0
+    # the thesis gains: nominally stable, but ‖M‖∞ > 1 at W = ψ: not certified, exit 1
+    assert main(["stability", "--json", str(tmp_path / "s.json")]) == 1
     out = capsys.readouterr().out
-    assert "‖M‖∞" in out and "stable" in out
+    assert "‖M‖∞" in out and "NOT certified" in out
     data = json.loads((tmp_path / "s.json").read_text())
-    assert data["stable"] is True and data["hinf"] > 0
+    assert data["stable"] is True and data["hinf"] > 1 and data["robust"] is False
+    # a smaller uncertainty weight certifies the same gains: exit 0
+    assert main(["stability", "--weight", "0.1"]) == 0
+    assert "robustly stable" in capsys.readouterr().out
     g = tmp_path / "g.json"
     g.write_text(json.dumps({"kp": 0.9, "ki": 0.215, "beta_f1": 1.2}))
     assert main(["stability", "--gains", str(g)]) == 2
