@@ -10,7 +10,8 @@
 # The installed copy has no numba cache and its first compile of the kernels takes minutes of
 # CPU (the full suite compiles and tests the same kernels), so the commands run with
 # NUMBA_DISABLE_JIT=1: what is checked here is the packaging (dependencies, data files,
-# entry point), in about a minute after the install.
+# entry point), in about a minute after the install (--no-compile: the .pyc files of scipy,
+# pandas and matplotlib are written on import instead, of the few modules used).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 src=$(pwd)
@@ -22,7 +23,12 @@ say() { echo "minimal-install: $*" >&2; }
 
 say "venv in $work, pip install . (no extras)"
 "$PY" -m venv "$work/venv"
-"$work/venv/bin/python" -m pip install -q "$src" 2>&1 | grep -v "is ignored: it is neither a file nor a directory" >&2 || true
+set +e
+"$work/venv/bin/python" -m pip install -q --no-compile "$src" > "$work/pip.log" 2>&1
+rc=$?
+set -e
+grep -v "is ignored: it is neither a file nor a directory" "$work/pip.log" >&2 || true
+[ "$rc" = 0 ] || { say "FAIL: pip install . exited $rc"; exit 1; }
 test -x "$work/venv/bin/piezo-lab" || { say "FAIL: the install did not create the piezo-lab command"; exit 1; }
 say "installed in $((SECONDS - start)) s"
 
