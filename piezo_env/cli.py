@@ -517,7 +517,7 @@ def cmd_stability(a) -> int:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable({k: v for k, v in r.items() if k != "poles"}), indent=2) + "\n")
         print(f"JSON written to {a.json}")
-    return 0 if r["stable"] else 1
+    return 0 if r["robust"] else 1  # 1: nominally unstable, or stable but not certified robust
 
 
 def cmd_bench(a) -> int:
@@ -529,7 +529,10 @@ def cmd_bench(a) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).")
+    ap.add_argument("--version", action="version", version=f"piezo-lab {__version__}")
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("simulate", help="run one closed-loop (or open-loop) episode of the twin",
@@ -666,6 +669,14 @@ def main(argv=None) -> int:
         return a.func(a)
     except CLEAN_ERRORS as err:  # every error the lab raises on purpose (errors.py), and I/O errors
         print(f"piezo-lab {a.cmd}: error: {error_line(err)}", file=sys.stderr)
+        return 2
+    except ImportError as err:  # a module of an optional extra (tune, rl, io, ...) is not installed
+        from .extras import missing_extra_message
+
+        msg = missing_extra_message(err)
+        if msg is None:
+            raise
+        print(f"piezo-lab {a.cmd}: error: {msg}", file=sys.stderr)
         return 2
 
 
