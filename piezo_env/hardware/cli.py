@@ -346,6 +346,79 @@ def cmd_record(a) -> int:
     return 0 if res.ok else 1
 
 
+#: the identification recordings of ``calibrate``: (file stem, signal, driven actuator)
+CALIBRATION_SET = (("ramp", "ramp", 0), ("zigzag", "zigzag", 0), ("chirp0", "chirp", 0), ("chirp1", "chirp", 1))
+
+
+def cmd_calibrate(a) -> int:
+    """``piezo-lab calibrate``: record the identification set on the backend, identify a twin of the stage
+    (``identify_stage``), then run the thesis gains on the backend and on the twin (the verify report)."""
+    import json
+    from pathlib import Path
+
+    from piezo_env import references
+    from piezo_env.cli import _jsonable
+    from piezo_env.control.gains import Gains
+    from piezo_env.identify.common import IdentificationError
+    from piezo_env.identify.stage import format_report, identify_stage
+    from piezo_env.recording import read_recording
+    from piezo_env.simulator import Simulator
+
+    params, sim, _ = _setup(a)
+    out = Path(a.out)
+    files = {stem: out / f"{stem}.csv" for stem, _, _ in CALIBRATION_SET}
+    _check_out(a, *((f"--out {stem}", str(f)) for stem, f in files.items()))
+    from piezo_env.cli import check_outputs
+
+    check_outputs(a, ("--out twin", str(out / "twin.toml")), ("--out report", str(out / "calibration.json")))
+    safety = _safety(a, params)
+    a.no_oscillation_stop = True        # open loop: no feedback to oscillate (the detector is off there anyway)
+    for stem, signal, axis in CALIBRATION_SET:
+        ref = references.by_name(signal)
+        res = _run_on_backend(a, sim, ref, Gains(compensation=False), safety, record=str(files[stem]), drive_axis=axis,
+                              meta={"signal": signal, "excitation": signal, "driven_axes": str(axis)})
+        print(f"[{stem}] {ref.name} on actuator {axis}: {res.reason.value} ({res.timing['ticks']} ticks) -> {files[stem]}",
+              flush=True)
+        if not res.ok:
+            raise _err(f"recording {stem} ended {res.reason.value}: {res.message}; nothing identified")
+    recs = {stem: read_recording(f) for stem, f in files.items()}
+    print("identifying the stage (alignment, topology, T_em and Γ, Preisach, 2x2 G) ...", flush=True)
+    try:
+        twin, rep = identify_stage(recs, params=params)
+    except IdentificationError as e:
+        raise _err(f"{type(e).__name__}: {e}") from None
+    print(format_report(rep))
+    twin_path = twin.save(out / "twin.toml", overwrite=a.overwrite)
+    print(f"twin written to {twin_path}")
+    report = {"backend": a.backend, "stage": a.stage, "seed": a.seed, "recordings": {k: str(v) for k, v in files.items()},
+              "identification": rep, "twin": str(twin_path), "twin_digest": twin.digest(), "verify": []}
+    if not a.no_verify:
+        # the thesis gains on the stage and on the identified twin, with the controller model the loop runs
+        # (the nominal one of --params: the stage's controller is not re-identified here)
+        twin_sim = Simulator(twin, controller_coeffs=sim.controller_coeffs)
+        from baselines.thesis import thesis_gains
+
+        sa = _safety(argparse.Namespace(**{**vars(a), "no_oscillation_stop": False}), params)
+        print(f"{'reference':10s} {'measured std A/B [nm]':>22s} {'twin A/B [nm]':>16s} {'ratio A/B':>11s}")
+        for name, row in (("stair", "stair"), ("sine30", "sine30"), ("sine60", "sine60"), ("sine100", "sine100")):
+            ref = references.by_name(name, 1.0)
+            g = thesis_gains(row, "lin_sync")
+            m = _run_on_backend(a, sim, ref, g, sa).metrics
+            p = twin_sim.run(ref, g, seed=a.seed).metrics
+            ma, mb, pa, pb = m["error_std_nm"]["a"], m["error_std_nm"]["b"], p["error_std_nm"]["a"], p["error_std_nm"]["b"]
+            ra, rb = (pa / ma if ma else float("nan")), (pb / mb if mb else float("nan"))
+            report["verify"].append({"reference": name, "measured_std_nm": {"a": ma, "b": mb},
+                                     "predicted_std_nm": {"a": pa, "b": pb}, "ratio_predicted_measured": {"a": ra, "b": rb},
+                                     "within_25pct": bool(abs(ra - 1) <= 0.25 and abs(rb - 1) <= 0.25)})
+            print(f"{name:10s} {ma:10.2f} {mb:10.2f} {pa:8.2f} {pb:7.2f} {ra:5.2f} {rb:5.2f}", flush=True)
+    (out / "calibration.json").write_text(json.dumps(_jsonable(report), indent=2, allow_nan=True) + "\n")
+    print(f"report written to {out / 'calibration.json'}")
+    print(f"next: piezo-lab tune --params {twin_path} --batch 24 --delay-uncertainty 1 --min-margin 0.1 "
+          f"--out {out / 'table.json'}; then piezo-lab run --backend {a.backend}"
+          f"{' --stage ' + a.stage if a.stage else ''} --table {out / 'table.json'}")
+    return 0
+
+
 def _backend_args(p, stage_help):
     p.add_argument("--backend", choices=("sim", "emulator", "foreign", "nidaqmx"), default="sim",
                    help="sim: the twin in this process; emulator: the twin (or --stage) in a separate process behind "
@@ -452,3 +525,15 @@ def register(sub) -> None:
     r.add_argument("--drive-axis", required=True, choices=("0", "1"), help="the actuator driven; the other stays at 0 V")
     r.add_argument("--out", required=True, help="the recording (.csv); refused if it exists unless --overwrite")
     r.set_defaults(func=cmd_record)
+
+    c = sub.add_parser("calibrate", help="record the identification set on a backend, identify a twin of the stage, verify it",
+                       description="Record ramp, zigzag (actuator 0) and a chirp on each actuator open loop on the "
+                                   "backend, identify a twin of the stage from them (V_e alignment, extra delay, "
+                                   "topology, T_em and Γ, Preisach, 2x2 G: piezo_env.identify.stage), write "
+                                   "DIR/twin.toml and DIR/calibration.json, and run the thesis gains at the stair and "
+                                   "30/60/100 Hz on the backend and on the twin (measured against predicted error std). "
+                                   "docs/IDENTIFICATION.md.")
+    _backend_args(c, stage_help)
+    c.add_argument("--out", required=True, help="folder of the recordings, the twin and the report")
+    c.add_argument("--no-verify", action="store_true", help="skip the thesis-gain runs that compare stage and twin")
+    c.set_defaults(func=cmd_calibrate)
