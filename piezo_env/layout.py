@@ -6,7 +6,7 @@
  P_OBS_CP, P_OBS_CE, P_OBS_TEM, P_CKIND, P_CU_LO, P_CU_HI, P_CH,
  P_FB_CHARGE, P_FB_K0, P_FB_C0, P_FB_K1, P_FB_C1) = range(31)
 #: P_FB_CHARGE = 1: the controller is fed the charge estimate y_i = K_i·V_e,i + C_i [µm]
-#: instead of the laser (charge feedback, Chen et al.; baselines/charge_feedback.py)
+#: instead of the laser (charge feedback, Chen et al.; baselines/methods.py, ``charge_feedback``)
 
 # ---- output-side effects (piezo_env/plant/effects.py; what `piezo-lab diagnose` finds) ----
 # P_FX = 1 runs the kernel's effects variant; every coefficient 0 = that effect off.

@@ -33,12 +33,21 @@ def _cli_error(msg):
 
 
 def _freqs(text: str) -> list[float]:
+    """argparse type of frequencies [Hz]: comma-separated, each in (0, 2500) Hz (below the 5 kHz loop's Nyquist)."""
     try:
         out = [float(s) for s in text.split(",") if s.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: expected frequencies in Hz separated by commas, e.g. 30,60,100") from None
-    if not out or any(not (math.isfinite(f) and f > 0) for f in out):
-        raise argparse.ArgumentTypeError(f"{text!r}: frequencies must be positive numbers of Hz")
+    if not out or any(not (math.isfinite(f) and 0 < f < 2500) for f in out):
+        raise argparse.ArgumentTypeError(f"{text!r}: frequencies must be in (0, 2500) Hz")
+    return out
+
+
+def _breakpoints(text: str) -> list[float]:
+    """argparse type of a gain table's breakpoints [Hz]: :func:`_freqs`, strictly increasing."""
+    out = _freqs(text)
+    if any(b <= a for a, b in zip(out, out[1:])):
+        raise argparse.ArgumentTypeError(f"{text!r}: breakpoints must increase strictly")
     return out
 
 

@@ -14,23 +14,11 @@ import time
 from piezo_env.control.gains import GAIN_BOUNDS
 from piezo_env.cli import _positive as _pos_float, _seed  # the argparse types the other commands use
 
-from .cli import _pos_int
+from .cli import _breakpoints as _freqs, _pos_int
 
 #: reward weights of the env (piezo_env.envs.core.EnvConfig; docs/ENV.md)
 REWARD_WEIGHTS = ("max", "a", "b", "sync", "effort")
 ENV_ALIASES = {"bandit": "piezo_env/PiezoStageBandit-v0", "v0": "piezo_env/PiezoStage-v0"}
-
-
-def _freqs(text: str) -> list[float]:
-    try:
-        out = [float(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected frequencies in Hz separated by commas, e.g. 30,60,100") from None
-    if not out or any(not (math.isfinite(f) and 0 < f < 2500) for f in out):
-        raise argparse.ArgumentTypeError(f"{text!r}: frequencies must be in (0, 2500) Hz")
-    if any(b <= a for a, b in zip(out, out[1:])):
-        raise argparse.ArgumentTypeError(f"{text!r}: breakpoints must increase strictly")
-    return out
 
 
 def _unit_float(text: str) -> float:

@@ -44,7 +44,7 @@ def controller_core(y0, y1, r, u_ff0, u_ff1, g, st, cstk, cpre, cmeta, kind, coe
     :returns: ((u0, u1, u_ctrl, u_cmp0, u_cmp1), new st).
     """
     integ, yf, sync, f1_0, f1_1, prev0, prev1 = st
-    # The equations of feedback_filter and pi_step, re-associated so that fewer operations
+    # The equations of feedback_filter and the PI C(z) (tracking.py), re-associated so that fewer operations
     # follow the measurement y0 on the loop's dependency chain (same values up to the last
     # bits): e = r − (β yf + (1 − β) y0) = (r − β yf) − (1 − β) y0, and
     # u_ctrl = Kp e + (I + Ki e) + u_ff = (Kp + Ki) e + (I + u_ff)

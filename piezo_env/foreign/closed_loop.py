@@ -12,7 +12,7 @@ Metrics: the accumulators of :mod:`piezo_env.layout` (``M_*``) summarised by
 :func:`piezo_env.metrics.summarize`, with the twin kernel's semantics: on the ticks where
 ``reference.mask`` is set, the errors ``r − y0_meas`` (path A), ``r − y1_meas`` (path B)
 and the sync error ``y0_meas − y1_meas``; a true position that is not finite or beyond
-1e6 µm stops the run (``diverged``, ``stop_tick``).
+``layout.DIVERGE_UM`` (1e6 µm) stops the run (``diverged``, ``stop_tick``).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import numpy as np
 
 from ..control.controller import NCS, controller_core, controller_reset
 from ..control.gains import NG, SYNC_MODE, SYNC_OFF, Gains
-from ..layout import (M_AI_CLIP, M_AMP_HIT, M_AO_CLIP, M_MAXA, M_MAXB, M_MAXS, M_MINA, M_MINB, M_MINS, M_N, M_SA,
+from ..layout import (DIVERGE_UM, M_AI_CLIP, M_AMP_HIT, M_AO_CLIP, M_MAXA, M_MAXB, M_MAXS, M_MINA, M_MINB, M_MINS, M_N, M_SA,
                       M_SA2, M_SB, M_SB2, M_SS, M_SS2, M_STATUS, M_STOP_TICK, M_TICKS, M_TRAVEL, M_U0SQ, M_U1SQ,
                       STATUS_DIVERGED)
 from ..metrics import new_accumulators, summarize
@@ -90,7 +90,7 @@ def _closed_loop(par, ht, st, hs, r, uff, mask, noise, g, cstk, cpre, cmeta, cco
     for k in range(n):
         plant_read(par, st, noise[k], ro)
         y0t, y1t = ro[F.R_Y0T], ro[F.R_Y1T]
-        if not (np.isfinite(y0t) and np.isfinite(y1t)) or abs(y0t) > 1e6 or abs(y1t) > 1e6:
+        if not (np.isfinite(y0t) and np.isfinite(y1t)) or abs(y0t) > DIVERGE_UM or abs(y1t) > DIVERGE_UM:
             m[M_STATUS] = STATUS_DIVERGED
             m[M_STOP_TICK] = k
             stop = k
