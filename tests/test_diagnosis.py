@@ -104,7 +104,7 @@ def test_null_run_gives_none_and_the_json_schema(null_result):
         assert loc["kind"] in ("time", "band", "region") and isinstance(loc["where"], str)
         assert 0 <= loc["residual_share"] <= 1
     assert isinstance(js["findings"], list)
-    assert all(v in EFFECTS + ("none", "unexplained") for v in js["verdict"])
+    assert all(v in EFFECTS + ("plant_dynamics", "none", "unexplained") for v in js["verdict"])
     # calibration removes the perturbation-free twin's misfit down to the laser noise (1.25 nm)
     assert js["nominal"]["nrmse_test"] < 0.01
 
@@ -198,3 +198,100 @@ def test_cli_end_to_end_writes_schema_json_report_and_params(tmp_path):
     assert js["format"] == FORMAT and js["verdict"] == ["delay"]
     assert (tmp_path / "rep" / "diagnosis.md").exists() and (tmp_path / "rep" / "diagnosis_time.png").exists()
     assert TwinParams.load(tmp_path / "twin.toml")["effects.delay_samples"] == 1
+
+
+# ---------------------------------------------------------------- linear dynamics, split, coverage, cross-recording
+def _wrong_g(scale_gain=1.3, scale_pole=1.3, scale_mode=0.7, scale_cross=0.7):
+    """TwinParams whose G is wrong: DC gains × scale_gain, real-pole rate × scale_pole, mode frequency ×
+    scale_mode (damping ratio kept), G10/G01 ratio × scale_cross (continuous-time conversions written here)."""
+    p = TwinParams()
+    ov = {}
+    for g in ("g00", "g01", "g11"):
+        pole, a1, a2 = p[f"mechanics.{g}_pole"], p[f"mechanics.{g}_a1"], p[f"mechanics.{g}_a2"]
+        s_real = math.log(-pole) * 5000.0 * scale_pole
+        z = np.roots([1.0, a1, a2])[0]
+        s = np.log(complex(z)) * 5000.0
+        wn, zeta = abs(s) * scale_mode, -s.real / abs(s)
+        s2 = complex(-zeta * wn, wn * math.sqrt(1 - zeta ** 2))
+        z2 = np.exp(s2 / 5000.0)
+        ov[f"mechanics.{g}_pole"] = -math.exp(s_real / 5000.0)
+        ov[f"mechanics.{g}_a1"] = float(-2 * z2.real)
+        ov[f"mechanics.{g}_a2"] = float(abs(z2) ** 2)
+        ov[f"mechanics.{g}_gain"] = p[f"mechanics.{g}_gain"] * (scale_gain if g != "g01" else 1 / scale_gain)
+    ov["mechanics.g10_ratio"] = p["mechanics.g10_ratio"] * scale_cross
+    return TwinParams({**p.as_dict(), **ov})
+
+
+def test_verdict_vocabulary_has_plant_dynamics():
+    from piezo_env.diagnosis import VERDICTS
+
+    assert set(VERDICTS) == set(EFFECTS) | {"plant_dynamics", "none", "unexplained"}
+
+
+def test_interleaved_split_spreads_the_held_out_blocks_between_training_rows():
+    from piezo_env.diagnosis.model import split_masks
+
+    tr, te = split_masks(15000, 0.65, "interleaved")
+    assert not np.any(tr & te) and np.all(tr | te)
+    runs = np.flatnonzero(np.diff(np.r_[0, te.astype(int), 0]))
+    starts, ends = runs[::2], runs[1::2]
+    assert len(starts) == 5 and np.all(ends - starts == 1000)  # 15 blocks of 1000 rows, every third held out
+    assert abs(tr.mean() - 2 / 3) < 1e-12
+    assert all(tr[s - 1] for s in starts)  # every held-out block follows training rows
+    tr, te = split_masks(1000, 0.65, "head")
+    assert tr[:650].all() and te[650:].all()
+
+
+def test_held_out_part_beyond_the_training_range_names_no_effect():
+    rec, _ = make_recording("delay", excitation_kind="zigzag", duration_s=2.0, seed=3)
+    d = {k: rec[k].copy() for k in rec.columns}
+    n = d["u0"].size
+    d["u0"][int(0.7 * n):] *= 1.6  # the last 30 % reaches amplitudes the first 65 % never saw
+    r = diagnose(d, quick=True, split="head")
+    assert r["coverage"]["ok"] is False
+    assert r["verdict"] == ["unexplained"] and "outside the training range" in r["reason"]
+
+
+def test_wrong_g_is_reported_as_plant_dynamics_not_as_a_nonlinear_effect():
+    rec, _ = make_recording(None, excitation_kind="chirp", duration_s=2.5, seed=11)
+    r = diagnose(rec, _wrong_g(), quick=True)
+    assert r["verdict"] == ["plant_dynamics"]
+    f = r["findings"][-1]
+    assert f["effect"] == "plant_dynamics" and f["nrmse_test_after"] < 0.3 * f["nrmse_test_before"]
+    # the exported G is the recording's (default twin), not the wrong nominal: DC gain of G00 within 5 %
+    p0 = TwinParams()
+    dc = lambda k, n, p, a1, a2: k * (1 + n) / ((1 + p) * (1 + a1 + a2))  # noqa: E731
+    g = [r["effects"][f"mechanics.g00_{k}"] for k in ("gain", "zero", "pole", "a1", "a2")]
+    g_true = [p0[f"mechanics.g00_{k}"] for k in ("gain", "zero", "pole", "a1", "a2")]
+    assert abs(dc(*g) / dc(*g_true) - 1) < 0.05
+    TwinParams({**p0.as_dict(), **r["effects"]})
+
+
+@pytest.mark.parametrize("scale", [1.3, 0.7])
+def test_hidden_effect_survives_a_g_wrong_by_30_percent(scale):
+    rec, truth = make_recording("delay", excitation_kind="chirp", duration_s=2.5, seed=1)
+    r = diagnose(rec, _wrong_g(scale, scale, 2 - scale, 2 - scale), quick=True)
+    assert r["verdict"][0] == "delay" and "plant_dynamics" in r["verdict"]
+    assert r["findings"][0]["parameters"]["extra_delay_samples"] == truth["settings"]["timing.extra_delay_samples"]
+
+
+def test_fit_on_one_recording_and_test_on_another():
+    a, _ = make_recording(None, excitation_kind="zigzag", duration_s=2.0, seed=4)
+    b, _ = make_recording(None, excitation_kind="zigzag", duration_s=1.5, seed=4)
+    r = diagnose(a, test=b, quick=True)
+    assert r["recording"]["train_samples"] == a.n and r["recording"]["test_samples"] == b.n
+    assert r["verdict"] == ["none"]
+    c = {k: b[k] for k in b.columns if k not in ("u1", "y1")}
+    with pytest.raises(DiagnosisError, match="laser channels"):
+        diagnose(a, test=c)
+
+
+def test_identify_twin_from_a_foreign_stage_recovers_its_extra_delay():
+    from piezo_env.diagnosis.identified import identify_twin
+    from piezo_env.foreign import identification_set, parse_stage_spec
+
+    stage = parse_stage_spec("foreign:4:extra_delay=2")
+    twin, summary = identify_twin(identification_set(stage, 0, short=True))
+    assert stage.truth()["extra_delay_samples"] == 2
+    assert twin["timing.extra_delay_samples"] == 2
+    assert summary["steps"]["G"]["ve_lag_samples"] in (0, 1)

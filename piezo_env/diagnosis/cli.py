@@ -13,8 +13,9 @@ def register(sub) -> None:
                     "(creep, rate_dependent_hysteresis, delay, amplifier_bandwidth, slew_limit, resonance, "
                     "thermal_drift, charge_leakage, cross_coupling, saturation, sensor_nonlinearity, quantization) "
                     "and score each by held-out NRMSE and ΔBIC. See docs/DIAGNOSIS.md.")
-    d.add_argument("recording", help="recording file (CSV/Parquet/HDF5/NPZ/MAT in the recording format, or any "
-                                     "table with --map)")
+    d.add_argument("recording", nargs="?", default=None,
+                   help="recording file (CSV/Parquet/HDF5/NPZ/MAT in the recording format, or any table with --map); "
+                        "or give --fit A --test B")
     d.add_argument("--params", default=None, help="nominal twin parameters (.toml/.json); default: the calibrated "
                                                   "defaults")
     d.add_argument("--json", default=None, help="write the piezo-lab-diagnosis/1 JSON here (exactly the schema; "
@@ -39,6 +40,20 @@ def register(sub) -> None:
                         "effects (scripts/prove_diagnosis.py --quick, docs/DIAGNOSIS.md) was measured with")
     d.add_argument("--quick", dest="quick", action="store_true", help="the coarser grids (the default; kept for scripts)")
     d.set_defaults(quick=True)
+    d.add_argument("--identify-from", default=None, nargs="+", metavar="DIR_OR_FILES",
+                   help="identify the twin first from the stage's own identification recordings (a directory or "
+                        "files: ramp, zigzag, chirp0/chirp1 by name, or one broadband recording), then diagnose "
+                        "against it (replaces --params as the nominal; --params gives the known constants)")
+    d.add_argument("--identified-out", default=None, help="with --identify-from: write the identified twin here "
+                                                          "(.toml/.json)")
+    d.add_argument("--fit", default=None, metavar="A", help="fit on all of recording A (with --test B)")
+    d.add_argument("--test", default=None, metavar="B", help="explain recording B with the model fitted on the "
+                                                             "recording (or --fit A): the held-out part is B")
+    d.add_argument("--split", choices=("interleaved", "head"), default="interleaved",
+                   help="held-out rows: interleaved blocks (default; they test inside the training coverage) or "
+                        "the last part (head: the first --train-frac trains)")
+    d.add_argument("--no-plant", dest="plant", action="store_false",
+                   help="do not re-identify the linear dynamics (plant_dynamics) before the catalogue")
     d.set_defaults(func=cmd_diagnose)
 
 
@@ -59,12 +74,38 @@ def cmd_diagnose(a) -> int:
     kw = {}
     if a.t_rtol is not None:
         kw["t_rtol"] = a.t_rtol
+    if a.fit and a.recording and a.fit != a.recording:
+        raise CliError(f"give the fitting recording once: {a.recording} and --fit {a.fit}")
+    a.recording = a.recording or a.fit
+    if not a.recording:
+        raise CliError("diagnose needs a recording (or --fit A --test B)")
+    if a.fit and not a.test:
+        raise CliError("--fit A needs --test B (without --test, give the recording alone)")
     try:
         rec = read_recording(a.recording, mapping=a.map, header=not a.no_header, sample_rate_hz=a.sample_rate, **kw)
     except (RecordingError, FileNotFoundError) as e:
         raise CliError(f"{a.recording}: {e}") from None
+    test = None
+    if a.test:
+        try:
+            test = read_recording(a.test, mapping=a.map, header=not a.no_header, sample_rate_hz=a.sample_rate, **kw)
+        except (RecordingError, FileNotFoundError) as e:
+            raise CliError(f"--test {a.test}: {e}") from None
+    if a.identify_from:
+        from ..identify import IdentificationError
+        from .identified import identify_twin, load_identification
+
+        try:
+            params, id_summary = identify_twin(load_identification(a.identify_from, **kw), params)
+        except (DiagnosisError, IdentificationError, ParameterError) as e:
+            raise CliError(f"--identify-from: {e}") from None
+        print("identified twin: " + "; ".join(f"{k}: {v if isinstance(v, (str, int)) else 'ok'}"
+                                              for k, v in id_summary["steps"].items()))
+        if a.identified_out:
+            params.save(a.identified_out, overwrite=True)
+            print(f"identified twin: {a.identified_out}")
     try:
-        res = diagnose(rec, params, train_frac=a.train_frac, quick=a.quick)
+        res = diagnose(rec, params, train_frac=a.train_frac, quick=a.quick, split=a.split, test=test, plant=a.plant)
     except DiagnosisError as e:
         raise CliError(f"{a.recording}: {e}") from None
     js = to_json(res)
@@ -88,5 +129,8 @@ def cmd_diagnose(a) -> int:
     for f in js["findings"]:
         print(f"  {f['effect']}: {f['parameters']}  test NRMSE {f['nrmse_test_before']:.4g} -> "
               f"{f['nrmse_test_after']:.4g}, ΔBIC {f['delta_bic']:.4g}")
-    print("verdict: " + ", ".join(js["verdict"]))
+    cov = full.get("coverage", {})
+    print(f"held-out part: {full['recording']['split']} split, {full['recording']['test_samples']} samples, coverage "
+          + ("holds" if cov.get("ok", True) else f"does NOT hold ({cov.get('reason', '')})"))
+    print("verdict: " + ", ".join(js["verdict"]) + (f"  ({full['reason']})" if full.get("reason") else ""))
     return 0

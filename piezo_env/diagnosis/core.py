@@ -13,12 +13,15 @@ import numpy as np
 
 from ..plant.effects import CREEP_KEYS, CREEP_TAUS_S
 from .model import LAMBDA_NM, DiagnosisError, Fit, RecordingModel, Spec
+from .plant import g_overrides
 
-__all__ = ["diagnose", "EFFECTS", "FORMAT", "recording_arrays", "DiagnosisResult"]
+__all__ = ["diagnose", "EFFECTS", "VERDICTS", "FORMAT", "recording_arrays", "DiagnosisResult", "coverage"]
 
 FORMAT = "piezo-lab-diagnosis/1"
 EFFECTS = ("creep", "rate_dependent_hysteresis", "delay", "amplifier_bandwidth", "slew_limit", "resonance",
            "thermal_drift", "charge_leakage", "cross_coupling", "saturation", "sensor_nonlinearity", "quantization")
+#: the verdict's words: the catalogue, the re-identified linear dynamics, and the two answers without a cause
+VERDICTS = EFFECTS + ("plant_dynamics", "none", "unexplained")
 
 #: a candidate is significant when ΔBIC (with the effective sample size) is below this ...
 BIC_THRESHOLD = -10.0
@@ -29,6 +32,21 @@ STRUCTURE_SHARE = 0.10
 #: the candidates' nonlinear settings are searched on at most this many leading samples
 #: (then every candidate is refitted and scored on the whole recording)
 SEARCH_SAMPLES = 25000
+#: the re-identified G (``plant_dynamics``) is kept when ΔBIC < BIC_THRESHOLD and the held-out NRMSE
+#: falls by at least this fraction
+PLANT_MIN_TEST_GAIN = 0.05
+#: among the significant candidates, those whose held-out gain reaches this share of the best
+#: held-out gain compete on ΔBIC (a candidate that explains much less of the held-out part loses)
+HELD_OUT_SHARE = 0.5
+#: a verdict is given only when the final model explains the held-out part: held-out NRMSE at most this
+EXPLAINED_NRMSE = 0.10
+#: ... and at most this multiple of the training NRMSE (plus 0.005 for noise-level fits)
+EXPLAINED_RATIO = 3.0
+#: coverage: share of held-out samples outside the training input range (±2 % of the span) or
+#: faster than the fastest training slope (+5 %), and share of held-out input power in frequency
+#: bands the training part does not excite (below 1 % of the held-out density): each at most this
+COVERAGE_MAX = 0.02
+SPECTRUM_MAX = 0.05
 
 
 class DiagnosisResult(dict):
@@ -253,15 +271,20 @@ def _n_eff(model: RecordingModel, fit: Fit) -> float:
 
 # ---------------------------------------------------------------------------------- main
 def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, max_effects: int = 3,
-             progress=None) -> DiagnosisResult:
+             progress=None, split: str = "interleaved", test=None, plant: bool = True) -> DiagnosisResult:
     """Diagnose the model mismatch of an open-loop recording (``docs/DIAGNOSIS.md``).
 
     :param rec: a :class:`piezo_env.recording.Recording` (t, u0 [V], y0 [µm]; u1, y1, ve0
         optional) or a dict of those columns.
     :param params: the nominal twin (:class:`~piezo_env.params.TwinParams`), default the
         calibrated defaults.
-    :param train_frac: fraction of the recording (from its start) used for fitting; the rest
-        is held out.
+    :param train_frac: fraction of the recording used for fitting; the rest is held out.
+    :param split: ``"interleaved"`` (default: equal blocks, the held-out ones spread between
+        training ones, so that they test inside the covered range) or ``"head"`` (the first
+        ``train_frac`` trains).
+    :param test: a second recording (same columns and sample rate) to explain with the model
+        fitted on all of ``rec`` (``diagnose --fit A --test B``); ``train_frac``/``split`` are then unused.
+    :param plant: re-identify the linear dynamics (finding ``plant_dynamics``) before the catalogue.
     :param quick: coarser candidate grids (default: the setting the proof on concealed effects
         was measured with, and the one that diagnoses a 60 s two-axis recording in under a
         minute); ``False`` for the finer grids (``diagnose --fine``).
@@ -276,7 +299,11 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         raise DiagnosisError(f"train_frac = {train_frac!r}: must be within 0.3 … 0.9")
     params = params if params is not None else TwinParams()
     u, ys, ve, t, fs = recording_arrays(rec)
-    model = RecordingModel(u, ys, ve, t, fs, params, train_frac)
+    masks = None
+    if test is not None:
+        u, ys, ve, t, masks = _join(u, ys, ve, t, fs, recording_arrays(test))
+    model = RecordingModel(u, ys, ve, t, fs, params, train_frac, split=split, masks=masks)
+    cover = coverage(model)
     # --- uncalibrated twin, then calibration (LS over gain + Everett coefficients, then OE refinement)
     pred0 = model.predict_nominal()
     _, _, nr0_tr, nr0_te = model.scores(pred0)
@@ -286,13 +313,18 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         m = int(SEARCH_SAMPLES / 0.9)
         search = RecordingModel(u[:m], [y[:m] for y in ys], None if ve is None else ve[:m], t[:m], fs, params, 0.9)
     nominal = model.fit(nom_spec, want_ve=True)
+    calibrated = nominal
+    # --- linear dynamics first: re-identify G on the training part (plant_dynamics)
+    plant_finding, plant_info, delay_finding = None, None, None
+    if plant and not model.static_plant:
+        plant_finding, plant_info, nominal, delay_finding = _plant_step(model, search, nominal)
     # --- locate
     e_nom = model.ys[0] - model.predict(nominal)[0]
     tests, loc = localize(e_nom, u[:, 0], ys[0], fs)
     # --- name
     current = nominal
-    chosen = []
-    findings = []
+    chosen = ["delay"] if delay_finding else []
+    findings = [delay_finding] if delay_finding else []
     considered = {}
     ve_base = nominal.ve
     round_cands = None
@@ -328,8 +360,10 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         sig = [s for s in scored if s[0] < BIC_THRESHOLD and s[3] >= MIN_TEST_GAIN]
         if not sig:
             break
-        sig.sort(key=lambda s: s[0])
-        dbic, eff, f, gain = sig[0]
+        best_gain = max(s[3] for s in sig)
+        sig_rank = [s for s in sig if s[3] >= HELD_OUT_SHARE * best_gain]
+        sig_rank.sort(key=lambda s: s[0])
+        dbic, eff, f, gain = sig_rank[0]
         if eff == "charge_leakage":
             before, after = current.ve["nrmse_test"], f.ve["nrmse_test"]
             ev = (f"ve channel: held-out NRMSE {before:.4g} → {after:.4g}; a high-pass of the predicted V_e "
@@ -365,33 +399,188 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
             model.pc.gain = g0
             g = 1.0
     structured = (tests["ljung_box"]["p_adj"] < 0.01 and _ar_share(e_nom) >= STRUCTURE_SHARE)
-    if chosen:
-        verdict = chosen
+    if plant_finding is not None:
+        findings.append(plant_finding)
+    named = chosen + (["plant_dynamics"] if plant_finding is not None else [])
+    reason = ""
+    explained = (current.nrmse_test <= EXPLAINED_NRMSE
+                 and current.nrmse_test <= EXPLAINED_RATIO * current.nrmse_train + 0.005)
+    if not cover["ok"]:
+        verdict = ["unexplained"]
+        reason = "the held-out part is outside the training part's coverage: " + cover["reason"] + \
+            "; no effect is named from an extrapolation"
+    elif named and not explained:
+        verdict = ["unexplained"]
+        reason = (f"the calibrated model with {', '.join(named)} leaves a held-out NRMSE of {current.nrmse_test:.3g} "
+                  f"(training {current.nrmse_train:.3g}); a verdict needs at most {EXPLAINED_NRMSE:g} and at most "
+                  f"{EXPLAINED_RATIO:g} × training + 0.005")
+    elif named:
+        verdict = named
     elif structured:
         verdict = ["unexplained"]
+        reason = "the residual is structured (Ljung-Box and AR share) but no candidate is significant"
     else:
         verdict = ["none"]
     result = DiagnosisResult({
         "format": FORMAT,
-        "nominal": {"nrmse_train": nominal.nrmse_train, "nrmse_test": nominal.nrmse_test,
+        "nominal": {"nrmse_train": calibrated.nrmse_train, "nrmse_test": calibrated.nrmse_test,
                     "uncalibrated_nrmse_train": nr0_tr, "uncalibrated_nrmse_test": nr0_te},
         "localization": [{k: v for k, v in d.items()} for d in loc],
         "findings": findings,
         "verdict": verdict,
+        "reason": reason,
+        "coverage": cover,
         "final": {"nrmse_train": current.nrmse_train, "nrmse_test": current.nrmse_test},
         "tests": {k: v for k, v in tests.items() if not k.startswith("_")},
         "candidates": considered,
-        "effects": effects_section(findings, model),
+        "effects": {**effects_section(findings, model), **(g_overrides(plant_info, params) if plant_info else {})},
+        "plant": plant_info or {},
         "calibration": {"amplifier_gain_factor": float(g), "train_samples": model.n_train,
                         "search_samples": search.n},
         "recording": {"n": model.n, "sample_rate_hz": fs, "axes": len(ys), "charge_channel": ve is not None,
-                      "train_samples": model.n_train, "static_plant": model.static_plant},
+                      "train_samples": model.n_train, "test_samples": model.n_test, "split": model.split,
+                      "static_plant": model.static_plant},
         "elapsed_s": time.perf_counter() - t0,
     })
-    if ve is not None and nominal.ve is not None:
-        result["nominal"]["ve_nrmse_test"] = nominal.ve["nrmse_test"]
+    if ve is not None and calibrated.ve is not None:
+        result["nominal"]["ve_nrmse_test"] = calibrated.ve["nrmse_test"]
     result.details = {"model": model, "nominal": nominal, "final": current, "uncalibrated": pred0, "tests": tests}
     return result
+
+
+def _plant_step(model, search, nominal):
+    """Re-identify G (:func:`.plant.reidentify_g`) at the twin's delay and at one or two samples
+    more (a delay is not a property of G: re-identified at a wrong delay, G would absorb part of
+    it). Keeps G when it explains the residual (ΔBIC < threshold with 5 parameters per path,
+    held-out gain ≥ PLANT_MIN_TEST_GAIN). Returns (plant finding or None, info or None, the fit
+    to continue from, delay finding or None)."""
+    from .plant import reidentify_g
+
+    C0 = model.pc.C.copy()
+    trials = []
+    for k in range(3):
+        spec = replace(nominal.spec, delay=nominal.spec.delay + k)
+        model.set_plant(C0)
+        try:
+            f0 = model.fit(spec)
+            C1, info = reidentify_g(model, f0)
+            model.set_plant(C1)
+            f1 = model.fit(spec, want_ve=True)
+            if k == 0:
+                C2, info2 = reidentify_g(model, f1)
+                model.set_plant(C2)
+                f2 = model.fit(spec, want_ve=True)
+                if f2.rss_train < f1.rss_train:
+                    f1, info, C1 = f2, info2, C2
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+            continue
+        trials.append((f1.rss_train, k, f1, C1, info))
+    model.set_plant(C0)
+    if not trials:
+        return None, None, nominal, None
+    base = next((t for t in trials if t[1] == 0), None)
+    best = min(trials, key=lambda t: t[0])
+    n_eff = _n_eff(model, nominal)
+    delay_finding = None
+    if base is not None and best[1] > 0:
+        dbic_d = _bic(n_eff, base[0], best[0], 1)
+        gain_d = 1 - best[2].nrmse_test / base[2].nrmse_test if base[2].nrmse_test > 0 else 0.0
+        if dbic_d < BIC_THRESHOLD and gain_d >= MIN_TEST_GAIN:
+            delay_finding = {"effect": "delay", "parameters": {"extra_delay_samples": int(best[1])},
+                             "nrmse_test_before": float(base[2].nrmse_test),
+                             "nrmse_test_after": float(best[2].nrmse_test), "delta_bic": float(dbic_d),
+                             "evidence": f"G re-identified at {best[1]} more sample(s) of delay: held-out NRMSE "
+                                         f"{base[2].nrmse_test:.4g} → {best[2].nrmse_test:.4g}"}
+        else:
+            best = base
+    elif base is not None:
+        best = base
+    _rss, k, f1, C1, info = best
+    ref = nominal if k == 0 else model.fit(replace(nominal.spec, delay=nominal.spec.delay + k))
+    dbic = _bic(n_eff, ref.rss_train, f1.rss_train, info["n_params"])
+    gain = 1 - f1.nrmse_test / ref.nrmse_test if ref.nrmse_test > 0 else 0.0
+    info.update({"delta_bic": dbic, "test_gain": gain, "nrmse_test_after": f1.nrmse_test, "kept": False,
+                 "extra_delay_samples": int(k)})
+    if dbic < BIC_THRESHOLD and gain >= PLANT_MIN_TEST_GAIN:
+        info["kept"] = True
+        model.set_plant(C1)
+        if search is not model:
+            search.set_plant(C1)
+        params = {kk: {q: v[q] for q in ("dc_gain_um_per_v", "f_n_hz", "zeta", "gain", "zero", "pole", "a1", "a2")
+                       if q in v} for kk, v in info["paths"].items()}
+        finding = {"effect": "plant_dynamics", "parameters": {"paths": params, "fit_pct": info["fit_pct"]},
+                   "nrmse_test_before": float(ref.nrmse_test), "nrmse_test_after": float(f1.nrmse_test),
+                   "delta_bic": float(dbic),
+                   "evidence": (f"G re-identified on the training part (N4SID + output error, "
+                                f"{len(info['paths'])} paths, {info['n_params']} parameters): held-out NRMSE "
+                                f"{ref.nrmse_test:.4g} → {f1.nrmse_test:.4g}")}
+        return finding, info, f1, delay_finding
+    if delay_finding is not None:  # the delay holds without a new G: continue from the delayed nominal
+        return None, {"kept": False, "delta_bic": dbic, "test_gain": gain, "paths": {}}, \
+            model.fit(replace(nominal.spec, delay=nominal.spec.delay + k), want_ve=True), delay_finding
+    return None, {"kept": False, "delta_bic": dbic, "test_gain": gain, "paths": {}}, nominal, None
+
+
+def _join(u, ys, ve, t, fs, other):
+    """Concatenate a fitting and a test recording, with a 0.2 s rest (u = 0, in neither part) between
+    them: (u, ys, ve, t, (train_mask, test_mask))."""
+    u2, ys2, ve2, _t2, fs2 = other
+    if abs(fs2 - fs) > 1e-6 * fs:
+        raise DiagnosisError(f"--test recording is sampled at {fs2:g} Hz, the fitting one at {fs:g} Hz")
+    if len(ys2) != len(ys):
+        raise DiagnosisError(f"--test recording has {len(ys2)} laser channels, the fitting one {len(ys)}")
+    gap = int(round(0.2 * fs))
+    n1, n2 = u.shape[0], u2.shape[0]
+    U = np.vstack([u, np.zeros((gap, 2)), u2])
+    Y = [np.r_[a, np.full(gap, a[-1]), b] for a, b in zip(ys, ys2)]
+    V = None if (ve is None or ve2 is None) else np.r_[ve, np.full(gap, ve[-1]), ve2]
+    n = n1 + gap + n2
+    T = np.arange(n) / fs
+    tr = np.zeros(n, dtype=bool)
+    te = np.zeros(n, dtype=bool)
+    tr[:n1] = True
+    te[n1 + gap:] = True
+    return U, Y, V, T, (tr, te)
+
+
+def coverage(model) -> dict:
+    """Does the held-out part stay inside what the training part covered? (amplitude, slope, spectrum
+    of the commands of each driven axis; thresholds COVERAGE_MAX, SPECTRUM_MAX)."""
+    from scipy.signal import welch
+
+    out = {"ok": True, "reason": "", "axes": {}}
+    reasons = []
+    for ax in model.active:
+        u = model.u[:, ax]
+        utr, ute = u[model.tr], u[model.te]
+        lo, hi = float(utr.min()), float(utr.max())
+        span = max(hi - lo, 1e-12)
+        amp_out = float(np.mean((ute < lo - 0.02 * span) | (ute > hi + 0.02 * span)))
+        du = np.abs(np.diff(u))
+        dtr = du[model.tr[1:] & model.tr[:-1]]
+        dte = du[model.te[1:] & model.te[:-1]]
+        smax = float(dtr.max()) if dtr.size else 0.0
+        slope_out = float(np.mean(dte > 1.05 * smax + 1e-12)) if dte.size else 0.0
+        nper = int(min(1024, max(64, model.n_test // 8)))
+        _f, ptr = welch(utr - utr.mean(), nperseg=min(nper, utr.size))
+        _f, pte = welch(ute - ute.mean(), nperseg=min(nper, ute.size))
+        m = min(ptr.size, pte.size)
+        ptr, pte = ptr[:m] / max(ptr[:m].sum(), 1e-300), pte[:m] / max(pte[:m].sum(), 1e-300)
+        spec_out = float(np.sum(pte[ptr < 0.01 * pte]))
+        out["axes"][f"u{ax}"] = {"train_range_v": [lo, hi], "test_outside_range_share": amp_out,
+                                 "test_faster_than_train_share": slope_out, "test_power_outside_train_band": spec_out}
+        if amp_out > COVERAGE_MAX:
+            reasons.append(f"{100 * amp_out:.0f} % of the held-out u{ax} lies outside the training range "
+                           f"{lo:.3g} … {hi:.3g} V")
+        if slope_out > COVERAGE_MAX:
+            reasons.append(f"{100 * slope_out:.0f} % of the held-out u{ax} moves faster than any training sample")
+        if spec_out > SPECTRUM_MAX:
+            reasons.append(f"{100 * spec_out:.0f} % of the held-out u{ax} power lies in bands the training part "
+                           f"does not excite")
+    if reasons:
+        out["ok"] = False
+        out["reason"] = "; ".join(reasons)
+    return out
 
 
 def _refine_gain(model: RecordingModel, spec: Spec) -> float:

@@ -22,7 +22,7 @@ from ..plant.effects import CREEP_TAUS_S, mode_biquad  # the kernel's creep chai
 from .sim import (PlantConstants, front_end, highpass, lowpass, preisach_basis,
                   resonance_filter, volts_to_scaled)
 
-__all__ = ["DiagnosisError", "Spec", "Fit", "RecordingModel", "CREEP_TAUS_S", "LAMBDA_NM"]
+__all__ = ["DiagnosisError", "Spec", "Fit", "RecordingModel", "CREEP_TAUS_S", "LAMBDA_NM", "split_masks"]
 
 LAMBDA_NM = 632.8
 """HeNe wavelength [nm]: interferometer cyclic error periods λ/2 and λ/4 (0.3164 / 0.1582 µm)."""
@@ -84,7 +84,7 @@ class RecordingModel:
     :param fs: sample rate [Hz]. ``train_frac``: fraction of samples for training.
     """
 
-    def __init__(self, u, ys, ve, t, fs, params, train_frac=0.65):
+    def __init__(self, u, ys, ve, t, fs, params, train_frac=0.65, split="interleaved", masks=None):
         self.u = np.ascontiguousarray(u, dtype=float)
         self.ys = [np.asarray(y, dtype=float) for y in ys]
         self.ve = None if ve is None else np.asarray(ve, dtype=float)
@@ -103,11 +103,18 @@ class RecordingModel:
             self.pc.C = np.zeros((4, 6))
             self.pc.C[:, 0] = g
         self.active = [0] + ([1] if np.any(self.u[:, 1] != 0) else [])
-        self.n_train = int(round(train_frac * self.n))
-        if self.n_train < 200 or self.n - self.n_train < 100:
+        self.split = split if masks is None else "given"
+        if masks is not None:
+            tr, te = (np.asarray(m, dtype=bool) for m in masks)
+            if tr.shape != (self.n,) or te.shape != (self.n,) or np.any(tr & te):
+                raise DiagnosisError("the train/test masks must be disjoint boolean arrays of the recording's length")
+        else:
+            tr, te = split_masks(self.n, train_frac, split)
+        self.tr, self.te = tr, te
+        self.n_train = int(tr.sum())
+        self.n_test = int(te.sum())
+        if self.n_train < 200 or self.n_test < 100:
             raise DiagnosisError(f"recording too short for a train/test split: {self.n} samples")
-        self.tr = slice(0, self.n_train)
-        self.te = slice(self.n_train, self.n)
         umin, umax = float(self.u.min()), float(self.u.max())
         span = max(umax - umin, 1e-3)
         g = self.pc.gain
@@ -123,6 +130,11 @@ class RecordingModel:
         self.ystd_te = [max(float(np.std(y[self.te])), 1e-12) for y in self.ys]
         self._cache: dict = {}
         self.r_nom = volts_to_scaled(self.pc.q, self.u_lo, self.u_hi)
+
+    def set_plant(self, C) -> None:
+        """Replace the linear part's path coefficients (``PlantConstants.C``, [4, 6]); drops the caches."""
+        self.pc.C = np.array(C, dtype=float)
+        self._cache.clear()
 
     # ------------------------------------------------------------------ specs
     def nominal_spec(self) -> Spec:
@@ -183,7 +195,7 @@ class RecordingModel:
         names = []
         tn = (self.t - self.t[0]) / max(self.t[-1] - self.t[0], 1e-9)
         for c in range(nch):
-            yb = base_pred[c] - base_pred[c][: max(1, self.n_train)].mean()
+            yb = base_pred[c] - base_pred[c][self.tr].mean()
             if spec.creep:
                 cr = np.column_stack([lowpass(yb[:, None].copy(), 1.0 - math.exp(-self.ts / tau))[:, 0] - yb
                                       for tau in CREEP_TAUS_S])
@@ -321,7 +333,7 @@ class RecordingModel:
             rss_te += r_te
             # weighted residual / weighted std: nrmse = sqrt(rss/n) / (std/w) with std = w
             nr_tr.append(math.sqrt(r_tr / self.n_train) * self.wstd[c] / self.ystd_tr[c])
-            nr_te.append(math.sqrt(r_te / (self.n - self.n_train)) * self.wstd[c] / self.ystd_te[c])
+            nr_te.append(math.sqrt(r_te / self.n_test) * self.wstd[c] / self.ystd_te[c])
         k = th.size + _front_params(spec, self.nominal_spec())
         f = Fit(spec, th, k, rss_tr, rss_te, float(np.sqrt(np.mean(np.square(nr_tr)))),
                 float(np.sqrt(np.mean(np.square(nr_te)))), None, extra_coef, None)
@@ -368,6 +380,32 @@ class RecordingModel:
         return {"pred": pred, "coef": coef, "rss_train": float(e[self.tr] @ e[self.tr]),
                 "rss_test": float(e[self.te] @ e[self.te]), "nrmse_train": _nrmse(self.ve[self.tr], pred[self.tr]),
                 "nrmse_test": _nrmse(self.ve[self.te], pred[self.te]), "leak_tau_s": leak_tau_s}
+
+
+#: blocks of the interleaved split (every block is train or test; test blocks spread evenly)
+SPLIT_BLOCKS = 15
+
+
+def split_masks(n: int, train_frac: float, split: str = "interleaved"):
+    """(train, test) boolean masks over ``n`` rows.
+
+    ``"head"``: the first ``train_frac`` of the rows train, the rest test (extrapolates in time
+    and often in amplitude or frequency). ``"interleaved"``: :data:`SPLIT_BLOCKS` equal blocks,
+    a share ``1 − train_frac`` of them held out, spread evenly (block i is held out when
+    ``floor((i + 1)(1 − f)) > floor(i (1 − f))``), so the held-out rows lie between training rows.
+    """
+    tr = np.zeros(n, dtype=bool)
+    if split == "head":
+        tr[: int(round(train_frac * n))] = True
+    elif split == "interleaved":
+        edges = np.linspace(0, n, SPLIT_BLOCKS + 1).round().astype(int)
+        q = 1.0 - train_frac
+        for i in range(SPLIT_BLOCKS):
+            if not math.floor((i + 1) * q + 1e-9) > math.floor(i * q + 1e-9):
+                tr[edges[i]:edges[i + 1]] = True
+    else:
+        raise DiagnosisError(f"split = {split!r}: use 'interleaved' or 'head'")
+    return tr, ~tr
 
 
 def _ridge_solve(G, b, prior, lam_rel=1e-10):

@@ -62,25 +62,29 @@ def write_report(result, directory, name: str = "diagnosis") -> Path:
     p_fin = model.predict(fin)[0]
     e0 = y - p_nom
     e1 = y - p_fin
-    split = t[model.n_train]
+    te = np.asarray(model.te, dtype=bool)
+    edges = np.flatnonzero(np.diff(np.r_[0, te.astype(int), 0]))
+    spans = [(t[a], t[min(b, t.size - 1)]) for a, b in zip(edges[::2], edges[1::2])]
     plots = []
     # time plot
     fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
     ax[0].plot(t, y, lw=0.6, label="measured y0")
     ax[0].plot(t, p_fin, lw=0.6, label="model (final)")
-    ax[0].axvline(split, color="k", ls="--", lw=0.8)
+    for a_, b_ in spans:
+        ax[0].axvspan(a_, b_, color="0.85", lw=0)
     ax[0].set_ylabel("y0 [µm]")
     ax[0].legend(loc="upper right")
     ax[1].plot(t, 1e3 * e0, lw=0.5, label="residual, calibrated nominal")
     ax[1].plot(t, 1e3 * e1, lw=0.5, label="residual, with findings")
-    ax[1].axvline(split, color="k", ls="--", lw=0.8, label="train | test")
+    for i_, (a_, b_) in enumerate(spans):
+        ax[1].axvspan(a_, b_, color="0.85", lw=0, label="held out" if i_ == 0 else None)
     ax[1].set_ylabel("residual [nm]")
     ax[1].set_xlabel("t [s]")
     ax[1].legend(loc="upper right")
     fig.tight_layout()
     fig.savefig(d / f"{name}_time.png", dpi=110)
     plt.close(fig)
-    plots.append(("Time: measurement, model and residuals (dashed: end of the training part)", f"{name}_time.png"))
+    plots.append(("Time: measurement, model and residuals (grey: held-out rows)", f"{name}_time.png"))
     # spectra
     fig, ax = plt.subplots(figsize=(8, 4.5))
     nper = int(min(4096, max(64, len(e0) // 8)))
@@ -138,7 +142,19 @@ def write_report(result, directory, name: str = "diagnosis") -> Path:
     plots.append(("Residual tests of the calibrated nominal", f"{name}_tests.png"))
     # markdown
     res = result
-    L = ["# Mismatch diagnosis", "", f"Verdict: **{', '.join(res['verdict'])}**", "",
+    cov = res.get("coverage", {})
+    L = ["# Mismatch diagnosis", "", f"Verdict: **{', '.join(res['verdict'])}**", ""]
+    if res.get("reason"):
+        L += [f"Reason: {res['reason']}.", ""]
+    L += [f"Held-out part: {res['recording'].get('split', '')} split, {res['recording'].get('test_samples', '')} of "
+          f"{res['recording']['n']} samples; coverage {'holds' if cov.get('ok', True) else 'does NOT hold'}"
+          + (f" ({cov['reason']})" if cov.get("reason") else "") + ".", ""]
+    for ax_, c_ in cov.get("axes", {}).items():
+        L.append(f"- {ax_}: training range {c_['train_range_v'][0]:.3g} … {c_['train_range_v'][1]:.3g} V; held-out "
+                 f"outside it {100 * c_['test_outside_range_share']:.1f} %, faster than training "
+                 f"{100 * c_['test_faster_than_train_share']:.1f} %, power outside the training band "
+                 f"{100 * c_['test_power_outside_train_band']:.1f} %")
+    L += ["",
          "| | NRMSE train | NRMSE test |", "|---|---|---|",
          f"| uncalibrated twin | {res['nominal']['uncalibrated_nrmse_train']:.4g} | {res['nominal']['uncalibrated_nrmse_test']:.4g} |",
          f"| calibrated nominal | {res['nominal']['nrmse_train']:.4g} | {res['nominal']['nrmse_test']:.4g} |",
@@ -169,6 +185,13 @@ def write_report(result, directory, name: str = "diagnosis") -> Path:
     for k, v in res["effects"].items():
         L.append(f"{k.split('.', 1)[1]} = {v!r}")
     L += ["```", ""]
+    if res.get("plant", {}).get("kept"):
+        L += ["## Re-identified linear dynamics (plant_dynamics)", "", "| path | DC gain [µm/V] | f_n [Hz] | ζ | pole |",
+              "|---|---|---|---|---|"]
+        for k, v in res["plant"]["paths"].items():
+            L.append(f"| {k} | {v['dc_gain_um_per_v']:.4g} | {v.get('f_n_hz', float('nan')):.4g} | "
+                     f"{v.get('zeta', float('nan')):.3g} | {v['pole']:.4g} |")
+        L += [""]
     out = d / f"{name}.md"
     out.write_text("\n".join(L))
     return out
