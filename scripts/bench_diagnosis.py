@@ -1,4 +1,6 @@
-"""Benchmark: diagnose a 60 s, 5 kHz one-axis twin recording (target: under a minute).
+"""Benchmark: diagnose a 60 s, 5 kHz one- or two-axis twin recording (target: under a minute).
+
+Reports wall and process CPU time (on a shared machine the CPU time is the comparable one).
 
 Not a test (no timing assertions anywhere). Usage::
 
@@ -19,6 +21,7 @@ def main(argv=None) -> int:
     ap.add_argument("--effect", default="delay", help="hidden effect of the benchmark recording, or 'none'")
     ap.add_argument("--excitation", default="zigzag", help="zigzag | chirp | stair")
     ap.add_argument("--seed", type=int, default=0, help="seed of the recording")
+    ap.add_argument("--two-axis", action="store_true", help="drive both axes (the 60 s two-axis target)")
     ap.add_argument("--quick", action="store_true", default=True, help="coarser candidate grids (the diagnosis's default)")
     ap.add_argument("--fine", dest="quick", action="store_false", help="finer candidate grids (diagnose --fine)")
     ap.add_argument("--json", type=Path, default=None, help="write the timings here")
@@ -31,13 +34,16 @@ def main(argv=None) -> int:
     diagnose(r0, quick=True)
     t0 = time.perf_counter()
     rec, truth = make_recording(None if a.effect == "none" else a.effect, excitation_kind=a.excitation,
-                                duration_s=a.duration, seed=a.seed)
+                                duration_s=a.duration, seed=a.seed, two_axis=a.two_axis)
     t_gen = time.perf_counter() - t0
     t1 = time.perf_counter()
+    c1 = time.process_time()
     res = diagnose(rec, quick=a.quick)
     t_diag = time.perf_counter() - t1
+    c_diag = time.process_time() - c1
     out = {"duration_s": a.duration, "samples": rec.n, "effect": truth["effect"], "verdict": res["verdict"],
-           "generate_s": t_gen, "diagnose_s": t_diag, "quick": a.quick}
+           "generate_s": t_gen, "diagnose_s": t_diag, "diagnose_cpu_s": c_diag, "quick": a.quick,
+           "plant_dynamics_kept": bool(res.get("plant", {}).get("kept")), "split": res["recording"]["split"]}
     print(json.dumps(out, indent=2))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)

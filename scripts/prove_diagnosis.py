@@ -92,22 +92,33 @@ def main(argv=None) -> int:
 
     effects = EFFECTS if a.effects == "all" else tuple(a.effects.split(","))
     if a.render_only:
-        runs = json.loads((a.out / "prove.json").read_text())["runs"]
+        jl = a.out / "prove_runs.jsonl"
+        runs = ([json.loads(x) for x in jl.read_text().splitlines() if x.strip()] if jl.exists() else
+                json.loads((a.out / "prove.json").read_text())["runs"])
         effects = tuple(e for e in effects if any(r["effect"] == e for r in runs))
         render(runs, effects, a)
         return 0
     recdir = a.out / "recordings"
     recdir.mkdir(parents=True, exist_ok=True)
+    def plan(gen, seed0, n_seeds, n_nulls):
+        # seed-major, the null runs spread among the effect runs (a partial run still covers every effect)
+        eff = [(gen, e, seed0 + s) for s in range(n_seeds) for e in effects]
+        nul = [(gen, None, 100 + seed0 + s) for s in range(n_nulls)]
+        out, k = [], max(1, len(eff) // max(len(nul), 1))
+        for i, j in enumerate(eff):
+            out.append(j)
+            if nul and (i + 1) % k == 0:
+                out.append(nul.pop(0))
+        return out + nul
+
     jobs = []
     if a.generator in ("twin", "both"):
-        jobs += [("twin", e, a.seed0 + s) for e in effects for s in range(a.seeds)] + \
-            [("twin", None, 100 + a.seed0 + s) for s in range(a.nulls)]
+        jobs += plan("twin", a.seed0, a.seeds, a.nulls)
     if a.generator in ("foreign", "both"):
-        jobs += [("foreign", e, a.seed0 + s) for e in effects for s in range(a.seeds)] + \
-            [("foreign", None, 100 + a.seed0 + s) for s in range(a.nulls)]
-        jobs += [("foreign", e, a.holdout_seed0 + s) for e in effects for s in range(a.holdout_seeds)] + \
-            [("foreign", None, a.holdout_seed0 + 100 + s) for s in range(a.holdout_seeds * 2)]
+        jobs += plan("foreign", a.seed0, a.seeds, a.nulls)
+        jobs += plan("foreign", a.holdout_seed0, a.holdout_seeds, a.holdout_seeds * 2)
     runs = []
+    (a.out / "prove_runs.jsonl").unlink(missing_ok=True)
     for i, (gen, eff, seed) in enumerate(jobs):
         exc = EXCITATIONS[seed % 3]
         # variants: every third run two-axis, every third (other) run without the charge channel

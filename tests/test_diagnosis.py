@@ -208,13 +208,14 @@ def _wrong_g(scale_gain=1.3, scale_pole=1.3, scale_mode=0.7, scale_cross=0.7):
     ov = {}
     for g in ("g00", "g01", "g11"):
         pole, a1, a2 = p[f"mechanics.{g}_pole"], p[f"mechanics.{g}_a1"], p[f"mechanics.{g}_a2"]
-        s_real = math.log(-pole) * 5000.0 * scale_pole
+        # the real pole sits at z = −pole on the negative real axis (near Nyquist): scale its distance
+        # from the unit circle
         z = np.roots([1.0, a1, a2])[0]
         s = np.log(complex(z)) * 5000.0
         wn, zeta = abs(s) * scale_mode, -s.real / abs(s)
         s2 = complex(-zeta * wn, wn * math.sqrt(1 - zeta ** 2))
         z2 = np.exp(s2 / 5000.0)
-        ov[f"mechanics.{g}_pole"] = -math.exp(s_real / 5000.0)
+        ov[f"mechanics.{g}_pole"] = math.copysign(1 - (1 - abs(pole)) * scale_pole, pole)
         ov[f"mechanics.{g}_a1"] = float(-2 * z2.real)
         ov[f"mechanics.{g}_a2"] = float(abs(z2) ** 2)
         ov[f"mechanics.{g}_gain"] = p[f"mechanics.{g}_gain"] * (scale_gain if g != "g01" else 1 / scale_gain)
@@ -276,12 +277,25 @@ def test_hidden_effect_survives_a_g_wrong_by_30_percent(scale):
 
 
 def test_fit_on_one_recording_and_test_on_another():
-    a, _ = make_recording(None, excitation_kind="zigzag", duration_s=2.0, seed=4)
-    b, _ = make_recording(None, excitation_kind="zigzag", duration_s=1.5, seed=4)
+    from piezo_env.diagnosis.synth import excitation
+    from piezo_env.simulator import Simulator
+
+    # A and B: the same twin and command, other noise; then B twice as fast (outside A's coverage)
+    u0 = excitation("zigzag", 2.0, 5000.0, np.random.default_rng(4))
+    sim = Simulator(TwinParams())
+
+    def rec(u, seed):
+        s = sim.open_loop(u, np.zeros_like(u), seed=seed).signals
+        return {"t": np.arange(u.size) / 5000.0, "u0": u, "y0": s["y0_meas"]}
+
+    a, b = rec(u0, 1), rec(u0, 2)
     r = diagnose(a, test=b, quick=True)
-    assert r["recording"]["train_samples"] == a.n and r["recording"]["test_samples"] == b.n
-    assert r["verdict"] == ["none"]
-    c = {k: b[k] for k in b.columns if k not in ("u1", "y1")}
+    assert r["recording"]["train_samples"] == u0.size and r["recording"]["test_samples"] == u0.size
+    assert r["coverage"]["ok"] and r["verdict"] == ["none"], r["reason"]
+    fast = rec(u0[::2].copy(), 3)
+    r = diagnose(a, test=fast, quick=True)
+    assert not r["coverage"]["ok"] and r["verdict"] == ["unexplained"] and "faster" in r["reason"]
+    c = {"u0": u0, "y0": b["y0"], "u1": u0, "y1": b["y0"]}
     with pytest.raises(DiagnosisError, match="laser channels"):
         diagnose(a, test=c)
 

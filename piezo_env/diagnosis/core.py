@@ -35,6 +35,10 @@ SEARCH_SAMPLES = 25000
 #: the re-identified G (``plant_dynamics``) is kept when ΔBIC < BIC_THRESHOLD and the held-out NRMSE
 #: falls by at least this fraction
 PLANT_MIN_TEST_GAIN = 0.05
+#: at most this many alternations of (G re-identified, calibration refitted); stop when the training
+#: RSS falls by less than PLANT_CONVERGED (relative) in a pass
+PLANT_PASSES = 8
+PLANT_CONVERGED = 0.02
 #: among the significant candidates, those whose held-out gain reaches this share of the best
 #: held-out gain compete on ΔBIC (a candidate that explains much less of the held-out part loses)
 HELD_OUT_SHARE = 0.5
@@ -315,16 +319,14 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
     nominal = model.fit(nom_spec, want_ve=True)
     calibrated = nominal
     # --- linear dynamics first: re-identify G on the training part (plant_dynamics)
-    plant_finding, plant_info, delay_finding = None, None, None
-    if plant and not model.static_plant:
-        plant_finding, plant_info, nominal, delay_finding = _plant_step(model, search, nominal)
+    plant_finding, plant_info, dropped = None, None, []
     # --- locate
     e_nom = model.ys[0] - model.predict(nominal)[0]
     tests, loc = localize(e_nom, u[:, 0], ys[0], fs)
     # --- name
     current = nominal
-    chosen = ["delay"] if delay_finding else []
-    findings = [delay_finding] if delay_finding else []
+    chosen = []
+    findings = []
     considered = {}
     ve_base = nominal.ve
     round_cands = None
@@ -384,6 +386,12 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         round_cands = {s[1] for s in sig}
         if len(round_cands) <= 1:
             break
+    # the linear dynamics: G re-identified on the training part with the found terms in place; each
+    # found term must still hold on top of the new G (else it only stood for a wrong G)
+    if plant and not model.static_plant:
+        current, plant_finding, plant_info, dropped = _plant_confirm(model, search, current, chosen, findings)
+        chosen = [c for c in chosen if c not in dropped]
+        findings = [f for f in findings if f["effect"] not in dropped]
     # output-error refinement of the amplifier gain on the final model (after the catalogue, so
     # that it cannot absorb a candidate's physics); kept only when ΔBIC < threshold
     g = _refine_gain(search, current.spec)
@@ -434,7 +442,7 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         "tests": {k: v for k, v in tests.items() if not k.startswith("_")},
         "candidates": considered,
         "effects": {**effects_section(findings, model), **(g_overrides(plant_info, params) if plant_info else {})},
-        "plant": plant_info or {},
+        "plant": {**(plant_info or {}), "dropped_effects": dropped},
         "calibration": {"amplifier_gain_factor": float(g), "train_samples": model.n_train,
                         "search_samples": search.n},
         "recording": {"n": model.n, "sample_rate_hz": fs, "axes": len(ys), "charge_channel": ve is not None,
@@ -448,6 +456,112 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
     return result
 
 
+_TERM_FIELDS = {"delay": ("delay",), "amplifier_bandwidth": ("bw_hz",), "slew_limit": ("slew_v_per_ms",),
+                "saturation": ("v_max",), "rate_dependent_hysteresis": ("relax_tau_ms",), "quantization": ("bits",),
+                "creep": ("creep",), "thermal_drift": ("drift",), "sensor_nonlinearity": ("sensor_period_um",),
+                "resonance": ("resonance",), "cross_coupling": ("cross",), "charge_leakage": ("leak_tau_s",)}
+
+
+def _with_terms(base: Spec, source: Spec, effects) -> Spec:
+    """``base`` with the settings of ``effects`` taken from ``source``."""
+    kw = {f: getattr(source, f) for e in effects for f in _TERM_FIELDS.get(e, ())}
+    return replace(base, **kw)
+
+
+def _reidentify(model, src, spec, C_start, f_start):
+    """Alternate G (:func:`.plant.reidentify_g` on ``src``) and the calibration (on ``model``), from
+    ``C_start``: at most PLANT_PASSES passes. Returns (C, info or None, fit on ``model``)."""
+    from .plant import reidentify_g
+
+    src.set_plant(C_start)
+    model.set_plant(C_start)
+    C1, info, f1 = C_start, None, f_start
+    for _pass in range(PLANT_PASSES):
+        C2, info2 = reidentify_g(src, src.fit(spec))
+        src.set_plant(C2)
+        model.set_plant(C2)
+        f2 = model.fit(spec, want_ve=True)
+        if info is not None and f2.rss_train >= f1.rss_train:
+            break
+        done = info is not None and f2.rss_train > (1 - PLANT_CONVERGED) * f1.rss_train
+        C1, info, f1 = C2, info2, f2
+        if done:
+            break
+    src.set_plant(C1)
+    model.set_plant(C1)
+    return C1, info, f1
+
+
+def _plant_confirm(model, search, current, chosen, findings):
+    """The linear dynamics (docs/DIAGNOSIS.md, 1a). G_0 is re-identified on the calibrated nominal
+    (no catalogue term); it is kept when it explains the residual (ΔBIC < threshold with 5
+    parameters per path, held-out gain ≥ PLANT_MIN_TEST_GAIN). Each term the catalogue found is then
+    re-tested alone on top of G_0 (ΔBIC < threshold and ≥ MIN_TEST_GAIN held-out gain against the
+    nominal with G_0) and dropped if it no longer holds: it only stood for a wrong G. Finally G is
+    re-identified with the kept terms in place. Returns (fit, plant finding or None, info, dropped)."""
+    C0 = model.pc.C.copy()
+    nom = model.nominal_spec()
+    src = search  # G is re-identified on the search part (the first SEARCH_SAMPLES) of long recordings
+    try:
+        f_nom = model.fit(nom, want_ve=True)
+        G0, info0, f_g0 = _reidentify(model, src, nom, C0, f_nom)
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+        model.set_plant(C0)
+        src.set_plant(C0)
+        return current, None, {"kept": False, "paths": {}}, []
+    n_eff = _n_eff(model, f_nom)
+    dbic = _bic(n_eff, f_nom.rss_train, f_g0.rss_train, info0["n_params"] if info0 else 1)
+    gain = 1 - f_g0.nrmse_test / f_nom.nrmse_test if f_nom.nrmse_test > 0 else 0.0
+    info = {"delta_bic": dbic, "test_gain": gain, "nrmse_test_nominal": f_nom.nrmse_test,
+            "nrmse_test_g0": f_g0.nrmse_test, "kept": False, "paths": {}}
+    if info0 is None or not (dbic < BIC_THRESHOLD and gain >= PLANT_MIN_TEST_GAIN):
+        model.set_plant(C0)
+        src.set_plant(C0)
+        return current, None, info, []
+    info["kept"] = True
+    n_eff0 = _n_eff(model, f_g0)
+    kept, dropped = [], []
+    for eff in chosen:
+        if eff == "charge_leakage":
+            kept.append(eff)
+            continue
+        f_e = model.fit(_with_terms(nom, current.spec, [eff]))
+        dk = max(f_e.n_params - f_g0.n_params, 1)
+        d = _bic(n_eff0, f_g0.rss_train, f_e.rss_train, dk)
+        g = 1 - f_e.nrmse_test / f_g0.nrmse_test if f_g0.nrmse_test > 0 else 0.0
+        info.setdefault("recheck", {})[eff] = {"delta_bic": d, "test_gain": g}
+        (kept if (d < BIC_THRESHOLD and g >= MIN_TEST_GAIN) else dropped).append(eff)
+    spec = _with_terms(nom, current.spec, kept)
+    try:
+        C1, info1, f1 = _reidentify(model, src, spec, G0, model.fit(spec, want_ve=True))
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+        C1, info1, f1 = G0, None, model.fit(spec, want_ve=True)
+    info1 = info1 or info0
+    # the kept terms with the twin's G: if the re-identified G does not beat it, G is not claimed
+    model.set_plant(C0)
+    src.set_plant(C0)
+    f_c = model.fit(spec, want_ve=True)
+    d_c = _bic(_n_eff(model, f_c), f_c.rss_train, f1.rss_train, info1["n_params"])
+    info["delta_bic_with_terms"] = d_c
+    if not (d_c < BIC_THRESHOLD and f1.nrmse_test <= (1 - PLANT_MIN_TEST_GAIN) * f_c.nrmse_test):
+        info["kept"] = False
+        return f_c, None, info, dropped
+    model.set_plant(C1)
+    src.set_plant(C1)
+    info.update({"paths": info1["paths"], "fit_pct": info1["fit_pct"], "n_params": info1["n_params"],
+                 "nrmse_test_after": f1.nrmse_test})
+    params = {k: {q: v[q] for q in ("dc_gain_um_per_v", "f_n_hz", "zeta", "gain", "zero", "pole", "a1", "a2")
+                  if q in v} for k, v in info["paths"].items()}
+    finding = {"effect": "plant_dynamics", "parameters": {"paths": params, "fit_pct": info["fit_pct"]},
+               "nrmse_test_before": float(f_nom.nrmse_test), "nrmse_test_after": float(f_g0.nrmse_test),
+               "delta_bic": float(dbic),
+               "evidence": (f"G re-identified on the training part (N4SID + output error, {len(info['paths'])} "
+                            f"paths, {info['n_params']} parameters): held-out NRMSE of the calibrated nominal "
+                            f"{f_nom.nrmse_test:.4g} → {f_g0.nrmse_test:.4g}"
+                            + (f"; no longer significant on top of it: {', '.join(dropped)}" if dropped else ""))}
+    return f1, finding, info, dropped
+
+
 def _plant_step(model, search, nominal):
     """Re-identify G (:func:`.plant.reidentify_g`) at the twin's delay and at one or two samples
     more (a delay is not a property of G: re-identified at a wrong delay, G would absorb part of
@@ -457,25 +571,31 @@ def _plant_step(model, search, nominal):
     from .plant import reidentify_g
 
     C0 = model.pc.C.copy()
+    src = search  # G is re-identified on the search part (the first SEARCH_SAMPLES) of long recordings
     trials = []
     for k in range(3):
         spec = replace(nominal.spec, delay=nominal.spec.delay + k)
         model.set_plant(C0)
+        src.set_plant(C0)
         try:
-            f0 = model.fit(spec)
-            C1, info = reidentify_g(model, f0)
-            model.set_plant(C1)
-            f1 = model.fit(spec, want_ve=True)
+            C1, info = reidentify_g(src, src.fit(spec))
+            src.set_plant(C1)
             if k == 0:
-                C2, info2 = reidentify_g(model, f1)
+                C2, info2 = reidentify_g(src, src.fit(spec))
+                model.set_plant(C1)
+                f1 = model.fit(spec, want_ve=True)
                 model.set_plant(C2)
                 f2 = model.fit(spec, want_ve=True)
                 if f2.rss_train < f1.rss_train:
                     f1, info, C1 = f2, info2, C2
+            else:
+                model.set_plant(C1)
+                f1 = model.fit(spec, want_ve=True)
         except (ValueError, np.linalg.LinAlgError, FloatingPointError):
             continue
         trials.append((f1.rss_train, k, f1, C1, info))
     model.set_plant(C0)
+    src.set_plant(C0)
     if not trials:
         return None, None, nominal, None
     base = next((t for t in trials if t[1] == 0), None)

@@ -179,15 +179,18 @@ def identify_twin(recs: dict, params=None):
             twin = TwinParams({**twin.as_dict(), "timing.extra_delay_samples":
                                int(twin["timing.extra_delay_samples"]) + int(d)})
         try:
-            C, info = reidentify_g(m, fbest)
-            m.set_plant(C)
-            f2 = m.fit(fbest.spec)
-            C2, info2 = reidentify_g(m, f2)
-            m.set_plant(C2)
-            f3 = m.fit(fbest.spec)
-            if f3.rss_train < f2.rss_train:
-                info, f2 = info2, f3
-            if f2.rss_train < fbest.rss_train:
+            f2, info = fbest, None
+            for _pass in range(8):  # alternate G and the calibration (diagnosis.core.PLANT_PASSES)
+                C, info_k = reidentify_g(m, f2)
+                m.set_plant(C)
+                f3 = m.fit(fbest.spec)
+                if f3.rss_train >= f2.rss_train:
+                    break
+                done = f3.rss_train > 0.98 * f2.rss_train
+                f2, info = f3, info_k
+                if done:
+                    break
+            if info is not None and f2.rss_train < fbest.rss_train:
                 g = g_overrides(info, twin)
                 TwinParams({**twin.as_dict(), **g})
                 twin = TwinParams({**twin.as_dict(), **g})

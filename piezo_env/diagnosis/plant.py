@@ -131,6 +131,9 @@ def reidentify_g(model, fit):
         # paths into output c from the driven actuators: row index of C for (input ax → output c)
         prs = [(ax, PATHS.index(f"g{ax}{c}")) for ax in model.active]
         y = model.ys[c]
+        if getattr(fit, "_E", None) is not None and fit._E[c].shape[1]:
+            # the fit's additive terms (creep, drift, cyclic error, mode, coupling) are not G's
+            y = y - fit._E[c] @ fit.theta[fit._p + nch:]
         nominal_parts = {ax: structured_response(path_theta(C[r]), ups[ax]) for ax, r in prs}
         pred_lin = sum(nominal_parts.values())
         off = float(np.mean((y - pred_lin)[mask]))
