@@ -200,9 +200,9 @@ def render(runs, effects, a):
         if gen == "foreign":
             tune = [r for r in rr if not r.get("held_out_seed")]
             held = [r for r in rr if r.get("held_out_seed")]
-            groups += [(f"foreign, tuning seeds", tune)] if tune else []
-            groups += [(f"foreign, held-out seeds", held)] if held else []
-            groups += [(f"foreign, all seeds", rr)] if (tune and held) else []
+            groups += [("foreign, tuning seeds", tune)] if tune else []
+            groups += [("foreign, held-out seeds", held)] if held else []
+            groups += [("foreign, all seeds", rr)] if (tune and held) else []
         else:
             groups.append(("twin", rr))
     L = ["# Diagnosis proof on concealed effects", ""]

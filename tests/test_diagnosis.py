@@ -259,12 +259,24 @@ def test_wrong_g_is_reported_as_plant_dynamics_not_as_a_nonlinear_effect():
     assert r["verdict"] == ["plant_dynamics"]
     f = r["findings"][-1]
     assert f["effect"] == "plant_dynamics" and f["nrmse_test_after"] < 0.3 * f["nrmse_test_before"]
-    # the exported G is the recording's (default twin), not the wrong nominal: DC gain of G00 within 5 %
+    # the exported G is the recording's (default twin), not the wrong nominal: G00's mode within 3 %
+    # (the wrong nominal's is 30 % lower), its DC gain (× the calibrated v_amp gain) within 10 %
     p0 = TwinParams()
-    dc = lambda k, n, p, a1, a2: k * (1 + n) / ((1 + p) * (1 + a1 + a2))  # noqa: E731
-    g = [r["effects"][f"mechanics.g00_{k}"] for k in ("gain", "zero", "pole", "a1", "a2")]
+
+    def mode_hz(a1, a2):
+        z = np.roots([1.0, a1, a2])[0]
+        return abs(np.log(complex(z))) * 5000.0 / (2 * math.pi)
+
+    def dc(k, n, p, a1, a2):
+        return k * (1 + n) / ((1 + p) * (1 + a1 + a2))
+
+    e = r["effects"]
+    f_found = mode_hz(e["mechanics.g00_a1"], e["mechanics.g00_a2"])
+    f_true = mode_hz(p0["mechanics.g00_a1"], p0["mechanics.g00_a2"])
+    assert abs(f_found / f_true - 1) < 0.03
+    g = [e[f"mechanics.g00_{k}"] for k in ("gain", "zero", "pole", "a1", "a2")]
     g_true = [p0[f"mechanics.g00_{k}"] for k in ("gain", "zero", "pole", "a1", "a2")]
-    assert abs(dc(*g) / dc(*g_true) - 1) < 0.05
+    assert abs(dc(*g) / dc(*g_true) - 1) < 0.10
     TwinParams({**p0.as_dict(), **r["effects"]})
 
 

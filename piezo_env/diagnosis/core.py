@@ -322,7 +322,8 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
     plant_finding, plant_info, dropped = None, None, []
     # --- locate
     e_nom = model.ys[0] - model.predict(nominal)[0]
-    tests, loc = localize(e_nom, u[:, 0], ys[0], fs)
+    used = model.tr | model.te  # (--fit/--test: not the rest between the recordings)
+    tests, loc = localize(e_nom[used], u[used, 0], ys[0][used], fs)
     # --- name
     current = nominal
     chosen = []
@@ -406,7 +407,7 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         else:
             model.pc.gain = g0
             g = 1.0
-    structured = (tests["ljung_box"]["p_adj"] < 0.01 and _ar_share(e_nom) >= STRUCTURE_SHARE)
+    structured = (tests["ljung_box"]["p_adj"] < 0.01 and _ar_share(e_nom[used]) >= STRUCTURE_SHARE)
     if plant_finding is not None:
         findings.append(plant_finding)
     named = chosen + (["plant_dynamics"] if plant_finding is not None else [])
@@ -525,7 +526,16 @@ def _plant_confirm(model, search, current, chosen, findings):
         if eff == "charge_leakage":
             kept.append(eff)
             continue
-        f_e = model.fit(_with_terms(nom, current.spec, [eff]))
+        # the term with G re-identified around it, against G_0 without it (both get a new G)
+        s_e = _with_terms(nom, current.spec, [eff])
+        try:
+            _Ce, _ie, f_e = _reidentify(model, src, s_e, G0, model.fit(s_e))
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+            model.set_plant(G0)
+            src.set_plant(G0)
+            f_e = model.fit(s_e)
+        model.set_plant(G0)
+        src.set_plant(G0)
         dk = max(f_e.n_params - f_g0.n_params, 1)
         d = _bic(n_eff0, f_g0.rss_train, f_e.rss_train, dk)
         g = 1 - f_e.nrmse_test / f_g0.nrmse_test if f_g0.nrmse_test > 0 else 0.0
@@ -548,6 +558,16 @@ def _plant_confirm(model, search, current, chosen, findings):
         return f_c, None, info, dropped
     model.set_plant(C1)
     src.set_plant(C1)
+    # G and the calibrated gain on v_amp are identified as a product: export G × that gain (the
+    # twin's own coefficient on v_amp is 1)
+    _Xy, _Xve, tags = model.design(spec)
+    th = f1.theta[: tags.size]
+    for name, d in info1["paths"].items():
+        ax = int(name[1])
+        if ax in model.active:
+            c = float(th[tags == ax][0])
+            d["gain"] *= c
+            d["dc_gain_um_per_v"] *= c
     info.update({"paths": info1["paths"], "fit_pct": info1["fit_pct"], "n_params": info1["n_params"],
                  "nrmse_test_after": f1.nrmse_test})
     params = {k: {q: v[q] for q in ("dc_gain_um_per_v", "f_n_hz", "zeta", "gain", "zero", "pole", "a1", "a2")
@@ -560,85 +580,6 @@ def _plant_confirm(model, search, current, chosen, findings):
                             f"{f_nom.nrmse_test:.4g} → {f_g0.nrmse_test:.4g}"
                             + (f"; no longer significant on top of it: {', '.join(dropped)}" if dropped else ""))}
     return f1, finding, info, dropped
-
-
-def _plant_step(model, search, nominal):
-    """Re-identify G (:func:`.plant.reidentify_g`) at the twin's delay and at one or two samples
-    more (a delay is not a property of G: re-identified at a wrong delay, G would absorb part of
-    it). Keeps G when it explains the residual (ΔBIC < threshold with 5 parameters per path,
-    held-out gain ≥ PLANT_MIN_TEST_GAIN). Returns (plant finding or None, info or None, the fit
-    to continue from, delay finding or None)."""
-    from .plant import reidentify_g
-
-    C0 = model.pc.C.copy()
-    src = search  # G is re-identified on the search part (the first SEARCH_SAMPLES) of long recordings
-    trials = []
-    for k in range(3):
-        spec = replace(nominal.spec, delay=nominal.spec.delay + k)
-        model.set_plant(C0)
-        src.set_plant(C0)
-        try:
-            C1, info = reidentify_g(src, src.fit(spec))
-            src.set_plant(C1)
-            if k == 0:
-                C2, info2 = reidentify_g(src, src.fit(spec))
-                model.set_plant(C1)
-                f1 = model.fit(spec, want_ve=True)
-                model.set_plant(C2)
-                f2 = model.fit(spec, want_ve=True)
-                if f2.rss_train < f1.rss_train:
-                    f1, info, C1 = f2, info2, C2
-            else:
-                model.set_plant(C1)
-                f1 = model.fit(spec, want_ve=True)
-        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
-            continue
-        trials.append((f1.rss_train, k, f1, C1, info))
-    model.set_plant(C0)
-    src.set_plant(C0)
-    if not trials:
-        return None, None, nominal, None
-    base = next((t for t in trials if t[1] == 0), None)
-    best = min(trials, key=lambda t: t[0])
-    n_eff = _n_eff(model, nominal)
-    delay_finding = None
-    if base is not None and best[1] > 0:
-        dbic_d = _bic(n_eff, base[0], best[0], 1)
-        gain_d = 1 - best[2].nrmse_test / base[2].nrmse_test if base[2].nrmse_test > 0 else 0.0
-        if dbic_d < BIC_THRESHOLD and gain_d >= MIN_TEST_GAIN:
-            delay_finding = {"effect": "delay", "parameters": {"extra_delay_samples": int(best[1])},
-                             "nrmse_test_before": float(base[2].nrmse_test),
-                             "nrmse_test_after": float(best[2].nrmse_test), "delta_bic": float(dbic_d),
-                             "evidence": f"G re-identified at {best[1]} more sample(s) of delay: held-out NRMSE "
-                                         f"{base[2].nrmse_test:.4g} → {best[2].nrmse_test:.4g}"}
-        else:
-            best = base
-    elif base is not None:
-        best = base
-    _rss, k, f1, C1, info = best
-    ref = nominal if k == 0 else model.fit(replace(nominal.spec, delay=nominal.spec.delay + k))
-    dbic = _bic(n_eff, ref.rss_train, f1.rss_train, info["n_params"])
-    gain = 1 - f1.nrmse_test / ref.nrmse_test if ref.nrmse_test > 0 else 0.0
-    info.update({"delta_bic": dbic, "test_gain": gain, "nrmse_test_after": f1.nrmse_test, "kept": False,
-                 "extra_delay_samples": int(k)})
-    if dbic < BIC_THRESHOLD and gain >= PLANT_MIN_TEST_GAIN:
-        info["kept"] = True
-        model.set_plant(C1)
-        if search is not model:
-            search.set_plant(C1)
-        params = {kk: {q: v[q] for q in ("dc_gain_um_per_v", "f_n_hz", "zeta", "gain", "zero", "pole", "a1", "a2")
-                       if q in v} for kk, v in info["paths"].items()}
-        finding = {"effect": "plant_dynamics", "parameters": {"paths": params, "fit_pct": info["fit_pct"]},
-                   "nrmse_test_before": float(ref.nrmse_test), "nrmse_test_after": float(f1.nrmse_test),
-                   "delta_bic": float(dbic),
-                   "evidence": (f"G re-identified on the training part (N4SID + output error, "
-                                f"{len(info['paths'])} paths, {info['n_params']} parameters): held-out NRMSE "
-                                f"{ref.nrmse_test:.4g} → {f1.nrmse_test:.4g}")}
-        return finding, info, f1, delay_finding
-    if delay_finding is not None:  # the delay holds without a new G: continue from the delayed nominal
-        return None, {"kept": False, "delta_bic": dbic, "test_gain": gain, "paths": {}}, \
-            model.fit(replace(nominal.spec, delay=nominal.spec.delay + k), want_ve=True), delay_finding
-    return None, {"kept": False, "delta_bic": dbic, "test_gain": gain, "paths": {}}, nominal, None
 
 
 def _join(u, ys, ve, t, fs, other):

@@ -159,7 +159,7 @@ def reidentify_g(model, fit):
         # multi-input output error over all training rows (offset included)
         x0 = np.r_[np.concatenate(ths), off]
 
-        def resid(x):
+        def resid(x, prs=prs, y=y):
             yh = np.full(model.n, x[-1])
             for j, (ax, _r) in enumerate(prs):
                 th = x[5 * j: 5 * j + 5]
