@@ -558,16 +558,25 @@ def _plant_confirm(model, search, current, chosen, findings):
         return f_c, None, info, dropped
     model.set_plant(C1)
     src.set_plant(C1)
-    # G and the calibrated gain on v_amp are identified as a product: export G × that gain (the
-    # twin's own coefficient on v_amp is 1)
-    _Xy, _Xve, tags = model.design(spec)
-    th = f1.theta[: tags.size]
+    # G and the calibrated scale of w (gain on v_amp and loss) are identified as a product: export G
+    # with the DC response it has with the twin's own w
+    from .plant import w_scale
+
+    cs = w_scale(model, f1)
+    pc = model.pc
+    a_w = (1.0 - pc.kk) / 10.0                       # ũ_p per piezo-side V of w
+    b_y = pc.kk * pc.tem2 / (2.0 * pc.cp2 * 10.0)    # ũ_p per µm of the actuator's own y
     for name, d in info1["paths"].items():
         ax = int(name[1])
         if ax in model.active:
-            c = float(th[tags == ax][0])
-            d["gain"] *= c
-            d["dc_gain_um_per_v"] *= c
+            # same DC response y/w = c·G a/(1 + G b) with the coefficient 1 on v_amp: G' = c·G/(1 + G b (1 − c))
+            c = cs[ax]
+            g_dc = d["dc_gain_um_per_v"]
+            own = name[1] == name[2]
+            scale = c / (1.0 + g_dc * b_y * (1.0 - c)) if own else c
+            d["gain"] *= scale
+            d["dc_gain_um_per_v"] *= scale
+    del a_w
     info.update({"paths": info1["paths"], "fit_pct": info1["fit_pct"], "n_params": info1["n_params"],
                  "nrmse_test_after": f1.nrmse_test})
     params = {k: {q: v[q] for q in ("dc_gain_um_per_v", "f_n_hz", "zeta", "gain", "zero", "pole", "a1", "a2")
@@ -583,16 +592,24 @@ def _plant_confirm(model, search, current, chosen, findings):
 
 
 def _join(u, ys, ve, t, fs, other):
-    """Concatenate a fitting and a test recording, with a 0.2 s rest (u = 0, in neither part) between
-    them: (u, ys, ve, t, (train_mask, test_mask))."""
+    """Concatenate a fitting and a test recording, with a 0.4 s rest in neither part between them
+    (0.1 s to the relay plane's lower edge and back, then 0 V): (u, ys, ve, t, (train_mask, test_mask))."""
     u2, ys2, ve2, _t2, fs2 = other
     if abs(fs2 - fs) > 1e-6 * fs:
         raise DiagnosisError(f"--test recording is sampled at {fs2:g} Hz, the fitting one at {fs:g} Hz")
     if len(ys2) != len(ys):
         raise DiagnosisError(f"--test recording has {len(ys2)} laser channels, the fitting one {len(ys)}")
-    gap = int(round(0.2 * fs))
+    # the rest between them returns the hysteresis to the twin's rest state (down to the relay
+    # plane's lower edge and back to 0 V, the kernel's initial_state), then holds 0 V
+    from ..params import TwinParams
+
+    u_lo = float(TwinParams()["hysteresis.u_lo"])
+    k = int(round(0.05 * fs))
+    wipe = np.r_[np.linspace(0.0, u_lo, k), np.linspace(u_lo, 0.0, k), np.zeros(int(round(0.3 * fs)))]
+    gap = wipe.size
     n1, n2 = u.shape[0], u2.shape[0]
-    U = np.vstack([u, np.zeros((gap, 2)), u2])
+    U = np.vstack([u, np.column_stack([wipe if np.any(u[:, 0] != 0) else 0 * wipe,
+                                       wipe if np.any(u[:, 1] != 0) else 0 * wipe]), u2])
     Y = [np.r_[a, np.full(gap, a[-1]), b] for a, b in zip(ys, ys2)]
     V = None if (ve is None or ve2 is None) else np.r_[ve, np.full(gap, ve[-1]), ve2]
     n = n1 + gap + n2

@@ -32,7 +32,7 @@ from ..identify.linear import identify_path, structured_response
 from ..layout import INV_REF_GAIN
 from ..plant.mechanics import PATHS
 
-__all__ = ["effective_inputs", "reidentify_g", "path_theta", "theta_to_row", "N4SID_SAMPLES", "g_overrides"]
+__all__ = ["effective_inputs", "reidentify_g", "w_scale", "path_theta", "theta_to_row", "N4SID_SAMPLES", "g_overrides"]
 
 #: longest contiguous training window given to the subspace step [samples]
 N4SID_SAMPLES = 3000
@@ -89,6 +89,30 @@ def effective_inputs(model, fit) -> dict:
         w = t[0] * v[:, ax] + preisach_basis(x[:, ax], model.u_lo, model.u_hi) @ t[1:]
         y_own = model.ys[ax] if ax < len(model.ys) else np.zeros(model.n)
         out[ax] = ((1.0 - pc.kk) * w - pc.kk * pc.tem2 * 0.5 * y_own / pc.cp2) * INV_REF_GAIN
+    return out
+
+
+def w_scale(model, fit) -> dict:
+    """Per driven actuator, the least-squares factor c of the calibrated w = v_amp − 10 h against the
+    twin's nominal w (coefficient 1 on v_amp, its own Everett coefficients) on the training rows:
+    G and this factor are identified as a product only."""
+    from ..hysteresis.preisach import relax_coefficient
+    from ..plant.amplifier import lag_coefficient
+    from .sim import front_end, preisach_basis
+
+    spec = fit.spec
+    lsb = 2.0 * model.daq_range / 2 ** spec.bits if spec.bits < 24 else 0.0
+    v, x = front_end(model.u, lsb, model.daq_range, int(spec.delay), model.pc.gain,
+                     lag_coefficient(spec.bw_hz, model.ts), spec.slew_v_per_ms * 1e3 * model.ts, model.v_min,
+                     spec.v_max, relax_coefficient(spec.relax_tau_ms * 1e-3, model.ts))
+    _Xy, _Xve, tags = model.design(spec)
+    th = fit.theta[: tags.size]
+    th_nom = model.theta_nominal(tags)
+    out = {}
+    for ax in model.active:
+        W = np.column_stack([v[:, ax], preisach_basis(x[:, ax], model.u_lo, model.u_hi)])[model.tr]
+        w_fit, w_nom = W @ th[tags == ax], W @ th_nom[tags == ax]
+        out[ax] = float(w_fit @ w_nom / max(w_nom @ w_nom, 1e-300))
     return out
 
 
