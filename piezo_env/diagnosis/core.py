@@ -556,6 +556,16 @@ def _plant_confirm(model, search, current, chosen, findings):
     if not (d_c < BIC_THRESHOLD and f1.nrmse_test <= (1 - PLANT_MIN_TEST_GAIN) * f_c.nrmse_test):
         info["kept"] = False
         return f_c, None, info, dropped
+    # the whole alternative against the catalogue's own result (twin's G, every found term): the new
+    # G with the kept terms must also beat that, on the held-out part and by ΔBIC
+    if dropped:
+        d_a = _bic(_n_eff(model, current), current.rss_train, f1.rss_train,
+                   max(info1["n_params"] + f1.n_params - current.n_params, 1))
+        info["delta_bic_against_catalogue"] = d_a
+        if not (d_a < BIC_THRESHOLD and f1.nrmse_test <= (1 - PLANT_MIN_TEST_GAIN) * current.nrmse_test):
+            info["kept"] = False
+            info["recheck_overruled"] = dropped
+            return current, None, info, []
     model.set_plant(C1)
     src.set_plant(C1)
     # G and the calibrated scale of w (gain on v_amp and loss) are identified as a product: export G
