@@ -331,3 +331,23 @@ def test_identify_twin_from_a_foreign_stage_recovers_its_extra_delay():
     assert stage.truth()["extra_delay_samples"] == 2
     assert twin["timing.extra_delay_samples"] == 2
     assert summary["steps"]["G"]["ve_lag_samples"] in (0, 1)
+
+
+def test_cli_new_options_named_errors(tmp_path):
+    import argparse
+
+    from piezo_env.cli import CliError
+    from piezo_env.diagnosis.cli import register
+    from piezo_env.recording import write_recording
+
+    rec, _ = make_recording(None, duration_s=0.5, seed=0)
+    path = write_recording(rec, tmp_path / "a.csv")
+    ap = argparse.ArgumentParser()
+    register(ap.add_subparsers())
+    for argv, msg in ((["diagnose"], "needs a recording"),
+                      (["diagnose", "--fit", str(path)], "--fit A needs --test B"),
+                      (["diagnose", str(path), "--test", str(tmp_path / "nope.csv")], "nope.csv"),
+                      (["diagnose", str(path), "--identify-from", str(tmp_path / "iddir")], "iddir")):
+        a = ap.parse_args(argv)
+        with pytest.raises(CliError, match=msg):
+            a.func(a)
