@@ -104,7 +104,7 @@ def test_null_run_gives_none_and_the_json_schema(null_result):
         assert loc["kind"] in ("time", "band", "region") and isinstance(loc["where"], str)
         assert 0 <= loc["residual_share"] <= 1
     assert isinstance(js["findings"], list)
-    assert all(v in EFFECTS + ("none", "unexplained") for v in js["verdict"])
+    assert all(v in EFFECTS + ("plant_dynamics", "none", "unexplained") for v in js["verdict"])
     # calibration removes the perturbation-free twin's misfit down to the laser noise (1.25 nm)
     assert js["nominal"]["nrmse_test"] < 0.01
 
@@ -198,3 +198,156 @@ def test_cli_end_to_end_writes_schema_json_report_and_params(tmp_path):
     assert js["format"] == FORMAT and js["verdict"] == ["delay"]
     assert (tmp_path / "rep" / "diagnosis.md").exists() and (tmp_path / "rep" / "diagnosis_time.png").exists()
     assert TwinParams.load(tmp_path / "twin.toml")["effects.delay_samples"] == 1
+
+
+# ---------------------------------------------------------------- linear dynamics, split, coverage, cross-recording
+def _wrong_g(scale_gain=1.3, scale_pole=1.3, scale_mode=0.7, scale_cross=0.7):
+    """TwinParams whose G is wrong: DC gains × scale_gain, real-pole rate × scale_pole, mode frequency ×
+    scale_mode (damping ratio kept), G10/G01 ratio × scale_cross (continuous-time conversions written here)."""
+    p = TwinParams()
+    ov = {}
+    for g in ("g00", "g01", "g11"):
+        pole, a1, a2 = p[f"mechanics.{g}_pole"], p[f"mechanics.{g}_a1"], p[f"mechanics.{g}_a2"]
+        # the real pole sits at z = −pole on the negative real axis (near Nyquist): scale its distance
+        # from the unit circle
+        z = np.roots([1.0, a1, a2])[0]
+        s = np.log(complex(z)) * 5000.0
+        wn, zeta = abs(s) * scale_mode, -s.real / abs(s)
+        s2 = complex(-zeta * wn, wn * math.sqrt(1 - zeta ** 2))
+        z2 = np.exp(s2 / 5000.0)
+        ov[f"mechanics.{g}_pole"] = math.copysign(1 - (1 - abs(pole)) * scale_pole, pole)
+        ov[f"mechanics.{g}_a1"] = float(-2 * z2.real)
+        ov[f"mechanics.{g}_a2"] = float(abs(z2) ** 2)
+        ov[f"mechanics.{g}_gain"] = p[f"mechanics.{g}_gain"] * (scale_gain if g != "g01" else 1 / scale_gain)
+    ov["mechanics.g10_ratio"] = p["mechanics.g10_ratio"] * scale_cross
+    return TwinParams({**p.as_dict(), **ov})
+
+
+def test_verdict_vocabulary_has_plant_dynamics():
+    from piezo_env.diagnosis import VERDICTS
+
+    assert set(VERDICTS) == set(EFFECTS) | {"plant_dynamics", "none", "unexplained"}
+
+
+def test_interleaved_split_spreads_the_held_out_blocks_between_training_rows():
+    from piezo_env.diagnosis.model import split_masks
+
+    tr, te = split_masks(15000, 0.65, "interleaved")
+    assert not np.any(tr & te) and np.all(tr | te)
+    runs = np.flatnonzero(np.diff(np.r_[0, te.astype(int), 0]))
+    starts, ends = runs[::2], runs[1::2]
+    assert len(starts) == 5 and np.all(ends - starts == 1000)  # 15 blocks of 1000 rows, every third held out
+    assert abs(tr.mean() - 2 / 3) < 1e-12
+    assert all(tr[s - 1] for s in starts)  # every held-out block follows training rows
+    tr, te = split_masks(1000, 0.65, "head")
+    assert tr[:650].all() and te[650:].all()
+
+
+def test_held_out_part_beyond_the_training_range_names_no_effect():
+    rec, _ = make_recording("delay", excitation_kind="zigzag", duration_s=2.0, seed=3)
+    d = {k: rec[k].copy() for k in rec.columns}
+    n = d["u0"].size
+    d["u0"][int(0.7 * n):] *= 1.6  # the last 30 % reaches amplitudes the first 65 % never saw
+    r = diagnose(d, quick=True, split="head")
+    assert r["coverage"]["ok"] is False
+    assert r["verdict"] == ["unexplained"] and "outside the training range" in r["reason"]
+
+
+def test_wrong_g_is_reported_as_plant_dynamics_not_as_a_nonlinear_effect():
+    rec, _ = make_recording(None, excitation_kind="chirp", duration_s=2.5, seed=11)
+    r = diagnose(rec, _wrong_g(), quick=True)
+    assert r["verdict"] == ["plant_dynamics"]
+    f = r["findings"][-1]
+    assert f["effect"] == "plant_dynamics" and f["nrmse_test_after"] < 0.3 * f["nrmse_test_before"]
+    # the exported G is the recording's (default twin), not the wrong nominal: G00's mode within 3 %
+    # (the wrong nominal's is 30 % lower); its DC gain (scaled to the twin's own w) within 20 % and
+    # closer than the wrong nominal's (+30 %): measured 17 % low, the gain is identified only as a
+    # product with the calibrated loss
+    p0 = TwinParams()
+
+    def mode_hz(a1, a2):
+        z = np.roots([1.0, a1, a2])[0]
+        return abs(np.log(complex(z))) * 5000.0 / (2 * math.pi)
+
+    def dc(k, n, p, a1, a2):
+        return k * (1 + n) / ((1 + p) * (1 + a1 + a2))
+
+    e = r["effects"]
+    f_found = mode_hz(e["mechanics.g00_a1"], e["mechanics.g00_a2"])
+    f_true = mode_hz(p0["mechanics.g00_a1"], p0["mechanics.g00_a2"])
+    assert abs(f_found / f_true - 1) < 0.03
+    g = [e[f"mechanics.g00_{k}"] for k in ("gain", "zero", "pole", "a1", "a2")]
+    g_true = [p0[f"mechanics.g00_{k}"] for k in ("gain", "zero", "pole", "a1", "a2")]
+    g_wrong = [_wrong_g()[f"mechanics.g00_{k}"] for k in ("gain", "zero", "pole", "a1", "a2")]
+    assert abs(dc(*g) / dc(*g_true) - 1) < 0.20
+    assert abs(dc(*g) / dc(*g_true) - 1) < abs(dc(*g_wrong) / dc(*g_true) - 1)
+    TwinParams({**p0.as_dict(), **r["effects"]})
+
+
+@pytest.mark.xfail(strict=True, reason="not met yet: the catalogue is searched on the wrong G first, and the "
+                                       "term that absorbed the G error (resonance, rate dependence) survives the "
+                                       "re-test (docs/DIAGNOSIS.md, limits)")
+@pytest.mark.parametrize("scale", [1.3, 0.7])
+def test_hidden_effect_survives_a_g_wrong_by_30_percent(scale):
+    rec, truth = make_recording("delay", excitation_kind="chirp", duration_s=2.5, seed=1)
+    r = diagnose(rec, _wrong_g(scale, scale, 2 - scale, 2 - scale), quick=True)
+    assert r["verdict"][0] == "delay" and "plant_dynamics" in r["verdict"]
+    assert r["findings"][0]["parameters"]["extra_delay_samples"] == truth["settings"]["timing.extra_delay_samples"]
+
+
+def test_fit_on_one_recording_and_test_on_another():
+    from piezo_env.diagnosis.synth import excitation
+    from piezo_env.simulator import Simulator
+
+    # A and B: the same twin and command, other noise; then B twice as fast (outside A's coverage)
+    u0 = excitation("zigzag", 2.0, 5000.0, np.random.default_rng(4))
+    sim = Simulator(TwinParams())
+
+    def rec(u, seed):
+        s = sim.open_loop(u, np.zeros_like(u), seed=seed).signals
+        return {"t": np.arange(u.size) / 5000.0, "u0": u, "y0": s["y0_meas"]}
+
+    a, b = rec(u0, 1), rec(u0, 2)
+    r = diagnose(a, test=b, quick=True)
+    assert r["recording"]["train_samples"] == u0.size and r["recording"]["test_samples"] == u0.size
+    # B is explained by the model fitted on A, and nothing of the catalogue is named (the verdict is
+    # `none`, or `unexplained` when B's start from rest leaves a structured residual)
+    assert r["coverage"]["ok"] and r["verdict"] in (["none"], ["unexplained"]), r["reason"]
+    assert r["final"]["nrmse_test"] < 2 * r["final"]["nrmse_train"] + 0.005
+    fast = rec(u0[::2].copy(), 3)
+    r = diagnose(a, test=fast, quick=True)
+    assert not r["coverage"]["ok"] and r["verdict"] == ["unexplained"] and "faster" in r["reason"]
+    c = {"u0": u0, "y0": b["y0"], "u1": u0, "y1": b["y0"]}
+    with pytest.raises(DiagnosisError, match="laser channels"):
+        diagnose(a, test=c)
+
+
+def test_identify_twin_from_a_foreign_stage_recovers_its_extra_delay():
+    from piezo_env.diagnosis.identified import identify_twin
+    from piezo_env.foreign import identification_set, parse_stage_spec
+
+    stage = parse_stage_spec("foreign:4:extra_delay=2")
+    twin, summary = identify_twin(identification_set(stage, 0, short=True))
+    assert stage.truth()["extra_delay_samples"] == 2
+    assert twin["timing.extra_delay_samples"] == 2
+    assert summary["steps"]["G"]["ve_lag_samples"] in (0, 1)
+
+
+def test_cli_new_options_named_errors(tmp_path):
+    import argparse
+
+    from piezo_env.cli import CliError
+    from piezo_env.diagnosis.cli import register
+    from piezo_env.recording import write_recording
+
+    rec, _ = make_recording(None, duration_s=0.5, seed=0)
+    path = write_recording(rec, tmp_path / "a.csv")
+    ap = argparse.ArgumentParser()
+    register(ap.add_subparsers())
+    for argv, msg in ((["diagnose"], "needs a recording"),
+                      (["diagnose", "--fit", str(path)], "--fit A needs --test B"),
+                      (["diagnose", str(path), "--test", str(tmp_path / "nope.csv")], "nope.csv"),
+                      (["diagnose", str(path), "--identify-from", str(tmp_path / "iddir")], "iddir")):
+        a = ap.parse_args(argv)
+        with pytest.raises(CliError, match=msg):
+            a.func(a)

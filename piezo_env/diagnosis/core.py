@@ -13,12 +13,15 @@ import numpy as np
 
 from ..plant.effects import CREEP_KEYS, CREEP_TAUS_S
 from .model import LAMBDA_NM, DiagnosisError, Fit, RecordingModel, Spec
+from .plant import g_overrides
 
-__all__ = ["diagnose", "EFFECTS", "FORMAT", "recording_arrays", "DiagnosisResult"]
+__all__ = ["diagnose", "EFFECTS", "VERDICTS", "FORMAT", "recording_arrays", "DiagnosisResult", "coverage"]
 
 FORMAT = "piezo-lab-diagnosis/1"
 EFFECTS = ("creep", "rate_dependent_hysteresis", "delay", "amplifier_bandwidth", "slew_limit", "resonance",
            "thermal_drift", "charge_leakage", "cross_coupling", "saturation", "sensor_nonlinearity", "quantization")
+#: the verdict's words: the catalogue, the re-identified linear dynamics, and the two answers without a cause
+VERDICTS = EFFECTS + ("plant_dynamics", "none", "unexplained")
 
 #: a candidate is significant when ΔBIC (with the effective sample size) is below this ...
 BIC_THRESHOLD = -10.0
@@ -29,6 +32,25 @@ STRUCTURE_SHARE = 0.10
 #: the candidates' nonlinear settings are searched on at most this many leading samples
 #: (then every candidate is refitted and scored on the whole recording)
 SEARCH_SAMPLES = 25000
+#: the re-identified G (``plant_dynamics``) is kept when ΔBIC < BIC_THRESHOLD and the held-out NRMSE
+#: falls by at least this fraction
+PLANT_MIN_TEST_GAIN = 0.05
+#: at most this many alternations of (G re-identified, calibration refitted); stop when the training
+#: RSS falls by less than PLANT_CONVERGED (relative) in a pass
+PLANT_PASSES = 8
+PLANT_CONVERGED = 0.02
+#: among the significant candidates, those whose held-out gain reaches this share of the best
+#: held-out gain compete on ΔBIC (a candidate that explains much less of the held-out part loses)
+HELD_OUT_SHARE = 0.5
+#: a verdict is given only when the final model explains the held-out part: held-out NRMSE at most this
+EXPLAINED_NRMSE = 0.10
+#: ... and at most this multiple of the training NRMSE (plus 0.005 for noise-level fits)
+EXPLAINED_RATIO = 3.0
+#: coverage: share of held-out samples outside the training input range (±2 % of the span) or
+#: faster than the fastest training slope (+5 %), and share of held-out input power in frequency
+#: bands the training part does not excite (below 1 % of the held-out density): each at most this
+COVERAGE_MAX = 0.02
+SPECTRUM_MAX = 0.05
 
 
 class DiagnosisResult(dict):
@@ -253,15 +275,20 @@ def _n_eff(model: RecordingModel, fit: Fit) -> float:
 
 # ---------------------------------------------------------------------------------- main
 def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, max_effects: int = 3,
-             progress=None) -> DiagnosisResult:
+             progress=None, split: str = "interleaved", test=None, plant: bool = True) -> DiagnosisResult:
     """Diagnose the model mismatch of an open-loop recording (``docs/DIAGNOSIS.md``).
 
     :param rec: a :class:`piezo_env.recording.Recording` (t, u0 [V], y0 [µm]; u1, y1, ve0
         optional) or a dict of those columns.
     :param params: the nominal twin (:class:`~piezo_env.params.TwinParams`), default the
         calibrated defaults.
-    :param train_frac: fraction of the recording (from its start) used for fitting; the rest
-        is held out.
+    :param train_frac: fraction of the recording used for fitting; the rest is held out.
+    :param split: ``"interleaved"`` (default: equal blocks, the held-out ones spread between
+        training ones, so that they test inside the covered range) or ``"head"`` (the first
+        ``train_frac`` trains).
+    :param test: a second recording (same columns and sample rate) to explain with the model
+        fitted on all of ``rec`` (``diagnose --fit A --test B``); ``train_frac``/``split`` are then unused.
+    :param plant: re-identify the linear dynamics (finding ``plant_dynamics``) before the catalogue.
     :param quick: coarser candidate grids (default: the setting the proof on concealed effects
         was measured with, and the one that diagnoses a 60 s two-axis recording in under a
         minute); ``False`` for the finer grids (``diagnose --fine``).
@@ -276,7 +303,11 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         raise DiagnosisError(f"train_frac = {train_frac!r}: must be within 0.3 … 0.9")
     params = params if params is not None else TwinParams()
     u, ys, ve, t, fs = recording_arrays(rec)
-    model = RecordingModel(u, ys, ve, t, fs, params, train_frac)
+    masks = None
+    if test is not None:
+        u, ys, ve, t, masks = _join(u, ys, ve, t, fs, recording_arrays(test))
+    model = RecordingModel(u, ys, ve, t, fs, params, train_frac, split=split, masks=masks)
+    cover = coverage(model)
     # --- uncalibrated twin, then calibration (LS over gain + Everett coefficients, then OE refinement)
     pred0 = model.predict_nominal()
     _, _, nr0_tr, nr0_te = model.scores(pred0)
@@ -286,9 +317,13 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         m = int(SEARCH_SAMPLES / 0.9)
         search = RecordingModel(u[:m], [y[:m] for y in ys], None if ve is None else ve[:m], t[:m], fs, params, 0.9)
     nominal = model.fit(nom_spec, want_ve=True)
+    calibrated = nominal
+    # --- linear dynamics first: re-identify G on the training part (plant_dynamics)
+    plant_finding, plant_info, dropped = None, None, []
     # --- locate
     e_nom = model.ys[0] - model.predict(nominal)[0]
-    tests, loc = localize(e_nom, u[:, 0], ys[0], fs)
+    used = model.tr | model.te  # (--fit/--test: not the rest between the recordings)
+    tests, loc = localize(e_nom[used], u[used, 0], ys[0][used], fs)
     # --- name
     current = nominal
     chosen = []
@@ -328,8 +363,10 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         sig = [s for s in scored if s[0] < BIC_THRESHOLD and s[3] >= MIN_TEST_GAIN]
         if not sig:
             break
-        sig.sort(key=lambda s: s[0])
-        dbic, eff, f, gain = sig[0]
+        best_gain = max(s[3] for s in sig)
+        sig_rank = [s for s in sig if s[3] >= HELD_OUT_SHARE * best_gain]
+        sig_rank.sort(key=lambda s: s[0])
+        dbic, eff, f, gain = sig_rank[0]
         if eff == "charge_leakage":
             before, after = current.ve["nrmse_test"], f.ve["nrmse_test"]
             ev = (f"ve channel: held-out NRMSE {before:.4g} → {after:.4g}; a high-pass of the predicted V_e "
@@ -350,6 +387,12 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         round_cands = {s[1] for s in sig}
         if len(round_cands) <= 1:
             break
+    # the linear dynamics: G re-identified on the training part with the found terms in place; each
+    # found term must still hold on top of the new G (else it only stood for a wrong G)
+    if plant and not model.static_plant:
+        current, plant_finding, plant_info, dropped = _plant_confirm(model, search, current, chosen, findings)
+        chosen = [c for c in chosen if c not in dropped]
+        findings = [f for f in findings if f["effect"] not in dropped]
     # output-error refinement of the amplifier gain on the final model (after the catalogue, so
     # that it cannot absorb a candidate's physics); kept only when ΔBIC < threshold
     g = _refine_gain(search, current.spec)
@@ -364,34 +407,268 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         else:
             model.pc.gain = g0
             g = 1.0
-    structured = (tests["ljung_box"]["p_adj"] < 0.01 and _ar_share(e_nom) >= STRUCTURE_SHARE)
-    if chosen:
-        verdict = chosen
+    structured = (tests["ljung_box"]["p_adj"] < 0.01 and _ar_share(e_nom[used]) >= STRUCTURE_SHARE)
+    if plant_finding is not None:
+        findings.append(plant_finding)
+    named = chosen + (["plant_dynamics"] if plant_finding is not None else [])
+    reason = ""
+    explained = (current.nrmse_test <= EXPLAINED_NRMSE
+                 and current.nrmse_test <= EXPLAINED_RATIO * current.nrmse_train + 0.005)
+    if not cover["ok"]:
+        verdict = ["unexplained"]
+        reason = "the held-out part is outside the training part's coverage: " + cover["reason"] + \
+            "; no effect is named from an extrapolation"
+    elif named and not explained:
+        verdict = ["unexplained"]
+        reason = (f"the calibrated model with {', '.join(named)} leaves a held-out NRMSE of {current.nrmse_test:.3g} "
+                  f"(training {current.nrmse_train:.3g}); a verdict needs at most {EXPLAINED_NRMSE:g} and at most "
+                  f"{EXPLAINED_RATIO:g} × training + 0.005")
+    elif named:
+        verdict = named
     elif structured:
         verdict = ["unexplained"]
+        reason = "the residual is structured (Ljung-Box and AR share) but no candidate is significant"
     else:
         verdict = ["none"]
     result = DiagnosisResult({
         "format": FORMAT,
-        "nominal": {"nrmse_train": nominal.nrmse_train, "nrmse_test": nominal.nrmse_test,
+        "nominal": {"nrmse_train": calibrated.nrmse_train, "nrmse_test": calibrated.nrmse_test,
                     "uncalibrated_nrmse_train": nr0_tr, "uncalibrated_nrmse_test": nr0_te},
         "localization": [{k: v for k, v in d.items()} for d in loc],
         "findings": findings,
         "verdict": verdict,
+        "reason": reason,
+        "coverage": cover,
         "final": {"nrmse_train": current.nrmse_train, "nrmse_test": current.nrmse_test},
         "tests": {k: v for k, v in tests.items() if not k.startswith("_")},
         "candidates": considered,
-        "effects": effects_section(findings, model),
+        "effects": {**effects_section(findings, model), **(g_overrides(plant_info, params) if plant_info else {})},
+        "plant": {**(plant_info or {}), "dropped_effects": dropped},
         "calibration": {"amplifier_gain_factor": float(g), "train_samples": model.n_train,
                         "search_samples": search.n},
         "recording": {"n": model.n, "sample_rate_hz": fs, "axes": len(ys), "charge_channel": ve is not None,
-                      "train_samples": model.n_train, "static_plant": model.static_plant},
+                      "train_samples": model.n_train, "test_samples": model.n_test, "split": model.split,
+                      "static_plant": model.static_plant},
         "elapsed_s": time.perf_counter() - t0,
     })
-    if ve is not None and nominal.ve is not None:
-        result["nominal"]["ve_nrmse_test"] = nominal.ve["nrmse_test"]
+    if ve is not None and calibrated.ve is not None:
+        result["nominal"]["ve_nrmse_test"] = calibrated.ve["nrmse_test"]
     result.details = {"model": model, "nominal": nominal, "final": current, "uncalibrated": pred0, "tests": tests}
     return result
+
+
+_TERM_FIELDS = {"delay": ("delay",), "amplifier_bandwidth": ("bw_hz",), "slew_limit": ("slew_v_per_ms",),
+                "saturation": ("v_max",), "rate_dependent_hysteresis": ("relax_tau_ms",), "quantization": ("bits",),
+                "creep": ("creep",), "thermal_drift": ("drift",), "sensor_nonlinearity": ("sensor_period_um",),
+                "resonance": ("resonance",), "cross_coupling": ("cross",), "charge_leakage": ("leak_tau_s",)}
+
+
+def _with_terms(base: Spec, source: Spec, effects) -> Spec:
+    """``base`` with the settings of ``effects`` taken from ``source``."""
+    kw = {f: getattr(source, f) for e in effects for f in _TERM_FIELDS.get(e, ())}
+    return replace(base, **kw)
+
+
+def _reidentify(model, src, spec, C_start, f_start):
+    """Alternate G (:func:`.plant.reidentify_g` on ``src``) and the calibration (on ``model``), from
+    ``C_start``: at most PLANT_PASSES passes. Returns (C, info or None, fit on ``model``)."""
+    from .plant import reidentify_g
+
+    src.set_plant(C_start)
+    model.set_plant(C_start)
+    C1, info, f1 = C_start, None, f_start
+    for _pass in range(PLANT_PASSES):
+        C2, info2 = reidentify_g(src, src.fit(spec))
+        src.set_plant(C2)
+        model.set_plant(C2)
+        f2 = model.fit(spec, want_ve=True)
+        if info is not None and f2.rss_train >= f1.rss_train:
+            break
+        done = info is not None and f2.rss_train > (1 - PLANT_CONVERGED) * f1.rss_train
+        C1, info, f1 = C2, info2, f2
+        if done:
+            break
+    src.set_plant(C1)
+    model.set_plant(C1)
+    return C1, info, f1
+
+
+def _plant_confirm(model, search, current, chosen, findings):
+    """The linear dynamics (docs/DIAGNOSIS.md, 1a). G_0 is re-identified on the calibrated nominal
+    (no catalogue term); it is kept when it explains the residual (ΔBIC < threshold with 5
+    parameters per path, held-out gain ≥ PLANT_MIN_TEST_GAIN). Each term the catalogue found is then
+    re-tested alone on top of G_0 (ΔBIC < threshold and ≥ MIN_TEST_GAIN held-out gain against the
+    nominal with G_0) and dropped if it no longer holds: it only stood for a wrong G. Finally G is
+    re-identified with the kept terms in place. Returns (fit, plant finding or None, info, dropped)."""
+    C0 = model.pc.C.copy()
+    nom = model.nominal_spec()
+    src = search  # G is re-identified on the search part (the first SEARCH_SAMPLES) of long recordings
+    try:
+        f_nom = model.fit(nom, want_ve=True)
+        G0, info0, f_g0 = _reidentify(model, src, nom, C0, f_nom)
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+        model.set_plant(C0)
+        src.set_plant(C0)
+        return current, None, {"kept": False, "paths": {}}, []
+    n_eff = _n_eff(model, f_nom)
+    dbic = _bic(n_eff, f_nom.rss_train, f_g0.rss_train, info0["n_params"] if info0 else 1)
+    gain = 1 - f_g0.nrmse_test / f_nom.nrmse_test if f_nom.nrmse_test > 0 else 0.0
+    info = {"delta_bic": dbic, "test_gain": gain, "nrmse_test_nominal": f_nom.nrmse_test,
+            "nrmse_test_g0": f_g0.nrmse_test, "kept": False, "paths": {}}
+    if info0 is None or not (dbic < BIC_THRESHOLD and gain >= PLANT_MIN_TEST_GAIN):
+        model.set_plant(C0)
+        src.set_plant(C0)
+        return current, None, info, []
+    info["kept"] = True
+    n_eff0 = _n_eff(model, f_g0)
+    kept, dropped = [], []
+    for eff in chosen:
+        if eff == "charge_leakage":
+            kept.append(eff)
+            continue
+        # the term with G re-identified around it, against G_0 without it (both get a new G)
+        s_e = _with_terms(nom, current.spec, [eff])
+        try:
+            _Ce, _ie, f_e = _reidentify(model, src, s_e, G0, model.fit(s_e))
+        except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+            model.set_plant(G0)
+            src.set_plant(G0)
+            f_e = model.fit(s_e)
+        model.set_plant(G0)
+        src.set_plant(G0)
+        dk = max(f_e.n_params - f_g0.n_params, 1)
+        d = _bic(n_eff0, f_g0.rss_train, f_e.rss_train, dk)
+        g = 1 - f_e.nrmse_test / f_g0.nrmse_test if f_g0.nrmse_test > 0 else 0.0
+        info.setdefault("recheck", {})[eff] = {"delta_bic": d, "test_gain": g}
+        (kept if (d < BIC_THRESHOLD and g >= MIN_TEST_GAIN) else dropped).append(eff)
+    spec = _with_terms(nom, current.spec, kept)
+    try:
+        C1, info1, f1 = _reidentify(model, src, spec, G0, model.fit(spec, want_ve=True))
+    except (ValueError, np.linalg.LinAlgError, FloatingPointError):
+        C1, info1, f1 = G0, None, model.fit(spec, want_ve=True)
+    info1 = info1 or info0
+    # the kept terms with the twin's G: if the re-identified G does not beat it, G is not claimed
+    model.set_plant(C0)
+    src.set_plant(C0)
+    f_c = model.fit(spec, want_ve=True)
+    d_c = _bic(_n_eff(model, f_c), f_c.rss_train, f1.rss_train, info1["n_params"])
+    info["delta_bic_with_terms"] = d_c
+    if not (d_c < BIC_THRESHOLD and f1.nrmse_test <= (1 - PLANT_MIN_TEST_GAIN) * f_c.nrmse_test):
+        info["kept"] = False
+        return f_c, None, info, dropped
+    # the whole alternative against the catalogue's own result (twin's G, every found term): the new
+    # G with the kept terms must also beat that, on the held-out part and by ΔBIC
+    if dropped:
+        d_a = _bic(_n_eff(model, current), current.rss_train, f1.rss_train,
+                   max(info1["n_params"] + f1.n_params - current.n_params, 1))
+        info["delta_bic_against_catalogue"] = d_a
+        if not (d_a < BIC_THRESHOLD and f1.nrmse_test <= (1 - PLANT_MIN_TEST_GAIN) * current.nrmse_test):
+            info["kept"] = False
+            info["recheck_overruled"] = dropped
+            return current, None, info, []
+    model.set_plant(C1)
+    src.set_plant(C1)
+    # G and the calibrated scale of w (gain on v_amp and loss) are identified as a product: export G
+    # with the DC response it has with the twin's own w
+    from .plant import w_scale
+
+    cs = w_scale(model, f1)
+    pc = model.pc
+    a_w = (1.0 - pc.kk) / 10.0                       # ũ_p per piezo-side V of w
+    b_y = pc.kk * pc.tem2 / (2.0 * pc.cp2 * 10.0)    # ũ_p per µm of the actuator's own y
+    for name, d in info1["paths"].items():
+        ax = int(name[1])
+        if ax in model.active:
+            # same DC response y/w = c·G a/(1 + G b) with the coefficient 1 on v_amp: G' = c·G/(1 + G b (1 − c))
+            c = cs[ax]
+            g_dc = d["dc_gain_um_per_v"]
+            own = name[1] == name[2]
+            scale = c / (1.0 + g_dc * b_y * (1.0 - c)) if own else c
+            d["gain"] *= scale
+            d["dc_gain_um_per_v"] *= scale
+    del a_w
+    info.update({"paths": info1["paths"], "fit_pct": info1["fit_pct"], "n_params": info1["n_params"],
+                 "nrmse_test_after": f1.nrmse_test})
+    params = {k: {q: v[q] for q in ("dc_gain_um_per_v", "f_n_hz", "zeta", "gain", "zero", "pole", "a1", "a2")
+                  if q in v} for k, v in info["paths"].items()}
+    finding = {"effect": "plant_dynamics", "parameters": {"paths": params, "fit_pct": info["fit_pct"]},
+               "nrmse_test_before": float(f_nom.nrmse_test), "nrmse_test_after": float(f_g0.nrmse_test),
+               "delta_bic": float(dbic),
+               "evidence": (f"G re-identified on the training part (N4SID + output error, {len(info['paths'])} "
+                            f"paths, {info['n_params']} parameters): held-out NRMSE of the calibrated nominal "
+                            f"{f_nom.nrmse_test:.4g} → {f_g0.nrmse_test:.4g}"
+                            + (f"; no longer significant on top of it: {', '.join(dropped)}" if dropped else ""))}
+    return f1, finding, info, dropped
+
+
+def _join(u, ys, ve, t, fs, other):
+    """Concatenate a fitting and a test recording, with a 0.4 s rest in neither part between them
+    (0.1 s to the relay plane's lower edge and back, then 0 V): (u, ys, ve, t, (train_mask, test_mask))."""
+    u2, ys2, ve2, _t2, fs2 = other
+    if abs(fs2 - fs) > 1e-6 * fs:
+        raise DiagnosisError(f"--test recording is sampled at {fs2:g} Hz, the fitting one at {fs:g} Hz")
+    if len(ys2) != len(ys):
+        raise DiagnosisError(f"--test recording has {len(ys2)} laser channels, the fitting one {len(ys)}")
+    # the rest between them returns the hysteresis to the twin's rest state (down to the relay
+    # plane's lower edge and back to 0 V, the kernel's initial_state), then holds 0 V
+    from ..params import TwinParams
+
+    u_lo = float(TwinParams()["hysteresis.u_lo"])
+    k = int(round(0.05 * fs))
+    wipe = np.r_[np.linspace(0.0, u_lo, k), np.linspace(u_lo, 0.0, k), np.zeros(int(round(0.3 * fs)))]
+    gap = wipe.size
+    n1, n2 = u.shape[0], u2.shape[0]
+    U = np.vstack([u, np.column_stack([wipe if np.any(u[:, 0] != 0) else 0 * wipe,
+                                       wipe if np.any(u[:, 1] != 0) else 0 * wipe]), u2])
+    Y = [np.r_[a, np.full(gap, a[-1]), b] for a, b in zip(ys, ys2)]
+    V = None if (ve is None or ve2 is None) else np.r_[ve, np.full(gap, ve[-1]), ve2]
+    n = n1 + gap + n2
+    T = np.arange(n) / fs
+    tr = np.zeros(n, dtype=bool)
+    te = np.zeros(n, dtype=bool)
+    tr[:n1] = True
+    te[n1 + gap:] = True
+    return U, Y, V, T, (tr, te)
+
+
+def coverage(model) -> dict:
+    """Does the held-out part stay inside what the training part covered? (amplitude, slope, spectrum
+    of the commands of each driven axis; thresholds COVERAGE_MAX, SPECTRUM_MAX)."""
+    from scipy.signal import welch
+
+    out = {"ok": True, "reason": "", "axes": {}}
+    reasons = []
+    for ax in model.active:
+        u = model.u[:, ax]
+        utr, ute = u[model.tr], u[model.te]
+        lo, hi = float(utr.min()), float(utr.max())
+        span = max(hi - lo, 1e-12)
+        amp_out = float(np.mean((ute < lo - 0.02 * span) | (ute > hi + 0.02 * span)))
+        du = np.abs(np.diff(u))
+        dtr = du[model.tr[1:] & model.tr[:-1]]
+        dte = du[model.te[1:] & model.te[:-1]]
+        smax = float(dtr.max()) if dtr.size else 0.0
+        slope_out = float(np.mean(dte > 1.05 * smax + 1e-12)) if dte.size else 0.0
+        nper = int(min(1024, max(64, model.n_test // 8)))
+        _f, ptr = welch(utr - utr.mean(), nperseg=min(nper, utr.size))
+        _f, pte = welch(ute - ute.mean(), nperseg=min(nper, ute.size))
+        m = min(ptr.size, pte.size)
+        ptr, pte = ptr[:m] / max(ptr[:m].sum(), 1e-300), pte[:m] / max(pte[:m].sum(), 1e-300)
+        spec_out = float(np.sum(pte[ptr < 0.01 * pte]))
+        out["axes"][f"u{ax}"] = {"train_range_v": [lo, hi], "test_outside_range_share": amp_out,
+                                 "test_faster_than_train_share": slope_out, "test_power_outside_train_band": spec_out}
+        if amp_out > COVERAGE_MAX:
+            reasons.append(f"{100 * amp_out:.0f} % of the held-out u{ax} lies outside the training range "
+                           f"{lo:.3g} … {hi:.3g} V")
+        if slope_out > COVERAGE_MAX:
+            reasons.append(f"{100 * slope_out:.0f} % of the held-out u{ax} moves faster than any training sample")
+        if spec_out > SPECTRUM_MAX:
+            reasons.append(f"{100 * spec_out:.0f} % of the held-out u{ax} power lies in bands the training part "
+                           f"does not excite")
+    if reasons:
+        out["ok"] = False
+        out["reason"] = "; ".join(reasons)
+    return out
 
 
 def _refine_gain(model: RecordingModel, spec: Spec) -> float:
