@@ -211,10 +211,13 @@ def test_overrun_stop_policy(sim):
 
 def test_watchdog_stall(sim):
     ref = references.sine(30.0, 0.3)
-    b = Faulty(SimBackend(sim, seed=0, n_ticks=ref.n), stall_at=300, stall_s=0.05)
+    b = Faulty(SimBackend(sim, seed=0, n_ticks=ref.n, realtime=True), stall_at=300, stall_s=0.05)
     out = run(b, ref, Gains(), safety=safe(sim, watchdog_periods=100))
     assert out.reason == StopReason.WATCHDOG_STALL and "no sample for" in out.message
     _ramped_to_zero(out, b)
+    # an unclocked twin waits for the loop: the same 50 ms pause of this process is no stall
+    b1 = Faulty(SimBackend(sim, seed=0, n_ticks=ref.n), stall_at=300, stall_s=0.05)
+    assert run(b1, ref, Gains(), safety=safe(sim, watchdog_periods=100)).reason == StopReason.COMPLETED
     b2 = Faulty(SimBackend(sim, seed=0, n_ticks=ref.n), timeout_at=300)  # watchdog off: only the timeout
     out2 = run(b2, ref, Gains(), safety=safe(sim))
     assert out2.reason == StopReason.WATCHDOG_STALL and "injected" in out2.message

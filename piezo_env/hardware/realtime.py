@@ -383,7 +383,10 @@ class RealtimeSession:
             t_recv = t_lat = t_now
             i += 1
             self.tick += 1
-            if gap > wd and self.tick > 1:  # armed after the first exchange (a device's start-up)
+            # armed after the first exchange (a device's start-up), on clocked backends only: an unclocked
+            # twin or foreign stage waits for the loop, so a wall-clock pause of this process (a loaded
+            # machine) is no stall of the stage
+            if gap > wd and self.tick > 1 and b.clocked:
                 reason = StopReason.WATCHDOG_STALL
                 msg = (f"tick {self.tick}: no sample for {gap * 1e-6:.2f} ms, more than {self.safety.watchdog_periods} "
                        f"periods ({wd * 1e-6:.2f} ms)")
