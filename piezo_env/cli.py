@@ -337,7 +337,9 @@ def _identify_loop(a) -> int:
     if a.validate:
         v = rd(a.validate)
         pr = predict(fit, v.data["u0"], v.data["y0"])
-        if not _all_finite(pr):
+        # the model is NaN before the replay's start (the first global maximum: its state is unknown there)
+        if not (_all_finite({k: v for k, v in pr.items() if k != "model"})
+                and _all_finite(pr["model"][pr["start"]:])):
             raise CliError(f"--validate {a.validate}: the prediction is not finite; rescale u0 [V] and y0 with --mapping")
         print(f"  prediction on {a.validate}: RMS {pr['rms_pct']:.2f} % (max {pr['max_pct']:.2f} %) of its "
               f"{pr['span']:.3g} {a.y_unit} span (one free offset)")
