@@ -496,15 +496,16 @@ def _jsonable(x):
 
 def cmd_stability(a) -> int:
     from baselines.thesis import thesis_gains
-    from .stability import print_thesis_table, small_gain
+    from .stability import linear_loop, margin_texts, print_thesis_table, small_gain
 
     if a.thesis_table:
         print_thesis_table()
         return 0
-    check_outputs(a, ("--json", a.json), inputs=(a.gains, a.params))
+    check_outputs(a, ("--json", a.json), ("--plots", a.plots, True), inputs=(a.gains, a.params))
     params = _load_params(a.params)
     gains = _load_gains(a.gains) if a.gains else thesis_gains("sine30", "lin_sync", a.sync_mode)
-    r = small_gain(gains, params, w=a.weight, sync_mode=a.sync_mode if not a.gains else None)
+    kw = dict(w=a.weight, sync_mode=a.sync_mode if not a.gains else None)
+    r = small_gain(gains, params, **kw)
     o, sy = r["outer"], r.get("sync") or {}
     print(f"gains: {gains.as_dict()}")
     print(f"nominal closed loop: {'stable' if r['stable'] else 'UNSTABLE'} (largest pole |z| = {r['spectral_radius']:.4f})")
@@ -512,12 +513,21 @@ def cmd_stability(a) -> int:
           f"‖M‖∞ = {r['hinf']:.3f} at {r['f_peak_hz']:.1f} Hz -> {'robustly stable' if r['robust'] else 'NOT certified'}; "
           f"thesis: 0.847 (see docs/STABILITY.md)")
     print(f"largest certified hysteresis residue: {100 * r['max_relative_uncertainty']:.1f} % of ψ")
-    print(f"outer loop: GM {o['gain_margin']:.2f}, PM {o['phase_margin_deg']:.1f}° at {o['f_gain_crossover_hz']:.0f} Hz")
+    print("outer loop: " + ", ".join(margin_texts(o)))
     if sy:
-        print(f"sync loop:  GM {sy['gain_margin']:.2f}, PM {sy['phase_margin_deg']:.1f}° at {sy['f_gain_crossover_hz']:.1f} Hz")
+        print("sync loop:  " + ", ".join(margin_texts(sy)))
+    out = {k: v for k, v in r.items() if k != "poles"}
+    if a.plots:
+        from .plots import stability_plots
+
+        loop = linear_loop(gains, params, **kw)
+        src = Path(a.gains).name if a.gains else f"Table 7-1 (30 Hz row), sync {r['sync_mode']}"
+        out["plots"] = [str(p) for p in stability_plots(loop, r, a.plots, f"piezo-lab stability: {src}")]
+        for p in out["plots"]:
+            print(f"plot: {p}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(_jsonable({k: v for k, v in r.items() if k != "poles"}), indent=2) + "\n")
+        Path(a.json).write_text(json.dumps(_jsonable(out), indent=2) + "\n")
         print(f"JSON written to {a.json}")
     return 0 if r["robust"] else 1  # 1: nominally unstable, or stable but not certified robust
 
@@ -574,7 +584,11 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--sync-mode", choices=("stage2", "both", "off"), default="stage2", help="sync reading when --gains is not given")
     st.add_argument("--weight", type=_positive, default=0.66, help="uncertainty weight W [V/V], on the thesis's observer scale (ψ = 0.66); default 0.66")
     st.add_argument("--thesis-table", action="store_true", help="print the full table for the thesis gains in every reading")
-    st.add_argument("--json", help="write the result as JSON")
+    st.add_argument("--json", help="write the result as JSON (margins with their frequencies: outer/sync "
+                    "f_phase_crossover_hz for GM, f_gain_crossover_hz for PM, every crossover [Hz])")
+    st.add_argument("--plots", help="directory for two PNG figures: stability_bode.png (|L| [dB] and phase [deg] of "
+                    "the outer and sync loops against frequency [Hz] up to Nyquist, 2.5 kHz, margins marked) and "
+                    "stability_sigma.png (σ̄(M) against frequency [Hz], ‖M‖∞ and the small-gain bound 1 marked)")
     st.add_argument("--overwrite", action="store_true", help="allow --json to replace an existing file")
     st.set_defaults(func=cmd_stability)
 

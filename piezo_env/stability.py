@@ -107,7 +107,7 @@ from .errors import PiezoLabError
 
 __all__ = ["StabilityError", "LinearLoop", "linear_loop", "small_gain", "margins", "closed_loop_poles",
            "simulate_linear", "growth_rate", "printed_m", "ss_freqresp", "literal_params", "thesis_table",
-           "THESIS_HINF", "PSI_THESIS", "uncertain_margin"]
+           "THESIS_HINF", "PSI_THESIS", "uncertain_margin", "loop_curves", "margin_texts"]
 
 #: the thesis's published result (ch. 6.4) and its ψ = W (ch. 6.4, 7.1)
 THESIS_HINF = 0.847
@@ -646,6 +646,51 @@ def small_gain(gains, params: TwinParams | None = None, psi=None, w: float = PSI
             ms["open_loop_unstable_poles"] = int(np.sum(np.abs(ps) > 1 + 1e-9))
             out["sync"] = ms
     return out
+
+
+def margin_texts(m: dict) -> tuple[str, str]:
+    """(gain-margin text, phase-margin text) of a :func:`margins` result, each with the frequency it
+    is read at (phase crossover for GM, gain crossover for PM): what ``piezo-lab stability`` prints
+    and its Bode plot shows."""
+    gm, pm = m["gain_margin"], m["phase_margin_deg"]
+    if math.isfinite(gm):
+        gt = f"GM {gm:.2f} ({m['gain_margin_db']:.1f} dB) at the phase crossover {m['f_phase_crossover_hz']:.0f} Hz"
+    else:
+        gt = "GM ∞ (no phase crossover with |L| < 1)"
+    if math.isfinite(pm):
+        fc = m["f_gain_crossover_hz"]
+        pt = f"PM {pm:.1f}° at the gain crossover {fc:.1f} Hz" if fc < 100 else \
+            f"PM {pm:.1f}° at the gain crossover {fc:.0f} Hz"
+    else:
+        pt = "PM ∞ (no gain crossover)"
+    return gt, pt
+
+
+def loop_curves(loop: LinearLoop, res: dict, n_points: int = 2000, f_min_hz: float = 0.1) -> dict:
+    """Frequency responses behind :func:`small_gain`'s figures, for the Bode and σ̄(M) plots
+    (:func:`piezo_env.plots.stability_plots`).
+
+    :param loop: the :class:`LinearLoop` that ``res`` was computed for (:func:`linear_loop` with
+        the same arguments as :func:`small_gain`).
+    :param res: :func:`small_gain`'s result (with margins for the loop curves).
+    :returns: ``f_hz`` (a log grid from ``f_min_hz`` to Nyquist, the clusters of :func:`small_gain`
+        around lightly damped closed-loop poles, and every margin and peak frequency exactly, so that
+        each marker lies on its curve), ``outer`` and ``sync`` (L(e^{j2πf Ts}) of each broken loop; sync
+        None without sync) and ``sigma_m`` (σ̄(M) at each frequency).
+    """
+    fn = 0.5 / loop.ts
+    poles = res.get("poles", ())
+    extra = [res["f_peak_hz"]]
+    for key in ("outer", "sync"):
+        m = res.get(key)
+        if m:
+            extra += [f for f, _ in m["gain_crossovers"]] + [f for f, _ in m["phase_crossovers"]]
+    f_min_hz = min([f_min_hz] + [f for f in extra if 0 < f < f_min_hz])   # a marker below f_min stays in view
+    f = np.r_[np.logspace(math.log10(f_min_hz), math.log10(fn), n_points), _grid(loop.ts, n_points, f_min_hz, poles),
+              np.asarray(extra, float)]
+    f = np.unique(f[np.isfinite(f) & (f >= f_min_hz) & (f <= fn)])
+    return {"f_hz": f, "outer": loop.loop_outer(f), "sync": loop.loop_sync(f) if loop.mode != "off" else None,
+            "sigma_m": _sigma_max(loop.M(f))}
 
 
 def uncertain_margin(gains, params: TwinParams | None = None, *, delay_samples: int = 0,
