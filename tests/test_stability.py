@@ -3,6 +3,7 @@ linearization, the nominal verdict agrees with time-domain runs, ‖M‖∞ and 
 with closed forms, and bad input fails with a named error."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -252,3 +253,264 @@ def test_bad_arguments_raise_stability_error(kwargs, match):
     with pytest.raises(st.StabilityError, match=match):
         st.small_gain(THESIS, **kwargs)
 
+
+
+# ---------------------------------------------------------------------------------------
+# an independent oracle for ‖M‖∞: SLICOT's ab13dd (Bruinsma-Steinbuch) on the state space of M
+# ---------------------------------------------------------------------------------------
+def _slycot():
+    return pytest.importorskip("slycot", reason="the H∞ oracle needs slycot (SLICOT's ab13dd): "
+                                                "pip install 'piezo-lab[test]' (control>=0.10, slycot>=0.6)")
+
+
+def _hinf_oracle(loop):
+    """(‖M‖∞, f_peak [Hz]) by ab13dd on the block diagram's state space, inputs ω → outputs z
+    (the M of small_gain, an interconnection computed apart from the 2×2 frequency algebra).
+    tol = 1e-10: python-control's norm() defaults to 1e-6, whose answer lies up to ~2e-9 below
+    the peak (the 'both' reading) and would fail the one-sided check below."""
+    slycot = _slycot()
+    A, B, C, D = loop.state_space()
+    n = A.shape[0]
+    gpeak, wpeak = slycot.ab13dd("D", "I", "N", "D", n, 2, 2, A, np.eye(n), B[:, 1:3], C[2:4], D[2:4, 1:3], 1e-10)
+    return float(gpeak), float(wpeak) / (2.0 * math.pi * loop.ts)
+
+
+def _oracle_cases():
+    """≥ 14 nominally stable cases: the thesis's configurations (Table 7-1's rows share one linear
+    loop: K_A and β1 do not enter), every row of the tuned tables in tuners/data, seeded perturbations
+    of the thesis gains in each sync mode, and two readings (unequal weights, the literal plant halved)."""
+    import glob
+
+    from baselines.thesis import thesis_gains
+    from tuners.gaintable import GainTable
+
+    cases = [(f"thesis {c} {m}", thesis_gains("sine30", c, m), {})
+             for c, m in (("lin_sync", "stage2"), ("lin_sync", "both"), ("lin", "stage2"), ("none", "stage2"))]
+    for path in sorted(glob.glob(str(Path(__file__).parents[1] / "tuners" / "data" / "*.json"))):
+        t = GainTable.load(path, check_stability=False)
+        cases += [(f"{Path(path).stem} {f:g} Hz", g, {}) for f, g in zip(t.breakpoints_hz, t.gains)]
+    rng = np.random.default_rng(7)
+    base = THESIS.as_dict()
+    for i in range(6):
+        d = {**base, **{k: base[k] * float(np.exp(rng.uniform(-0.4, 0.4)))
+                        for k in ("kp", "ki", "beta_f", "sync_kp", "sync_ki")}}
+        d["beta_f"] = min(d["beta_f"], 0.95)
+        d["sync_mode"] = ("stage2", "both", "off")[i % 3]
+        cases.append((f"perturbed {i} ({d['sync_mode']})", Gains(**d), {}))
+    cases.append(("thesis, absolute weight (w_0 ≠ w_1)", THESIS, dict(w_scale="absolute")))
+    cases.append(("literal plant halved (ψ = 0.33)", THESIS, dict(params=st.literal_params(), psi=0.33)))
+    return cases
+
+
+def test_hinf_grid_agrees_with_the_ab13dd_oracle():
+    """The grid-based ‖M‖∞ of small_gain equals SLICOT's ab13dd on ≥ 14 stable gain sets to 1e-8
+    relative (measured: 2.1e-10 at worst), and never exceeds it (a sampled peak can only
+    underestimate the norm; 1e-12 leaves room for rounding). At the oracle's peak frequency the
+    2×2 frequency algebra gives the oracle's σ̄ (the two descriptions of M are the same system)."""
+    _slycot()
+    rows, worst = [], 0.0
+    for name, g, kw in _oracle_cases():
+        res = st.small_gain(g, with_margins=False, **kw)
+        if not res["stable"]:            # ‖M‖∞ is defined for the nominally stable loops only
+            continue
+        loop = st.linear_loop(g, **kw)
+        ref, f_ref = _hinf_oracle(loop)
+        rel = (res["hinf"] - ref) / ref
+        worst = max(worst, abs(rel))
+        rows.append((name, res["hinf"], ref, rel))
+        assert res["hinf"] <= ref * (1.0 + 1e-12), f"{name}: grid {res['hinf']!r} above the oracle {ref!r}"
+        assert abs(rel) <= 1e-8, f"{name}: grid {res['hinf']!r}, ab13dd {ref!r} ({rel:+.2e})"
+        s_ref = float(np.max(st._sigma_max(loop.M(np.array([f_ref])))))
+        assert s_ref == pytest.approx(ref, rel=1e-9), name
+    assert len(rows) >= 14, f"only {len(rows)} stable cases"
+    print(f"\n‖M‖∞ grid vs ab13dd: {len(rows)} gain sets, worst relative difference {worst:.2e}")
+
+
+def test_a_coarse_sampled_peak_underestimates_and_the_oracle_shows_it():
+    """Without the clusters around lightly damped poles (a plain 300-point log grid) the 'both'
+    reading's peak of 21.6 near 2469 Hz is missed: the sample stays below the oracle, far outside
+    the tolerance of the test above, which therefore catches a grid that misses a resonance."""
+    loop = st.linear_loop(Gains(sync_mode="both"))
+    ref, f_ref = _hinf_oracle(loop)
+    coarse = float(np.max(st._sigma_max(loop.M(np.logspace(-3, math.log10(2500.0), 300)))))
+    assert coarse <= ref * (1.0 + 1e-12)
+    assert coarse < 0.5 * ref and f_ref == pytest.approx(2469.26, abs=0.01)
+
+
+# ---------------------------------------------------------------------------------------
+# the plots: margins on the Bode diagram, σ̄(M) with the small-gain bound
+# ---------------------------------------------------------------------------------------
+def _lines(fig, gid):
+    out = [ln for ax in fig.axes for ln in ax.get_lines() if ln.get_gid() == gid]
+    assert len(out) == 1, f"{gid}: {len(out)} artists"
+    return out[0]
+
+
+def _plotted_margins(fig, key):
+    """(GM, f_phase_crossover, PM, f_gain_crossover) read off the figure's marker lines."""
+    gm = _lines(fig, f"{key}_gm")
+    pm = _lines(fig, f"{key}_pm")
+    (fpc, fpc2), (mag, zero) = gm.get_xdata(), gm.get_ydata()
+    (fgc, fgc2), (ref, ph) = pm.get_xdata(), pm.get_ydata()
+    assert fpc == fpc2 and zero == 0.0 and fgc == fgc2
+    assert (ref + 180.0) / 360.0 == pytest.approx(round((ref + 180.0) / 360.0), abs=1e-9)   # a −180° + n·360° line
+    return 10.0 ** (-mag / 20.0), fpc, ph - ref, fgc
+
+
+def _control_margins(loop, cut):
+    """(GM, f_pc, PM, f_gc) by python-control: the cut loop's state space (block diagram, not the
+    2×2 algebra), its frequency response evaluated by python-control, crossings found by its
+    stability_margins on that response; Nyquist (z = −1, where L is real) evaluated directly."""
+    control = pytest.importorskip("control", reason="the margin oracle needs python-control: "
+                                                    "pip install 'piezo-lab[test]' (control>=0.10, slycot>=0.6)")
+    A, B, C, D = loop.state_space(cut)
+    o = 4 if cut == "outer" else 5                         # output u_ctrl or d, input v: L = −(v → o)
+    sys = control.ss(A, B[:, 3:4], -C[o:o + 1], -D[o:o + 1, 3:4], dt=loop.ts)
+    fn = 0.5 / loop.ts
+    f = np.unique(np.r_[np.logspace(-1, math.log10(fn), 1500), np.linspace(1.0, fn, 2500)])
+    f = f[f < fn]
+    GM, PM, _, wpc, wgc, _ = control.stability_margins(control.frd(sys, 2 * np.pi * f, smooth=True), returnall=True)
+    gms = [(float(g), float(w) / (2 * np.pi)) for g, w in zip(GM, wpc) if g > 1.0]
+    ln = complex(sys(-1.0))
+    if ln.real < 0 and abs(ln) < 1.0:
+        gms.append((1.0 / abs(ln), fn))
+    gm, fpc = min(gms)
+    i = int(np.argmin(PM))
+    return gm, fpc, float(PM[i]), float(wgc[i]) / (2 * np.pi)
+
+
+@pytest.mark.parametrize("mode", ["stage2", "both"])
+def test_plotted_margins_equal_python_control(mode):
+    """The GM and PM drawn on the Bode diagram (and their frequencies) equal python-control's
+    margins of the same loops, outer and sync, within 1e-6 relative and 1e-4°. 'both' has the
+    outer GM at Nyquist."""
+    from piezo_env.plots import bode_figure
+
+    g = Gains(sync_mode=mode)
+    res = st.small_gain(g)
+    loop = st.linear_loop(g)
+    fig = bode_figure(st.loop_curves(loop, res), res)
+    try:
+        for key in ("outer", "sync"):
+            gm, fpc, pm, fgc = _plotted_margins(fig, key)
+            cgm, cfpc, cpm, cfgc = _control_margins(loop, key)
+            assert gm == pytest.approx(cgm, rel=1e-6), key
+            assert fpc == pytest.approx(cfpc, rel=1e-6), key
+            assert pm == pytest.approx(cpm, abs=1e-4), key
+            assert fgc == pytest.approx(cfgc, rel=1e-6), key
+            assert gm == pytest.approx(res[key]["gain_margin"], rel=1e-9) and pm == pytest.approx(
+                res[key]["phase_margin_deg"], abs=1e-9)                  # the printed margins
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
+
+
+def test_plotted_margins_equal_the_closed_form():
+    """L = k z⁻¹/(1 − z⁻¹) through the full API (I controller, plant k/Ki z⁻¹, no sync): the
+    markers show GM = 2/k at Nyquist and PM = 90° − ω_c/2 at ω_c = 2 arcsin(k/2); one Bode column."""
+    import matplotlib.pyplot as plt
+
+    from piezo_env.plots import bode_figure, sigma_figure
+
+    k = 0.7
+    g = Gains(kp=0.0, ki=0.5, beta_f=0.0, sync_mode="off")
+    kw = dict(psi=1.0, plant=_siso_plant(k / 0.5))
+    res = st.small_gain(g, **kw)
+    loop = st.linear_loop(g, **kw)
+    curves = st.loop_curves(loop, res)
+    fig = bode_figure(curves, res)
+    try:
+        gm, fpc, pm, fgc = _plotted_margins(fig, "outer")
+        wc = 2.0 * math.asin(k / 2.0)
+        assert gm == pytest.approx(2.0 / k, rel=1e-9) and fpc == 2500.0
+        assert pm == pytest.approx(90.0 - math.degrees(wc / 2.0), abs=1e-6)
+        assert fgc == pytest.approx(wc / (2 * math.pi * loop.ts), rel=1e-7)
+        assert len(fig.axes) == 2 and not any(ln.get_gid() == "sync_gm" for a in fig.axes for ln in a.get_lines())
+    finally:
+        plt.close(fig)
+    fig = sigma_figure(curves, res)
+    try:
+        peak = _lines(fig, "sigma_peak")
+        assert peak.get_ydata()[0] == pytest.approx(res["hinf"], rel=1e-12)
+    finally:
+        plt.close(fig)
+
+
+def test_stability_figures_have_their_artists_and_titles():
+    """Bode: 2×2 axes (|L| [dB], phase [deg] against frequency [Hz] up to Nyquist), the margins in
+    titles and legends; σ̄(M): the peak ‖M‖∞ at its frequency, the bound line at 1, the verdict in
+    the title (NOT certified at W = ψ, certified at W = 0.1, UNSTABLE with one extra sample)."""
+    import matplotlib.pyplot as plt
+
+    from piezo_env.plots import bode_figure, sigma_figure
+
+    res = st.small_gain(THESIS)
+    loop = st.linear_loop(THESIS)
+    curves = st.loop_curves(loop, res)
+    fig = bode_figure(curves, res, "thesis")
+    try:
+        assert len(fig.axes) == 4
+        titles = [a.get_title() for a in fig.axes]
+        gm_o, pm_o = st.margin_texts(res["outer"])
+        gm_s, pm_s = st.margin_texts(res["sync"])
+        assert "outer loop" in titles[0] and gm_o in titles[0] and pm_o in titles[0]
+        assert "sync loop" in titles[1] and gm_s in titles[1] and pm_s in titles[1]
+        assert "1103 Hz" in gm_o and "989 Hz" in pm_o and "2460 Hz" in gm_s and "10.2 Hz" in pm_s
+        legends = [t.get_text() for a in fig.axes for t in a.get_legend().get_texts()]
+        assert gm_o in legends and pm_o in legends and gm_s in legends and pm_s in legends
+        for a in fig.axes:
+            assert a.get_xscale() == "log" and a.get_xlim()[1] == pytest.approx(2500.0)
+        assert "[dB]" in fig.axes[0].get_ylabel() and "[deg]" in fig.axes[2].get_ylabel()
+        assert fig.axes[2].get_xlabel() == "frequency [Hz]"
+    finally:
+        plt.close(fig)
+    fig = sigma_figure(curves, res)
+    try:
+        ax = fig.axes[0]
+        assert "NOT certified" in ax.get_title() and "4.234" in ax.get_title()
+        peak = _lines(fig, "sigma_peak")
+        assert peak.get_xdata()[0] == pytest.approx(res["f_peak_hz"]) and peak.get_ydata()[0] == pytest.approx(res["hinf"])
+        assert list(_lines(fig, "sigma_bound").get_ydata()) == [1.0, 1.0]
+        assert np.max(_lines(fig, "sigma_m").get_ydata()) == pytest.approx(res["hinf"], rel=1e-12)
+        assert ax.get_xlabel() == "frequency [Hz]" and "[V/V]" in ax.get_ylabel()
+    finally:
+        plt.close(fig)
+    ok = st.small_gain(THESIS, w=0.1)
+    fig = sigma_figure(st.loop_curves(st.linear_loop(THESIS, w=0.1), ok), ok)
+    try:
+        assert ok["robust"] and "certified (robustly stable)" in fig.axes[0].get_title()
+    finally:
+        plt.close(fig)
+    bad = st.small_gain(THESIS, extra_delay=1)
+    fig = sigma_figure(st.loop_curves(st.linear_loop(THESIS, extra_delay=1), bad), bad)
+    try:
+        assert "NOT certified: nominal closed loop UNSTABLE" in fig.axes[0].get_title()
+    finally:
+        plt.close(fig)
+
+
+def test_stability_cli_writes_the_plots_and_names_the_margin_frequencies(tmp_path, capsys):
+    """`piezo-lab stability --plots DIR --json F`: both PNGs written, the printed margins name their
+    frequencies, the JSON holds them (and the plot paths)."""
+    import json
+
+    from piezo_env.cli import main
+
+    assert main(["stability", "--plots", str(tmp_path / "p"), "--json", str(tmp_path / "s.json")]) == 1
+    out = capsys.readouterr().out
+    for name in ("stability_bode.png", "stability_sigma.png"):
+        p = tmp_path / "p" / name
+        assert p.stat().st_size > 10_000 and p.read_bytes()[:4] == b"\x89PNG", name
+    assert "outer loop: GM 1.84 (5.3 dB) at the phase crossover 1103 Hz, PM 16.9° at the gain crossover 989 Hz" in out
+    assert "sync loop:  GM 3.00 (9.6 dB) at the phase crossover 2460 Hz, PM 97.7° at the gain crossover 10.2 Hz" in out
+    data = json.loads((tmp_path / "s.json").read_text())
+    assert data["outer"]["f_phase_crossover_hz"] == pytest.approx(1103.386, abs=1e-3)
+    assert data["outer"]["f_gain_crossover_hz"] == pytest.approx(988.889, abs=1e-3)
+    assert data["sync"]["f_phase_crossover_hz"] == pytest.approx(2459.750, abs=1e-3)
+    assert data["sync"]["f_gain_crossover_hz"] == pytest.approx(10.2006, abs=1e-3)
+    assert sorted(Path(p).name for p in data["plots"]) == ["stability_bode.png", "stability_sigma.png"]
+    f = tmp_path / "afile"
+    f.write_text("x")
+    assert main(["stability", "--plots", str(f)]) == 2                   # a file is not a plot directory
+    assert "not a directory" in capsys.readouterr().err
