@@ -255,6 +255,8 @@ def cmd_identify(a) -> int:
                   f"{pm.structured_fit_est_pct:.1f} %), DC gain {pm.dc_gain:.3f} µm/V")
     if not _all_finite(out):
         raise CliError(f"identification gave non-finite parameters {out}; check the recordings' units and ranges")
+    if a.plots:
+        _identify_fit_plot(a, det["linear"].paths if "linear" in det else {}, chirps, params)
     new = TwinParams({**params.as_dict(), **out})
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
@@ -262,6 +264,21 @@ def cmd_identify(a) -> int:
     else:
         print(json.dumps(out, indent=2))
     return 0
+
+
+def _identify_fit_plot(a, paths, chirps, params) -> None:
+    """``identify --plots DIR``: the N4SID fit beside the chirp data, DIR/identify_fit.png."""
+    if not paths:
+        print("plots: no chirp recording given (--chirp0/--chirp1), so there is no N4SID fit to plot")
+        return
+    from .plots import identification_fit_plot
+
+    t = next(iter(chirps.values())).data.get("t")
+    dt = float(np.median(np.diff(t))) if t is not None and t.size > 1 else 0.0
+    fs = 1.0 / dt if dt > 0 and math.isfinite(dt) else 1.0 / params.ts
+    src = ", ".join(str(Path(f).name) for f in (a.chirp0, a.chirp1) if f)
+    path = identification_fit_plot(paths, Path(a.plots) / "identify_fit.png", fs, f"piezo-lab identify: N4SID fit on {src}")
+    print(f"plot: {path}")
 
 
 def _auto_int(text, name, choices=None, what="a non-negative integer"):
@@ -292,12 +309,15 @@ def _identify_stage_cli(a, params, gamma, rd) -> int:
     if ve_row not in ("auto", 0, 1):
         raise CliError(f"--ve-row {a.ve_row!r}: use auto, same or next")
     delay = _auto_int(a.extra_delay, "--extra-delay", what="a number of samples")
+    paths: dict = {}
     try:
         twin, rep = identify_stage(recs, params=params, n_parallel=n_par, gamma_n_per_um=gamma, ve_row=ve_row,
-                                   extra_delay=delay)
+                                   extra_delay=delay, paths_out=paths)
     except IdentificationError as e:
         raise CliError(f"{type(e).__name__}: {e}") from None
     print(format_report(rep))
+    if a.plots:
+        _identify_fit_plot(a, paths, {0: recs["chirp0"], 1: recs["chirp1"]}, params)
     if a.report:
         Path(a.report).parent.mkdir(parents=True, exist_ok=True)
         Path(a.report).write_text(json.dumps(_jsonable(rep), indent=2) + "\n")
@@ -614,7 +634,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--no-header", action="store_true", help="text recordings without a header row (columns are col0, col1, …)")
     i.add_argument("--t-rtol", type=_positive, default=1e-6, help="tolerance on the time step relative to 1/sample rate (default 1e-6, the format's; loosen for lab files with jittery stamps)")
     i.add_argument("--y-unit", default="µm", help="with --loop: unit of y for the report (default µm; 'raw' for an unscaled sensor)")
-    i.add_argument("--plots", help="with --loop: directory for the loop / residual plot (PNG)")
+    i.add_argument("--plots", help="directory for PNG plots: with chirps, identify_fit.png (the N4SID fit beside the chirp "
+                   "data: measured and model y [µm] against t [s], empirical and model frequency response [dB, deg] "
+                   "against f [Hz], fit %% in each title); with --loop, the loop / residual plot")
     i.add_argument("--json", help="with --loop: write the fit and residual breakdown as JSON")
     i.add_argument("--out", help="write the identified parameter set (.toml or .json)")
     i.add_argument("--overwrite", action="store_true", help="allow --out and --json to replace existing files (never an input)")

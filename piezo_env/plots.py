@@ -222,3 +222,70 @@ def stability_plots(loop, res: dict, outdir: str | Path, title: str = "", prefix
     return [_save(plt, bode_figure(curves, res, title), outdir / f"{prefix}_bode.png"),
             _save(plt, sigma_figure(curves, res, title), outdir / f"{prefix}_sigma.png")]
 
+
+# ---------------------------------------------------------------------------------------
+# identification: the N4SID fit beside the chirp data
+# ---------------------------------------------------------------------------------------
+def identification_fit_figure(paths: dict, fs: float, title: str = ""):
+    """The identified paths of eq. 5.14 beside their chirp data, one row per path
+    (:class:`piezo_env.identify.linear.PathModel` with its estimation data ``u_est``, ``y_est``):
+    measured y and the models' outputs from rest against time, and the empirical frequency
+    response (:func:`~piezo_env.identify.linear.empirical_response`) against the models' (|G| [dB],
+    ∠G [deg], log axis up to Nyquist). The row's title carries the N4SID fit % that
+    ``piezo-lab identify`` prints. Returns the open figure.
+
+    :param fs: sample rate of the recordings [Hz].
+    """
+    from .identify.linear import PATH_NAMES, empirical_response
+
+    plt = _plt()
+    names = [n for n in PATH_NAMES if n in paths and paths[n].u_est is not None]
+    if not names:
+        raise ValueError("identification_fit_figure: no path with its estimation data (u_est, y_est)")
+    fig, ax = plt.subplots(len(names), 3, figsize=(15, 2.9 * len(names) + 0.9), squeeze=False,
+                           gridspec_kw={"width_ratios": [1.6, 1.0, 1.0]})
+    for i, name in enumerate(names):
+        pm = paths[name]
+        ai, ao = PATH_NAMES[name]
+        u, y = np.asarray(pm.u_est, float), np.asarray(pm.y_est, float)
+        fit = pm.fit_val_pct if pm.fit_val_pct == pm.fit_val_pct else pm.fit_est_pct
+        t = np.arange(y.size) / fs
+        at, am, ap = ax[i]
+        at.plot(t, y, "k", lw=0.9, label="measured", gid=f"{name}_measured")
+        at.plot(t, pm.simulate(u), "C1", lw=0.9, ls="--", gid=f"{name}_n4sid",
+                label=f"N4SID model (order {pm.order}), fit {pm.fit_est_pct:.1f} %")
+        at.plot(t, pm.simulate_structured(u), "C2", lw=0.9, ls=":", gid=f"{name}_structured",
+                label=f"structured form (eqs. 5.20-5.22), fit {pm.structured_fit_est_pct:.1f} %")
+        at.set_title(f"{name.upper()}: ũ_p{ai} → y{ao}, N4SID fit {fit:.1f} %", fontsize=9)
+        at.set_ylabel(f"y{ao} [µm]")
+        at.legend(fontsize=7, loc="best")
+        fe, he = empirical_response(u, y, fs)
+        fm = np.logspace(math.log10(fe[0] if fe.size else fs / u.size), math.log10(fs / 2.0), 800)
+        hn = pm.frequency_response(fm, 1.0 / fs)
+        hs = pm.structured_frequency_response(fm, 1.0 / fs)
+        am.semilogx(fe, 20 * np.log10(np.abs(he)), "k.", ms=2.5, label="empirical (chirp DFT ratio)", gid=f"{name}_etfe")
+        am.semilogx(fm, 20 * np.log10(np.abs(hn)), "C1", lw=1.0, label="N4SID model")
+        am.semilogx(fm, 20 * np.log10(np.abs(hs)), "C2", lw=1.0, ls=":", label="structured form")
+        ap.semilogx(fe, np.degrees(np.angle(he)), "k.", ms=2.5, label="empirical")
+        ap.semilogx(fm, np.degrees(np.angle(hn)), "C1", lw=1.0, label="N4SID model")
+        ap.semilogx(fm, np.degrees(np.angle(hs)), "C2", lw=1.0, ls=":", label="structured form")
+        am.set_title(f"{name.upper()}: frequency response", fontsize=9)
+        am.set_ylabel(f"|{name.upper()}| [dB re 1 µm/V]")
+        ap.set_ylabel("phase [deg]")
+        ap.set_ylim(-185, 185)
+        am.legend(fontsize=7, loc="lower left")
+        for a in (am, ap):
+            a.set_xlim(fm[0], fs / 2.0)
+        for a in (at, am, ap):
+            a.grid(True, which="both", alpha=0.3)
+    ax[-1][0].set_xlabel("t [s] (from the first aligned sample)")
+    ax[-1][1].set_xlabel("frequency [Hz]")
+    ax[-1][2].set_xlabel("frequency [Hz]")
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def identification_fit_plot(paths: dict, path: str | Path, fs: float, title: str = "") -> Path:
+    """Write :func:`identification_fit_figure` as a PNG."""
+    plt = _plt()
+    return _save(plt, identification_fit_figure(paths, fs, title), path)

@@ -240,3 +240,63 @@ def test_identify_then_simulate_reproduces_the_recordings(sim, zigzag_run, chirp
     zz = twin.run(references.zigzag(2.5, 10, 10.0), OPEN, seed=4).signals
     for i in (0, 1):
         assert nrmse(zigzag_run[f"y{i}_meas"], zz[f"y{i}_meas"]) < 0.03
+
+
+# ---- the N4SID fit beside the chirp data: identify --plots without --loop ----
+def test_empirical_response_recovers_a_known_filter():
+    """The DFT-ratio estimate behind the fit figure's empirical curve: y = (0.5 z⁻¹ + 0.25 z⁻²) u
+    on 4 s of white input is recovered within 2 % (99th percentile; median 0.6 %) over the band."""
+    from piezo_env.identify.linear import empirical_response
+
+    u = np.random.default_rng(1).standard_normal(20000)
+    y = np.r_[0.0, 0.5 * u[:-1]] + np.r_[0.0, 0.0, 0.25 * u[:-2]]
+    f, h = empirical_response(u, y, 5000.0)
+    zi = np.exp(-2j * np.pi * f / 5000.0)
+    err = np.abs(h - (0.5 * zi + 0.25 * zi**2)) / np.abs(0.5 * zi + 0.25 * zi**2)
+    assert f.size > 5000 and f[0] > 0 and f[-1] <= 2500.0
+    assert np.median(err) < 0.006 and np.percentile(err, 99) < 0.02
+
+
+def test_identify_plots_the_n4sid_fit_without_loop(tmp_path, capsys):
+    """`identify --chirp0 --chirp1 --plots DIR` (no --loop) writes DIR/identify_fit.png; the figure
+    holds one row per path with the measured chirp response, the N4SID model's output and the
+    empirical frequency response, and each row's title carries the fit % the command prints,
+    which is the fit of the two plotted curves."""
+    import re
+
+    import matplotlib.pyplot as plt
+
+    from piezo_env.cli import main
+    from piezo_env.identify.linear import nrmse_fit, path_signals
+    from piezo_env.plots import identification_fit_figure
+    from piezo_env.recording import read_recording
+
+    pytest.importorskip("nfoursid")
+    for ax in (0, 1):
+        assert main(["simulate", "--reference", "chirp", "--drive-axis", str(ax), "--out", str(tmp_path / f"c{ax}.csv")]) == 0
+    capsys.readouterr()
+    assert main(["identify", "--chirp0", str(tmp_path / "c0.csv"), "--chirp1", str(tmp_path / "c1.csv"),
+                 "--plots", str(tmp_path / "plots")]) == 0
+    out = capsys.readouterr().out
+    png = tmp_path / "plots" / "identify_fit.png"
+    assert f"plot: {png}" in out and png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 50_000
+    printed = {m[0].lower(): float(m[1]) for m in re.findall(r"^(G\d\d) \(N4SID order 3\): fit (-?[\d.]+) %", out, re.M)}
+    assert set(printed) == {"g00", "g01", "g10", "g11"}
+    recs = {ax: read_recording(tmp_path / f"c{ax}.csv") for ax in (0, 1)}
+    _, det = identify(chirps=recs, return_details=True)                   # what the command ran
+    fig = identification_fit_figure(det["linear"].paths, 5000.0)
+    try:
+        assert len(fig.axes) == 12
+        for i, name in enumerate(("g00", "g01", "g10", "g11")):
+            title = fig.axes[3 * i].get_title()
+            assert title.startswith(name.upper()) and f"N4SID fit {printed[name]:.1f} %" in title, title
+            lines = {ln.get_gid(): ln for ln in fig.axes[3 * i].get_lines()}
+            y_meas, y_model = lines[f"{name}_measured"].get_ydata(), lines[f"{name}_n4sid"].get_ydata()
+            ai, ao = {"g00": (0, 0), "g01": (0, 1), "g10": (1, 0), "g11": (1, 1)}[name]
+            _, y_rec = path_signals(recs[ai], ai, ao, t_em=PARAMS["charge.t_em"])
+            np.testing.assert_array_equal(y_meas, y_rec)                # the chirp data as recorded
+            assert round(nrmse_fit(y_meas, y_model), 1) == printed[name]
+            etfe = [ln for ln in fig.axes[3 * i + 1].get_lines() if ln.get_gid() == f"{name}_etfe"]
+            assert len(etfe) == 1 and etfe[0].get_xdata().size > 100 and etfe[0].get_xdata().max() <= 2500.0
+    finally:
+        plt.close(fig)

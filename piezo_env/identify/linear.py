@@ -39,7 +39,7 @@ from ..references import Reference, chirp
 from .common import REF_GAIN, InputDataError, aligned_effective_voltage, as_signal, signal_of
 
 __all__ = ["PathModel", "LinearModel", "nrmse_fit", "identify_path", "identify_plant", "path_signals",
-           "chirp_recordings", "structured_response", "PATH_NAMES"]
+           "chirp_recordings", "structured_response", "empirical_response", "PATH_NAMES"]
 
 #: eq. 5.14 paths: name -> (driven axis, measured axis)
 PATH_NAMES = {"g00": (0, 0), "g01": (0, 1), "g10": (1, 0), "g11": (1, 1)}
@@ -101,6 +101,8 @@ class PathModel:
     :ivar structured_fit_est_pct, structured_fit_val_pct: NRMSE fit of the structured model [%].
     :ivar dc_gain: of the structured model [µm/V].
     :ivar hankel_sv: singular values of the subspace decomposition (order selection).
+    :ivar u_est, y_est: the estimation data the model was fitted to (ũ_p [V], y [µm]), for the
+        fit figure (:func:`piezo_env.plots.identification_fit_figure`).
     """
 
     name: str
@@ -117,6 +119,8 @@ class PathModel:
     structured_fit_val_pct: float
     dc_gain: float
     hankel_sv: np.ndarray = field(repr=False)
+    u_est: np.ndarray | None = field(default=None, repr=False)
+    y_est: np.ndarray | None = field(default=None, repr=False)
 
     def simulate(self, u) -> np.ndarray:
         """Subspace model's response to ``u`` from rest."""
@@ -125,6 +129,39 @@ class PathModel:
     def simulate_structured(self, u) -> np.ndarray:
         s = self.structured
         return structured_response((s["gain"], s["zero"], s["pole"], s["a1"], s["a2"]), np.asarray(u, dtype=float))
+
+    def frequency_response(self, f_hz, ts: float) -> np.ndarray:
+        """The subspace model's c (zI − a)⁻¹ b + d at z = e^{j2πf ts} (ts: sample period [s])."""
+        z = np.exp(2j * np.pi * np.atleast_1d(np.asarray(f_hz, float)) * ts)
+        a, b, c = np.atleast_2d(self.a), np.atleast_2d(self.b), np.atleast_2d(self.c)
+        x = np.linalg.solve(z[:, None, None] * np.eye(a.shape[0]) - a, np.broadcast_to(b, (z.size,) + b.shape))
+        return (c @ x)[:, 0, 0] + float(np.atleast_2d(self.d)[0, 0])
+
+    def structured_frequency_response(self, f_hz, ts: float) -> np.ndarray:
+        """The structured form's k z⁻¹ (1 + n z⁻¹)/((1 + p z⁻¹)(1 + a1 z⁻¹ + a2 z⁻²)) at z = e^{j2πf ts}."""
+        s = self.structured
+        zi = np.exp(-2j * np.pi * np.atleast_1d(np.asarray(f_hz, float)) * ts)
+        return s["gain"] * zi * (1 + s["zero"] * zi) / ((1 + s["pole"] * zi) * (1 + s["a1"] * zi + s["a2"] * zi**2))
+
+
+def empirical_response(u, y, fs: float, smooth_bins: int = 5, rel_floor: float = 1e-2):
+    """Empirical transfer-function estimate of y/u from one record (the ratio of the DFTs, both
+    without their means, smoothed over ``smooth_bins`` neighbouring bins as Σ Y·Ū / Σ |U|²).
+
+    :param fs: sample rate [Hz].
+    :returns: ``(f [Hz], H)`` at the bins where the input carries at least ``rel_floor`` of its
+        largest smoothed spectral magnitude (a chirp's band), DC excluded.
+    """
+    u = np.asarray(u, float)
+    y = np.asarray(y, float)
+    U = np.fft.rfft(u - u.mean())
+    Y = np.fft.rfft(y - y.mean())
+    f = np.fft.rfftfreq(u.size, 1.0 / fs)
+    k = np.ones(max(int(smooth_bins), 1))
+    suu = np.convolve(np.abs(U) ** 2, k, mode="same")
+    syu = np.convolve(Y * np.conj(U), k, mode="same")
+    keep = (f > 0) & (np.sqrt(suu) >= rel_floor * np.sqrt(np.max(suu[1:]) if suu.size > 1 else 0.0))
+    return f[keep], syu[keep] / suu[keep]
 
 
 def identify_path(u, y, *, u_val=None, y_val=None, order: int = 3, num_block_rows: int = 10,
@@ -192,7 +229,8 @@ def identify_path(u, y, *, u_val=None, y_val=None, order: int = 3, num_block_row
     dc = k * (1 + n) / ((1 + p) * (1 + a1 + a2))
     sv = np.diag(n4.R32_decomposition.eigenvalues).copy()
     return PathModel(name, int(order), a, b, c, d, poles, fit_est, fit_val,
-                     {"gain": k, "zero": n, "pole": p, "a1": a1, "a2": a2}, s_est, s_val, float(dc), sv)
+                     {"gain": k, "zero": n, "pole": p, "a1": a1, "a2": a2}, s_est, s_val, float(dc), sv,
+                     u_est=u, y_est=y)
 
 
 def path_signals(rec: dict, axis_in: int, axis_out: int, *, source: str = "observer", t_em: float = 4.95,

@@ -355,7 +355,7 @@ def _recordings(recordings):
 
 def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_parallel="auto", gamma_n_per_um=None,
                    ve_row="auto", extra_delay="auto", order: int = 3, replay: bool = True,
-                   scan: bool = True) -> tuple[TwinParams, dict]:
+                   scan: bool = True, paths_out: dict | None = None) -> tuple[TwinParams, dict]:
     """Identify a twin of a stage from its identification recordings (module doc).
 
     :param recordings: ``{"ramp", "zigzag", "chirp0", "chirp1"}`` → recording
@@ -369,6 +369,8 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
     :param extra_delay: ``"auto"`` or the extra loop delay [samples] beyond G's z⁻¹.
     :param replay: run the identified twin on the recordings (end-to-end fit %).
     :param scan: report the chirp fits over a T_em scan (evidence for step 5).
+    :param paths_out: a dict that receives the four :class:`~piezo_env.identify.linear.PathModel`
+        (with their chirp data, for the fit figure; the report keeps only their numbers).
     :returns: ``(TwinParams, report)``; the report is JSON-able (see :func:`format_report`).
     :raises IdentificationError: subclasses (InputDataError, AlignmentError, TopologyError,
         UnstableModelError, NumericalError, RankDeficientError), each saying what to try.
@@ -507,6 +509,8 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
                 f"{n_sel}: the recordings do not fit a stable model of eqs. 5.20-5.22; check the chirp (both lasers, "
                 f"other actuator at 0 V) or give ve_row= / extra_delay= / n_parallel= explicitly")
         paths[name] = pm
+    if paths_out is not None:
+        paths_out.update(paths)
     rep["linear"] = {k: {"n4sid_fit_pct": m.fit_est_pct if m.fit_est_pct > -1e3 else -1e3, "fit_pct": m.structured_fit_est_pct, "structured_fit_pct": m.structured_fit_est_pct,
                          "dc_gain_um_per_v": m.dc_gain, "structured": m.structured} for k, m in paths.items()}
     # 7: noise
