@@ -72,11 +72,11 @@ T_RTOL = 1e-6
 """Tolerance on each step of ``t``, relative to 1/sample_rate_hz."""
 DAQ_RANGE_V = 10.0
 U_WARN_V = 2 * DAQ_RANGE_V
-"""|u| above this [V] (twice the DAQ's ±10 V) warns: it looks like the actuator voltage."""
+"""``|u|`` above this [V] (twice the DAQ's ±10 V) warns: it looks like the actuator voltage."""
 Y_WARN_LOW_UM = 1e-3
-"""A y column whose peak |y| is below this [µm] (1 nm) but not 0 warns: it looks like metres."""
+"""A y column whose peak ``|y|`` is below this [µm] (1 nm) but not 0 warns: it looks like metres."""
 Y_WARN_HIGH_UM = 1e3
-"""A y column whose peak |y| is above this [µm] (1 mm, beyond any piezo stroke) warns: nm?"""
+"""A y column whose peak ``|y|`` is above this [µm] (1 mm, beyond any piezo stroke) warns: nm?"""
 PART_SUFFIX = ".part"
 
 _CONTAINERS = {".csv": "csv", ".txt": "text", ".dat": "text", ".tsv": "text", ".npz": "npz",

@@ -40,7 +40,7 @@ explicit ``psi`` (e.g. the thesis's literal 0.66) the actuator is the constant �
 
 Uncertainty loop (Fig. 6-12, derived here)
 ------------------------------------------
-Ch. 6.4: ``u_remain,i = (ψ + W_i Δ_i)·u_i``, |Δ_i| ≤ 1, W = 0.66. Written relative to the
+Ch. 6.4: ``u_remain,i = (ψ + W_i Δ_i)·u_i``, ``|Δ_i| ≤ 1``, W = 0.66. Written relative to the
 nominal actuator, ``ũ_p,i = ψ_i(z)·(a_i + ω_i)``, ``ω_i = Δ_i·z_i``, ``z_i = w_i·a_i`` with the
 relative weight ``w_i = W_i/ψ_i``. Pull out Δ = diag(Δ0, Δ1) and close everything else. With
 the loop written as ``a = −z^{−d}·K·y`` and ``y = Ĝ·Ψ·(a + ω)``, where
@@ -506,10 +506,10 @@ def margins(Lfun, ts: float, f_grid=None) -> dict:
     """Classical margins of a SISO loop L (negative feedback, closed loop 1/(1 + L)).
 
     :param Lfun: callable f [Hz] → L(e^{j2πf Ts}) (vectorised).
-    :returns: dict with ``gain_margin`` (factor by which the gain may rise: 1/|L| at the
-        phase crossover with |L| < 1 that is nearest, inf if none), ``gain_margin_db``,
+    :returns: dict with ``gain_margin`` (factor by which the gain may rise: ``1/|L|`` at the
+        phase crossover with ``|L| < 1`` that is nearest, inf if none), ``gain_margin_db``,
         ``f_phase_crossover_hz``, ``gain_margin_lower`` (factor by which it may fall, from
-        phase crossovers with |L| > 1; 0 if none), ``phase_margin_deg`` (the smallest over
+        phase crossovers with ``|L| > 1``; 0 if none), ``phase_margin_deg`` (the smallest over
         gain crossovers), ``f_gain_crossover_hz``, and all crossings. Phase crossovers are
         the points where L is real and negative, including Nyquist (a real-coefficient L is
         real there). ``f_bandwidth_hz`` / ``phase_margin_bandwidth_deg``: the lowest gain
@@ -595,7 +595,7 @@ def small_gain(gains, params: TwinParams | None = None, psi=None, w: float = PSI
 
     Arguments as :func:`linear_loop`. Returns a dict:
 
-    * ``stable`` (nominal closed loop), ``spectral_radius`` (largest |pole|), ``poles``;
+    * ``stable`` (nominal closed loop), ``spectral_radius`` (largest ``|pole|``), ``poles``;
     * ``hinf``: ‖M‖∞ = sup σ̄(M(e^{jω})) if the nominal loop is stable, else inf;
       ``peak_sigma`` and ``f_peak_hz``: the sup over the unit circle and where it is
       (reported for unstable loops too); ``sigma_dc``: σ̄(M) at the lowest grid frequency;

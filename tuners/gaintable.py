@@ -65,7 +65,7 @@ REQUIRED_PROVENANCE = ("tuner", "seed", "study", "params_digest")
 #: relative tolerance between a stated margin and the recomputed one (the same small_gain on the same
 #: twin agrees to ~1e-12; this leaves room for another BLAS)
 MARGIN_RTOL = 1e-6
-#: largest |gain| of a table row [unit of the gain]: with more, a 1 mV (or 1 nm) difference already
+#: largest ``|gain|`` of a table row [unit of the gain]: with more, a 1 mV (or 1 nm) difference already
 #: exceeds the ±10 V DAQ range; the search spaces of the tuners stay below 100
 MAX_GAIN = 1e4
 #: largest magnitude a C ``float`` holds [same unit as the value]; beyond it the literal is inf in C

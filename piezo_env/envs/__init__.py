@@ -3,12 +3,34 @@
 Importing ``piezo_env`` registers the ids below (via :func:`register_envs`, which imports only
 ``gymnasium``'s registry, not the env classes):
 
-| id | decision period | episode | `max_episode_steps` | reference |
-|---|---|---|---|---|
-| `piezo_env/PiezoStage-v0` | 100 ticks (20 ms) | 0.5 s | 25 | f log-uniform 10-200 Hz, A 0.6-1.8 µm, stair p = 0.1 |
-| `piezo_env/PiezoStageBandit-v0` | the whole reference | 0.5 s (first 0.1 s unscored) | none: terminates after its one step | same distribution |
-| `piezo_env/PiezoStageFixedFreq-v0` | 100 ticks | 0.5 s | 25 | 60 Hz sine, A 1.2 µm (override `reference_dist`) |
-| `piezo_env/PiezoStageScheduling-v0` | 1 tick (5 kHz) | 0.1 s | 500 | as v0 |
+.. list-table::
+   :header-rows: 1
+
+   * - id
+     - decision period
+     - episode
+     - `max_episode_steps`
+     - reference
+   * - `piezo_env/PiezoStage-v0`
+     - 100 ticks (20 ms)
+     - 0.5 s
+     - 25
+     - f log-uniform 10-200 Hz, A 0.6-1.8 µm, stair p = 0.1
+   * - `piezo_env/PiezoStageBandit-v0`
+     - the whole reference
+     - 0.5 s (first 0.1 s unscored)
+     - none: terminates after its one step
+     - same distribution
+   * - `piezo_env/PiezoStageFixedFreq-v0`
+     - 100 ticks
+     - 0.5 s
+     - 25
+     - 60 Hz sine, A 1.2 µm (override `reference_dist`)
+   * - `piezo_env/PiezoStageScheduling-v0`
+     - 1 tick (5 kHz)
+     - 0.1 s
+     - 500
+     - as v0
 
 All have the native vector env ``PiezoStageVectorEnv`` (``gymnasium.make_vec``).
 """

@@ -169,7 +169,12 @@ def _spaces(cfg: EnvConfig):
 
 
 class PiezoStageEnv(gym.Env):
-    r"""## Description
+    r"""The dual-piezo stage as a Gymnasium env: the action is the thesis controller's gains.
+
+    The sections follow Gymnasium's env documentation (description, action and observation
+    spaces, rewards, starting state, episode end, arguments, version history), in reST.
+
+    .. rubric:: Description
 
     The dual-actuator piezo stage of Xu Guanghao's thesis (twin: `piezo_env.Simulator`) tracks a
     reference with the thesis controller at 5 kHz (outer PI with F(z), Preisach-based hysteresis
@@ -178,56 +183,133 @@ class PiezoStageEnv(gym.Env):
     `decision_period="episode"` it is a contextual bandit (one set of gains per reference: gain
     tuning); with 1 tick it schedules the gains at 5 kHz.
 
-    ## Action Space
+    .. rubric:: Action Space
 
     `Box(-1, 1, (n_act,), float32)`, mapped linearly inside the env: −1 → lo, +1 → hi.
-    Default `action_gains = ("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki")`:
+    Default `action_gains = ("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki")`, in the one gain
+    box `piezo_env.control.gains.GAIN_BOUNDS`:
 
-    | index | gain | thesis name | lo | hi | unit | Table 7-1 / thesis values |
-    |---|---|---|---|---|---|---|
-    | 0 | k_a0 | K_A axis 0 | 2.0 | 40.0 | 1 | 13.6, 8.5, 6.1 |
-    | 1 | k_a1 | K_A axis 1 | 2.0 | 40.0 | 1 | 13.5, 8.3, 5.8 |
-    | 2 | beta_f1 | β1, pole of F1(z) | 0.5 | 0.995 | 1 | 0.963, 0.9518, 0.8 |
-    | 3 | sync_kp | Dp | 0.0 | 1.2 | V/µm | 0.21 |
-    | 4 | sync_ki | Di | 0.0 | 0.12 | V/µm per tick | 0.02 |
+    =====  =======  =================  ====  =====  =============  ==========================
+    index  gain     thesis name        lo    hi     unit           Table 7-1 / thesis values
+    =====  =======  =================  ====  =====  =============  ==========================
+    0      k_a0     K_A axis 0         2.0   100.0  1              13.6, 8.5, 6.1
+    1      k_a1     K_A axis 1         2.0   100.0  1              13.5, 8.3, 5.8
+    2      beta_f1  β1, pole of F1(z)  0.5   0.995  1              0.963, 0.9518, 0.8
+    3      sync_kp  Dp                 0.0   1.2    V/µm           0.21
+    4      sync_ki  Di                 0.0   0.4    V/µm per tick  0.02
+    =====  =======  =================  ====  =====  =============  ==========================
 
     (the box of the Bayesian optimisation, `tuners/bo.py`; there K_A is searched in log scale,
     here the map is linear for every gain)
 
-    Optional (add to `action_gains`): `kp` [0.2, 2.0] V/µm (0.9), `ki` [0.02, 0.5] V/µm per
-    tick (0.215), `beta_f` [0.5, 0.95] (0.8). Ranges can be changed with `gain_ranges`.
+    Optional (add to `action_gains`): `kp` [0.4, 1.5] V/µm (0.9), `ki` [0.15, 0.35] V/µm per
+    tick (0.215), `beta_f` [0.6, 0.9] (0.8). Ranges can be changed with `gain_ranges`.
     Gains not in the action stay at `base_gains` (default `Gains()`: the thesis's outer PI,
     F(z), the 30 Hz row, sync (0.21, 0.02), `sync_mode="stage2"`).
 
     Bad actions: NaN or ±inf → `ValueError` naming the component. Components outside
     [-1, 1] are **clipped** and counted in `info["action_clipped"]`.
 
-    ## Observation Space
+    .. rubric:: Observation Space
 
     `Box(low, high, (21 + n_act,), float32)`; values are clipped into the bounds. Statistics are
     over the scored ticks of the last decision period (all 0 after `reset`).
 
-    | index | meaning | min | max | unit |
-    |---|---|---|---|---|
-    | 0 | reference frequency: log10(f / 10 Hz) / log10(20) (0 at 10 Hz, 1 at 200 Hz); −1 for the stair | −1 | 2 | 1 |
-    | 1 | 1 if the reference is a stair | 0 | 1 | 1 |
-    | 2 | amplitude A of the sine `A + A sin(2πft − π/2)` (stair: half its height) | 0 | 8 | µm |
-    | 3, 4 | log10(1 + error std / 1 nm), path A (centre, y0), path B (edge, y1) | 0 | 8 | log10 nm |
-    | 5, 6 | log10(1 + max abs error / 1 nm), path A, B | 0 | 8 | log10 nm |
-    | 7 | log10(1 + std of y0 − y1 / 1 nm) (sync error) | 0 | 8 | log10 nm |
-    | 8 | log10(1 + max abs y0 − y1 / 1 nm) | 0 | 8 | log10 nm |
-    | 9, 10 | RMS DAQ command u0, u1 | 0 | 10 | V |
-    | 11 | fraction of actuator-ticks at the amplifier range or slew limit | 0 | 1 | 1 |
-    | 12 | the same, exponentially averaged over τ = `sat_tau_s` | 0 | 1 | 1 |
-    | 13 | fraction of the period's ticks that are scored (reference mask) | 0 | 1 | 1 |
-    | 14 | progress: ticks done / ticks of the reference | 0 | 1 | 1 |
-    | 15 | outer PI integrator at the end of the period | −10 | 10 | V |
-    | 16 | sync PI integrator at the end of the period | −10 | 10 | V |
-    | 17, 18 | compensator F1 output state, axis 0, 1 | −10 | 10 | V |
-    | 19, 20 | observer eq. 6.2 (u_remain / 10) at the end of the period, axis 0, 1 (noise-free state) | −20 | 20 | V (DAQ side) |
-    | 21… | the current gains as actions (their normalised value in [−1, 1]) | −1 | 1 | 1 |
+    .. list-table::
+       :header-rows: 1
 
-    ## Rewards
+       * - index
+         - meaning
+         - min
+         - max
+         - unit
+       * - 0
+         - reference frequency: log10(f / 10 Hz) / log10(20) (0 at 10 Hz, 1 at 200 Hz); −1 for the stair
+         - −1
+         - 2
+         - 1
+       * - 1
+         - 1 if the reference is a stair
+         - 0
+         - 1
+         - 1
+       * - 2
+         - amplitude A of the sine `A + A sin(2πft − π/2)` (stair: half its height)
+         - 0
+         - 8
+         - µm
+       * - 3, 4
+         - log10(1 + error std / 1 nm), path A (centre, y0), path B (edge, y1)
+         - 0
+         - 8
+         - log10 nm
+       * - 5, 6
+         - log10(1 + max abs error / 1 nm), path A, B
+         - 0
+         - 8
+         - log10 nm
+       * - 7
+         - log10(1 + std of y0 − y1 / 1 nm) (sync error)
+         - 0
+         - 8
+         - log10 nm
+       * - 8
+         - log10(1 + max abs y0 − y1 / 1 nm)
+         - 0
+         - 8
+         - log10 nm
+       * - 9, 10
+         - RMS DAQ command u0, u1
+         - 0
+         - 10
+         - V
+       * - 11
+         - fraction of actuator-ticks at the amplifier range or slew limit
+         - 0
+         - 1
+         - 1
+       * - 12
+         - the same, exponentially averaged over τ = `sat_tau_s`
+         - 0
+         - 1
+         - 1
+       * - 13
+         - fraction of the period's ticks that are scored (reference mask)
+         - 0
+         - 1
+         - 1
+       * - 14
+         - progress: ticks done / ticks of the reference
+         - 0
+         - 1
+         - 1
+       * - 15
+         - outer PI integrator at the end of the period
+         - −10
+         - 10
+         - V
+       * - 16
+         - sync PI integrator at the end of the period
+         - −10
+         - 10
+         - V
+       * - 17, 18
+         - compensator F1 output state, axis 0, 1
+         - −10
+         - 10
+         - V
+       * - 19, 20
+         - observer eq. 6.2 (u_remain / 10) at the end of the period, axis 0, 1 (noise-free state)
+         - −20
+         - 20
+         - V (DAQ side)
+       * - 21…
+         - the current gains as actions (their normalised value in [−1, 1])
+         - −1
+         - 1
+         - 1
+
+    .. rubric:: Rewards
 
     Per decision period, with e = log10(1 + x / 1 nm) of the period's statistics:
     `r = −(w_max·max(e_A, e_B) + w_a·e_A + w_b·e_B + w_sync·e_sync) − w_effort·(u0_rms² + u1_rms²)/V²`
@@ -236,7 +318,7 @@ class PiezoStageEnv(gym.Env):
     both paths count, as the Bayesian optimisation's cost does); the error terms are 0 for a
     period without scored ticks; `−safety_penalty` (default 10) more on a safety end.
 
-    ## Starting State
+    .. rubric:: Starting State
 
     The stage at rest (all states 0, Preisach memories wiped), the gains `base_gains`
     (or `options["gains"]`), the reference drawn from `reference_dist` with `self.np_random`:
@@ -249,10 +331,10 @@ class PiezoStageEnv(gym.Env):
     `"stair"`, or a `Reference`), `frequency_hz` / `amplitude_um` / `warmup_s` (a sine),
     `duration_s`, `noise_seed`, `gains` (`Gains` or dict). Unknown keys raise `ValueError`.
 
-    ## Episode End
+    .. rubric:: Episode End
 
     * Termination (safety): the kernel reports divergence (`metrics["diverged"]`), any
-      travel-limit hit (|y| > 16 µm), or sustained amplifier saturation (the averaged
+      travel-limit hit (`|y| > 16 µm`), or sustained amplifier saturation (the averaged
       fraction of obs[12] above `sat_limit` = 0.5). `info["termination"]` names the reason.
     * With `decision_period="episode"` (the bandit) the one step ends the task: `terminated`
       (`info["termination"] = "reference_end"`, no safety penalty), so that no value is
@@ -261,14 +343,14 @@ class PiezoStageEnv(gym.Env):
       (`info["termination"] = "reference_end"`), and by `TimeLimit` (`max_episode_steps` of the
       registered id: the reference's duration over the decision period).
 
-    ## Arguments
+    .. rubric:: Arguments
 
-    ```python
-    gymnasium.make("piezo_env/PiezoStage-v0", render_mode=None, params=None, decision_period=100,
-                   action_gains=("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki"), gain_ranges=None,
-                   base_gains=None, reference_dist=None, reward_weights=None, safety_penalty=10.0,
-                   sat_limit=0.5, sat_tau_s=0.05, backend="sim", robust_margin=True)
-    ```
+    .. code-block:: python
+
+        gymnasium.make("piezo_env/PiezoStage-v0", render_mode=None, params=None, decision_period=100,
+                       action_gains=("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki"), gain_ranges=None,
+                       base_gains=None, reference_dist=None, reward_weights=None, safety_penalty=10.0,
+                       sat_limit=0.5, sat_tau_s=0.05, backend="sim", robust_margin=True)
 
     * `params`: `TwinParams` (or a path to a TOML/JSON file) of the twin; default the calibrated twin.
     * `decision_period`: ticks per step (1 tick = 0.2 ms; default 100 = 20 ms) or `"episode"`.
@@ -295,7 +377,7 @@ class PiezoStageEnv(gym.Env):
     hysteresis residue, 0 for a nominally unstable loop), the quantity the tuners constrain
     (`--min-margin`), exposed as safe-RL envs expose their constraints.
 
-    ## Version History
+    .. rubric:: Version History
 
     * v0: initial version.
     """

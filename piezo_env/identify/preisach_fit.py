@@ -79,7 +79,7 @@ class PreisachFit:
     :ivar condition: condition number of the scaled design matrix.
     :ivar rank: numerical rank (10 when the fit is determined).
     :ivar residual_rms: RMS of the row residuals Δh − P [DAQ-referred V].
-    :ivar residual_max: largest |row residual| [DAQ-referred V].
+    :ivar residual_max: largest ``|row residual|`` [DAQ-referred V].
     :ivar loss_span: measured loss span (max − min) over the recording [DAQ-referred V].
     :ivar loop_error_rms_pct, loop_error_max_pct: replayed model vs measured loss, % of span.
     :ivar scale: ``(c, h)`` of the input scaling ``a = (u − c)/h``.

@@ -129,6 +129,7 @@ def effects_read(p, fs, y0, y1):
     """Read-side effects of one tick for the mechanics' positions y0, y1 [µm].
 
     Advances the creep lags and the drift clock in ``fs``.
+
     :returns: (y0_true, y1_true, y0_seen, y1_seen) [µm]: the stage's position and what the
         laser sees before its noise and quantum.
     """
