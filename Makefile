@@ -5,7 +5,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench rl install clean clear-numba-cache
+.PHONY: demo test bench rl docs install clean clear-numba-cache
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -43,6 +43,10 @@ clear-numba-cache:
 
 test: $(STAMP) clear-numba-cache
 	$(BIN)/python -m pytest
+
+# the API reference from the docstrings (Sphinx, warnings are errors, as in tests/test_docs.py): out/docs/index.html
+docs: $(STAMP)
+	$(BIN)/python -m sphinx -b html -W --keep-going -q -d out/.docs-doctrees docs/api out/docs
 
 bench: $(STAMP)
 	$(BIN)/piezo-lab bench --json out/bench.json --overwrite
