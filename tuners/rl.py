@@ -274,15 +274,15 @@ class ActionMap:
         return self.policy_to_env(np.clip(a0 + self.scale * a, -1.0, 1.0))
 
     def margins(self, env_action: np.ndarray) -> np.ndarray:
-        a = np.clip(np.atleast_2d(env_action), -1.0, 1.0)
-        v = np.repeat(self.base[None], a.shape[0], axis=0)
-        v[:, self.cfg.idx] = self.cfg.action_to_values(a)
-        return self.fast(*(v[:, i] for i in self._m_idx))
+        return action_margins(self.cfg, self.fast, env_action)
 
     def penalty(self, env_action: np.ndarray) -> np.ndarray:
         if self.fast is None or self.penalty_w == 0:
             return np.zeros(np.atleast_2d(env_action).shape[0])
-        m = self.margins(env_action)
+        return self.penalty_of_margins(self.margins(env_action))
+
+    def penalty_of_margins(self, m: np.ndarray) -> np.ndarray:
+        """The reward penalty of :class:`FastMargin` margins ``m`` [n]."""
         return self.penalty_w * np.maximum(0.0, 1.0 - m / (self.min_margin + self.slack))
 
     @property
@@ -298,6 +298,17 @@ class ActionMap:
                 "margin_slack": self.slack if self.min_margin > 0 else None,
                 "ki_gamma": list(self.ki_gamma) if self.ki_gamma is not None else None,
                 "squash": self.squash}
+
+
+def action_margins(cfg, fast: FastMargin, env_action: np.ndarray) -> np.ndarray:
+    """:class:`FastMargin` margins [n] of the gains of env actions [n, n_act] (the env's ``cfg`` maps
+    them onto its base gains)."""
+    from piezo_env.envs.core import GAIN_SPECS
+
+    a = np.clip(np.atleast_2d(env_action), -1.0, 1.0)
+    v = np.repeat(cfg.base_vector()[None], a.shape[0], axis=0)
+    v[:, cfg.idx] = cfg.action_to_values(a)
+    return fast(*(v[:, GAIN_SPECS[n][0]] for n in MARGIN_GAINS))
 
 
 def _action_map(env_id: str, env_kwargs: dict | None, kwargs: dict | None) -> ActionMap | None:
@@ -316,8 +327,12 @@ def _action_map(env_id: str, env_kwargs: dict | None, kwargs: dict | None) -> Ac
 
 def _ActionMapWrapper(venv, amap: ActionMap):
     """``VecEnvWrapper``: the env gets ``amap.env_action(obs, a)``; the learner's reward is lowered by
-    ``amap.penalty``. It sits above the VecMonitor, so the logged episode rewards are the env's own."""
+    ``amap.penalty``. It sits above the VecMonitor, so the logged episode rewards are the env's own.
+    With the margin penalty each env's info gets the :class:`FastMargin` of the gains it was given
+    (``fast_margin``) and the constraint (``min_margin``), for the training metrics."""
     from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    penalised = amap.fast is not None and amap.penalty_w > 0
 
     class ActionMapWrapper(VecEnvWrapper):
         def __init__(self):
@@ -329,12 +344,19 @@ def _ActionMapWrapper(venv, amap: ActionMap):
 
         def step_async(self, actions):
             a = amap.env_action(self._obs, actions)
-            self._pen = amap.penalty(a)
+            if penalised:
+                self._m = amap.margins(a)
+                self._pen = amap.penalty_of_margins(self._m)
+            else:
+                self._m, self._pen = None, np.zeros(a.shape[0])
             self.venv.step_async(a.astype(np.float32))
 
         def step_wait(self):
             obs, rew, done, infos = self.venv.step_wait()
             self._obs = obs
+            if self._m is not None:
+                for i, info in enumerate(infos):
+                    info["fast_margin"], info["min_margin"] = float(self._m[i]), amap.min_margin
             return obs, (rew - self._pen).astype(np.float32), done, infos
 
     return ActionMapWrapper()
@@ -405,6 +427,7 @@ def native_vec_env(env_id: str = DEFAULT_ENV, n_envs: int = 1, seed: int = 0, en
             for i in np.flatnonzero(term | trunc):
                 infos[i]["terminal_observation"] = info["final_obs"][i]
                 infos[i]["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
+                infos[i]["metrics"] = _final_metrics(info["final_info"], i)
             return obs, rew.astype(np.float32), term | trunc, infos
 
         def close(self):
@@ -425,6 +448,17 @@ def native_vec_env(env_id: str = DEFAULT_ENV, n_envs: int = 1, seed: int = 0, en
     out = NativeVecEnv()
     out.seed(seed)
     return VecMonitor(out)
+
+
+def _final_metrics(final_info: dict, i: int) -> dict:
+    """The metrics of stage ``i``'s last decision period from the vector env's ``final_info``, in the
+    single env's ``info["metrics"]`` layout (error and sync std [nm], NaN as None)."""
+    def num(key):
+        v = float(final_info[key][i])
+        return v if math.isfinite(v) else None
+
+    return {"error_std_nm": {"a": num("error_std_nm_a"), "b": num("error_std_nm_b")},
+            "sync_std_nm": num("sync_std_nm"), "diverged": bool(final_info["diverged"][i])}
 
 
 def make_vec_env(env_id: str = DEFAULT_ENV, n_envs: int = 1, seed: int = 0, vec: str = "dummy",
@@ -917,6 +951,64 @@ def validation_reward(gains_at: Callable[[float], object], env_id: str = DEFAULT
     finally:
         env.close()
     return float(np.mean(rewards))
+
+
+def heldout_evaluation(predict: Callable, env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None,
+                       n_episodes: int = 400, seed: int = 1000, margins: Callable | None = None) -> dict:
+    """A policy on the held-out references of :func:`validation_reward` (the training task's distribution):
+    episode i is the env reset with seed ``seed + i``, here all ``n_episodes`` at once as the stages of
+    the env's native vector env (its stage i reproduces the single env reset with that seed, bit for
+    bit), each run to the end of its first episode.
+
+    :param predict: batched policy, observations [n, n_obs] -> env actions [n, n_act] (deterministic).
+    :param margins: env actions [n, n_act] -> :class:`FastMargin` margins [n] of their gains, or None.
+    :returns: ``mean_reward`` (the mean episode return, the env's reward: for the bandit exactly
+        :func:`validation_reward` of the policy's gains), ``median_error_std_nm`` {"a", "b"} and
+        ``median_sync_std_nm`` [nm] of each episode's last decision period (NaN-free medians),
+        ``fast_margin`` {"mean", "min"} of every gain set the policy chose ([1]; None without ``margins``),
+        ``diverged`` (episodes), ``n_episodes``, ``seed``.
+    """
+    import gymnasium as gym
+
+    import piezo_env  # noqa: F401  (registers the ids)
+
+    if env_id not in LAB_ENV_IDS:
+        raise RLError(f"heldout_evaluation: {env_id!r} is not an env of this lab ({sorted(LAB_ENV_IDS)})")
+    n = int(n_episodes)
+    venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
+                        **_training_kwargs(env_id, env_kwargs))
+    ret, done = np.zeros(n), np.zeros(n, bool)
+    err_a, err_b, sync = np.full(n, np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    diverged = np.zeros(n, bool)
+    ms = []
+    try:
+        obs, _ = venv.reset(seed=int(seed))
+        while not done.all():
+            a = np.asarray(predict(obs), np.float64)
+            if margins is not None:
+                ms.append(np.asarray(margins(a[~done]), float))
+            obs, rew, term, trunc, info = venv.step(a)
+            live = ~done
+            ret[live] += rew[live]
+            end = live & (term | trunc)
+            if end.any():
+                fi = info["final_info"]
+                err_a[end], err_b[end] = fi["error_std_nm_a"][end], fi["error_std_nm_b"][end]
+                sync[end], diverged[end] = fi["sync_std_nm"][end], fi["diverged"][end]
+            done |= end
+    finally:
+        venv.close()
+
+    def med(x):
+        x = x[np.isfinite(x)]
+        return float(np.median(x)) if x.size else math.nan
+
+    m = np.concatenate(ms) if ms else None
+    return {"mean_reward": float(np.mean(ret)), "median_error_std_nm": {"a": med(err_a), "b": med(err_b)},
+            "median_sync_std_nm": med(sync),
+            "fast_margin": {"mean": float(np.mean(m)), "min": float(np.min(m))} if m is not None and m.size else
+            {"mean": None, "min": None},
+            "diverged": int(diverged.sum()), "n_episodes": n, "seed": int(seed)}
 
 
 #: the shipped BO table's objective settings (tuners/data/bo_table.json provenance): what :func:`bo_objective_score` uses
