@@ -13,7 +13,7 @@ from .errors import PiezoLabError
 #: top-level module -> the extra of pyproject.toml that installs it
 EXTRA_OF_MODULE = {
     "optuna": "tune", "tqdm": "tune", "cmaes": "tune", "psycopg": "tune",
-    "torch": "rl", "stable_baselines3": "rl",
+    "torch": "rl", "stable_baselines3": "rl", "tensorboard": "rl",
     "pyarrow": "io", "h5py": "io",
     "nidaqmx": "hardware",
     "pytest": "test",
