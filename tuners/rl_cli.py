@@ -142,10 +142,38 @@ def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None,
             print(f"evaluation written to {p}")
 
 
+def _checkpoint_dir(a):
+    """--checkpoint-dir, or its default beside --out (``<out stem>_checkpoints``) when checkpoints or the
+    best model are written; None with --resume (the resumed checkpoint's folder) or when nothing is."""
+    from pathlib import Path
+
+    if a.checkpoint_dir is not None:
+        return a.checkpoint_dir
+    if a.resume is not None or not (a.checkpoint_every or a.eval_every):
+        return None
+    out = Path(a.out)
+    return str(out.with_name(out.stem + "_checkpoints"))
+
+
 def cmd_train(a) -> int:
+    from pathlib import Path
+
     from piezo_env.cli import CliError, check_outputs
 
-    check_outputs(a, ("--out", a.out), ("--weights", a.weights), ("--json", a.json), inputs=(a.params,))
+    ckpt_dir = _checkpoint_dir(a)
+    check_outputs(a, ("--out", a.out), ("--weights", a.weights), ("--json", a.json),
+                  ("--checkpoint-dir", ckpt_dir, True), ("--tensorboard", a.tensorboard, True),
+                  inputs=(a.params,))
+    if a.resume is not None and not Path(a.resume).exists():
+        raise CliError(f"--resume {a.resume}: no such file or folder")
+    if a.checkpoint_dir is not None and not (a.checkpoint_every or a.eval_every):
+        raise CliError("--checkpoint-dir: give --checkpoint-every and/or --eval-every too (nothing is written there)")
+    if a.eval_episodes is not None and not a.eval_every:
+        raise CliError("--eval-episodes: give --eval-every too")
+    if a.tensorboard is not None:
+        from piezo_env.extras import require
+
+        require("tensorboard")    # before anything is trained: one line naming the extra
 
     from .rl import RLError, train
 
@@ -202,8 +230,13 @@ def cmd_train(a) -> int:
         params = TwinParams.load(a.params)
 
     def progress(d):
+        e, m = d["median_error_std_nm"], d.get("mean_fast_margin")
         print(f"  {d['timesteps']:>8d} steps  mean episode reward {d['mean_episode_reward']:8.3f}  "
-              f"{d['wall_s']:7.1f} s", file=sys.stderr, flush=True)
+              f"median error std A/B {e['a']:7.2f}/{e['b']:7.2f} nm" + (f"  fast margin {m:.3f}" if m is not None else "")
+              + f"  {d['wall_s']:7.1f} s", file=sys.stderr, flush=True)
+
+    def notify(line):
+        print(f"  {line}", file=sys.stderr, flush=True)
 
     print(f"training {a.algo.upper()} on {env_id}: {a.timesteps} steps, seed {a.seed}, {a.n_envs} env(s)",
           file=sys.stderr, flush=True)
@@ -219,19 +252,37 @@ def cmd_train(a) -> int:
                        "PPO has none of them")
     if a.algo == "sac" and any(k in algo_kwargs for k in ("n_steps", "n_epochs")):
         raise CliError("--n-steps and --n-epochs are PPO options (rollout length, epochs per rollout)")
+    command = "piezo-lab " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None
     try:
         res = train(a.algo, a.timesteps, a.seed, a.n_envs, a.vec, env_id, env_kwargs, algo_kwargs=algo_kwargs,
                     progress=None if a.quiet else progress, progress_every=a.progress_every,
-                    reward_scale=a.reward_scale, action_map=action_map, policy_kwargs=policy_kwargs)
+                    reward_scale=a.reward_scale, action_map=action_map, policy_kwargs=policy_kwargs,
+                    tensorboard_log=a.tensorboard, run_name=Path(a.out).stem, checkpoint_every=a.checkpoint_every,
+                    checkpoint_dir=ckpt_dir, eval_every=a.eval_every,
+                    eval_episodes=a.eval_episodes if a.eval_episodes is not None else 400, resume=a.resume,
+                    overwrite=a.overwrite, notify=notify, extra={"command": command})
     except RLError as e:
         raise CliError(str(e)) from None
-    print(f"trained in {res.wall_s:.1f} s ({res.steps_per_s:.0f} steps/s, {res.vec} vec env)", file=sys.stderr)
+    print(f"trained in {res.wall_s:.1f} s ({res.steps_per_s:.0f} steps/s, {res.vec} vec env)"
+          + (f"; {res.trained_timesteps} steps in all, {res.train_wall_s:.1f} s of training since step 0"
+             if res.resumed_from else ""), file=sys.stderr)
+    if res.tensorboard_run:
+        print(f"TensorBoard run {res.tensorboard_run} (watch: tensorboard --logdir {a.tensorboard})", file=sys.stderr)
+    if res.checkpoints:
+        print(f"checkpoints in {Path(res.checkpoints[-1][1]).parent} (newest: {res.checkpoints[-1][0]} steps)",
+              file=sys.stderr)
+    if res.best is not None:
+        print(f"best held-out mean reward {res.best['mean_reward']:.4f} at {res.best['timesteps']} steps: "
+              f"best_model.zip in {ckpt_dir or Path(res.resumed_from[-1]['checkpoint']).parent} "
+              "(the table is the final policy's)", file=sys.stderr)
     prov = {"tuner": f"rl-{a.algo}", "seed": a.seed, "study": None, "timesteps": a.timesteps, "env": env_id,
-            "n_envs": a.n_envs, "vec": res.vec, "wall_s": round(res.wall_s, 2), "reward_scale": a.reward_scale,
+            "n_envs": a.n_envs, "vec": res.vec, "wall_s": round(res.train_wall_s, 2), "reward_scale": a.reward_scale,
             "algo_kwargs": res.algo_kwargs, "env_kwargs": env_kwargs,
             "action_map": res.action_map.settings() if res.action_map is not None else None,
             "gradient_steps_total": int(getattr(res.model, "_n_updates", 0)),
-            "command": "piezo-lab " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["train"] else None}
+            "command": command}
+    if res.resumed_from:
+        prov["resumed_from"] = res.resumed_from
     _export_and_report(a, res.predictor(), env_id, env_kwargs, prov, params, model=res.model,
                        history=res.history, wall_s=res.wall_s)
     return 0
@@ -404,8 +455,38 @@ def register(sub) -> None:
     t.add_argument("--overwrite", action="store_true", help="replace existing --out/--weights/--json files")
     _add_export_options(t)
     t.add_argument("--progress-every", type=_pos_int, default=500,
-                   help="print progress every this many steps (default 500)")
-    t.add_argument("--quiet", action="store_true", help="no progress lines")
+                   help="print progress every this many steps, with the mean episode reward (last 100 episodes), the "
+                        "median error std per laser path [nm] of the episodes since the last line and, with "
+                        "--min-margin, the mean fast margin of the sampled gains (default 500); also the interval "
+                        "of the TensorBoard points")
+    t.add_argument("--quiet", action="store_true",
+                   help="no progress lines (nor checkpoint and evaluation lines); the TensorBoard log is unchanged")
+    o = t.add_argument_group("watching and resuming a long run (docs/RL.md)")
+    o.add_argument("--tensorboard", metavar="DIR",
+                   help="write TensorBoard event files into DIR/<--out stem>_<k> (SB3's rollout/, train/, time/ "
+                        "values and the lab's piezo/ episode metrics every --progress-every steps; eval/ with "
+                        "--eval-every); watch with: tensorboard --logdir DIR. Needs the tensorboard package "
+                        "(the [rl] extra)")
+    o.add_argument("--checkpoint-every", type=_pos_int, default=None, metavar="N",
+                   help="write a checkpoint (the SB3 model with its optimiser state, SAC's replay buffer, the "
+                        "training settings and history) every N env steps (at the first rollout start at or after "
+                        "each multiple of N) and at the end, into --checkpoint-dir; atomic: a killed run never "
+                        "leaves a half-written checkpoint that --resume would take (default: off)")
+    o.add_argument("--checkpoint-dir", metavar="DIR",
+                   help="folder of the checkpoints and of best_model.zip (default: <--out without .json>_checkpoints "
+                        "beside --out; with --resume: the resumed checkpoint's folder). Checkpoints of an earlier run "
+                        "there are refused unless --overwrite (which removes them)")
+    o.add_argument("--resume", metavar="PATH",
+                   help="continue a killed or finished run from a checkpoint (ckpt_<N>_steps.zip) or a checkpoint "
+                        "folder (its newest complete checkpoint), to --timesteps in all; the other training options "
+                        "must be those of the run that wrote it. The zip holds pickle: resume only your own")
+    o.add_argument("--eval-every", type=_pos_int, default=None, metavar="N",
+                   help="every N env steps (as --checkpoint-every) and at the end, run the deterministic policy on "
+                        "--eval-episodes held-out references (the training distribution, seeds 1000 + i, as the "
+                        "final validation) and keep the best mean reward's model as best_model.zip in "
+                        "--checkpoint-dir (default: off; it does not change the training)")
+    o.add_argument("--eval-episodes", type=_pos_int, default=None, metavar="N",
+                   help="episodes of each --eval-every evaluation (default 400, all in one batched env call)")
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser(
