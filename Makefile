@@ -27,13 +27,16 @@ demo: $(STAMP)
 	$(BIN)/piezo-lab compare thesis out/table.json tuners/data/bo_table.json tuners/data/rl_ppo_table.json \
 		--json out/compare.json --plots out/plots --overwrite
 
-# the shipped RL table's training run (docs/RL.md: PPO, 1.8M bandit episodes, ~25 min on 2 cores)
+# the shipped RL table's training run (docs/RL.md: PPO, 1.8M bandit episodes, ~25 min on 2 cores).
+# Watch it: $(BIN)/tensorboard --logdir out/tb. A checkpoint every 200k steps in out/rl_ppo_table_checkpoints;
+# after a kill, `make rl RESUME=1` continues from the newest one (plain `make rl` starts afresh and replaces them)
 rl: $(STAMP)
 	$(BIN)/piezo-lab train --algo ppo --timesteps 1800000 --n-envs 64 --n-steps 16 --batch-size 256 \
 		--net-arch 64,64 --log-std-init -0.5 --squash --ki-gamma 0.75:0.95 --prior thesis --residual-map stretch \
 		--min-margin 0.2 --margin-penalty 20 --margin-slack 0.005 \
 		--amplitude 1.2:1.2 --reward-weight sync=0.1 --stair-hz 1 \
 		--breakpoints 10,15,20,30,45,60,80,100,150,200 --progress-every 100000 --seed 2 \
+		--tensorboard out/tb --checkpoint-every 200000 $(if $(RESUME),--resume out/rl_ppo_table_checkpoints) \
 		--out out/rl_ppo_table.json --weights out/rl_ppo_policy.pt --json out/rl_ppo_eval.json --overwrite
 	$(BIN)/piezo-lab compare thesis tuners/data/bo_table.json out/rl_ppo_table.json --json out/compare_rl.json --overwrite
 
