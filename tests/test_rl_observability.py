@@ -195,6 +195,17 @@ def test_a_killed_run_resumes_from_its_last_complete_checkpoint(tmp_path):
     (ck / f".tmp-1-ckpt_{bad + 32}_steps.zip").write_bytes(b"PK")
     found, notes = rl_checkpoint.resolve(ck)
     assert found["timesteps"] == last and len(notes) == 1 and f"ckpt_{bad}_steps" in notes[0]
+    # a manifest is read as data: parts outside its own checkpoint, or a bad step count, are refused
+    for key, value in (("file", "../t.json"), ("file", f"ckpt_{last}_steps.zip")):
+        hostile = json.loads(json.dumps(doc))
+        hostile["parts"]["model"][key] = value
+        (tmp_path / "h").mkdir(exist_ok=True)
+        (tmp_path / "h" / f"ckpt_{bad}_steps.json").write_text(json.dumps(hostile))
+        with pytest.raises(rl_checkpoint.CheckpointError, match="not this checkpoint's file"):
+            rl_checkpoint.read_checkpoint(tmp_path / "h" / f"ckpt_{bad}_steps.json")
+    (tmp_path / "h" / f"ckpt_{bad}_steps.json").write_text(json.dumps({**doc, "timesteps": "many"}))
+    with pytest.raises(rl_checkpoint.CheckpointError, match="malformed"):
+        rl_checkpoint.resolve(tmp_path / "h" / f"ckpt_{bad}_steps.json")
     target = last + 64
     assert main(["train", *PPO, "--timesteps", str(target), "--checkpoint-every", "32", "--resume", str(ck),
                  "--out", str(out), "--overwrite", "--breakpoints", "30", "--no-eval", "--quiet"]) == 0

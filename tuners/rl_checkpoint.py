@@ -248,13 +248,19 @@ def read_checkpoint(manifest_path, need_replay: bool | None = None) -> dict:
         raise CheckpointError(f"{mp}: not a readable checkpoint manifest ({type(e).__name__}: {e})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise CheckpointError(f"{mp}: not a checkpoint of piezo-lab train (format {FORMAT!r} expected)")
-    parts = doc.get("parts") or {}
-    if "model" not in parts:
-        raise CheckpointError(f"{mp}: the manifest names no model file")
+    steps, parts, settings = doc.get("timesteps"), doc.get("parts"), doc.get("settings")
+    if not (isinstance(steps, int) and not isinstance(steps, bool) and steps >= 0 and isinstance(settings, dict)
+            and isinstance(parts, dict) and isinstance(parts.get("model"), dict)):
+        raise CheckpointError(f"{mp}: a malformed manifest (timesteps, settings or parts)")
+    stem = name(steps)
+    expected = {"model": f"{stem}.zip", "replay_buffer": f"{stem}_replay.npz"}
+    for key, part in parts.items():   # only this checkpoint's own files, beside the manifest
+        if key not in expected or not isinstance(part, dict) or part.get("file") != expected[key]:
+            raise CheckpointError(f"{mp}: part {key!r} is not this checkpoint's file {expected.get(key, '?')}")
     if need_replay is None:
-        need_replay = doc.get("settings", {}).get("algo") == "sac"
+        need_replay = settings.get("algo") == "sac"
     for key, part in parts.items():
-        p = mp.parent / str(part.get("file", ""))
+        p = mp.parent / part["file"]
         if not p.is_file():
             if key == "replay_buffer" and need_replay:
                 raise CheckpointError(f"{mp}: its SAC replay buffer {p.name} is gone (only the newest checkpoint "
