@@ -48,8 +48,8 @@ def evaluate_baseline(name: str, params: TwinParams | None = None, seeds=(0, 1, 
         ref = references.by_name(ref_name, duration_s)
         g = b.gains(ref_name)
         ff = b.feedforward(sim, ref) if b.feedforward else None
-        runs = sim.run_batch([ref] * len(seeds), [g] * len(seeds), list(seeds), record=False,
-                             u_ff=None if ff is None else [ff] * len(seeds))
+        runs = b.run(sim, [ref] * len(seeds), [g] * len(seeds), list(seeds), record=False,
+                     u_ff=None if ff is None else [ff] * len(seeds))
         entry = {"baseline": name, "reference": ref_name, **seed_average([r.metrics for r in runs]),
                  "gains": g.as_dict()}
         pub = PUBLISHED.get(b.published or "", {})
@@ -61,6 +61,7 @@ def evaluate_baseline(name: str, params: TwinParams | None = None, seeds=(0, 1, 
             progress(entry)
     return {"baseline": name, "title": b.title, "source": b.source, "notes": list(b.notes),
             "charge_feedback": list(sim.charge_feedback) if sim.charge_feedback else None,
+            "details": b.details(sim) if b.details else {},
             "results": results,
             "settings": {"seeds": list(seeds), "duration_s": duration_s, "params_digest": sim.params.digest(),
                          "compared_path": "b"}}
@@ -99,6 +100,8 @@ def format_baseline(report: dict) -> str:
                      f"{_rng(r.get('published_range_nm')):>16s}  {' '.join(flags)}")
     for n in report["notes"]:
         lines.append(f"note: {n}")
+    for k, v in report.get("details", {}).items():
+        lines.append(f"{k}: {v}")
     if report.get("charge_feedback"):
         k0, c0, k1, c1 = report["charge_feedback"]
         lines.append(f"charge feedback calibration: y0 = {k0:.4f}·V_e0 + {c0 * 1e3:.1f} nm, "
@@ -187,7 +190,7 @@ def tracking_plots(names, params, out_dir, ref_name: str = "sine60", duration_s:
         b = get(name)
         sim = simulator_for(name, params)
         ff = b.feedforward(sim, ref) if b.feedforward else None
-        res = sim.run(ref, b.gains(ref_name), seed=seed, u_ff=ff)
+        res = b.run(sim, [ref], [b.gains(ref_name)], [seed], record=True, u_ff=None if ff is None else [ff])[0]
         e = 1e3 * (res.signals["r"] - res.signals["y1_meas"])
         ax.plot(ref.t, e, lw=0.8, label=name)
     ax.set_xlabel("t [s]")

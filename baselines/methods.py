@@ -19,6 +19,18 @@ name                      what runs on the twin
 ``charge_feedback``       Chen et al.: the outer PI closes on the charge estimate K·V_e + C
                           (calibrated on a slow open-loop ramp) instead of the laser; no
                           linearization, no sync
+``inverse_prandtl``       Qin et al.: the analytic inverse of a Prandtl-Ishlinskii operator
+                          identified on the Fig. 5-1 zigzag, as feed-forward alone
+                          (:mod:`baselines.prandtl`)
+``inverse_prandtl_pi``    the same feed-forward with the thesis's outer PI (master command, no
+                          linearization, no sync)
+``master_command``        Lorenz/Koren's first structure (Fig. 6-6): the thesis's loop without
+                          its sync unit, both axes get u_ctrl (+ each axis's linearization)
+``koren_ccc``             Koren's cross-coupled controller (Fig. 6-8): a tracking PI per axis on
+                          its own laser, a PI sync-error compensator on the contour error
+                          (y1 − y0)/√2 distributed to both axes (:mod:`baselines.ccc`)
+``robust_ccc``            the thesis's structure with the sync unit C = k/s (ch. 7.5.2,
+                          Fig. 7-17: the simplest C of Yen et al.'s conditions), k = 100 s⁻¹
 ========================  ==================================================================
 
 The gains of the compared papers are not published for this stage; each baseline uses the
@@ -30,7 +42,16 @@ structure. Two exceptions, both measured on the twin (docs/BASELINES.md):
   {0.3…0.8} × {0.2…0.7} with the lowest worst-case edge error whose stair stays clean;
 * the inverse feed-forward runs alone: adding the thesis PI, which closes on F(z)·y0, makes
   the 30 Hz error 4× larger (120 nm instead of 29 nm), because F's phase lag at the
-  reference frequency looks like an error to the PI.
+  reference frequency looks like an error to the PI (``inverse_prandtl_pi`` measures the
+  same for the Prandtl-Ishlinskii inverse).
+
+The sync structures keep the thesis's outer PI and Table 7-1 linearization, so that only the
+structure differs; Koren's W(z) is the thesis's D(z) = (0.21, 0.02), which gives the same
+differential command (``baselines.ccc``). The robust CCC's integrator gain: the thesis's
+C(s) = 1/s read literally (1 V/µm per second, Di = Ts per tick) has no measurable effect on any
+reference, against the thesis's own remark that it tracked the stair better; with the integral
+gain of the thesis's D, Di = 0.02 per tick = 100 s⁻¹ (the P part removed), both of its remarks
+(better on the stair, almost no effect at 30 Hz) are reproduced (docs/BASELINES.md).
 """
 
 from __future__ import annotations
@@ -42,10 +63,14 @@ import numpy as np
 
 from piezo_env.control.gains import Gains
 
-from .thesis import BETA_F, OUTER_PI, thesis_gains
+from .thesis import BETA_F, OUTER_PI, SYNC_PI, table_row, thesis_gains
 
 #: slave PI of the master-slave baseline [V/µm, V/µm per tick]: the thesis's outer PI
 MASTER_SLAVE_PI = (0.3, 0.3)
+#: the robust CCC's integrator C(s) = k/s [V/µm per second]: the thesis's Di = 0.02 per tick at 5 kHz
+ROBUST_CCC_K_PER_S = 100.0
+#: the loop's sample period [s] (5 kHz, Fig. 2-15; the references are sampled at it)
+TS = 1.0 / 5000.0
 
 
 @dataclass(frozen=True)
@@ -59,6 +84,11 @@ class Baseline:
     :param charge_feedback: the controller reads the charge estimate instead of the laser.
     :param feedforward: ``(simulator, reference) -> u_ff [V]`` or ``None``.
     :param published: key into :data:`baselines.published.PUBLISHED`, or ``None``.
+    :param runner: ``(simulator, references, gains, seeds, record=, u_ff=) -> results`` for a
+        structure the kernel does not have (``baselines.ccc.run_batch``), or ``None``: the
+        kernel (``Simulator.run_batch``).
+    :param details: ``simulator -> {name: value}`` printed with the results (an identified
+        model's fit), or ``None``.
     """
 
     name: str
@@ -69,6 +99,13 @@ class Baseline:
     feedforward: Callable | None = None
     published: str | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    runner: Callable | None = None
+    details: Callable | None = None
+
+    def run(self, sim, references, gains, seeds, record: bool = False, u_ff=None):
+        """Run stages of this method (its runner, or the kernel)."""
+        run = self.runner or (lambda s, *a, **k: s.run_batch(*a, **k))
+        return run(sim, references, gains, seeds, record=record, u_ff=u_ff)
 
 
 def _plain_pi(ref: str) -> Gains:
@@ -99,6 +136,67 @@ def _charge(ref: str) -> Gains:
     return Gains(kp, ki, BETA_F, 0.0, 0.0, 0.963, 0.0, 0.0, False, "off")
 
 
+_PI_MODELS: dict = {}
+
+
+def prandtl_model(sim):
+    """The PI operator identified on ``sim``'s zigzag (:func:`baselines.prandtl.identify_pi`), once per twin."""
+    from .prandtl import identify_pi
+
+    key = sim.params.digest()
+    if key not in _PI_MODELS:
+        _PI_MODELS[key] = identify_pi(sim)
+    return _PI_MODELS[key]
+
+
+def _prandtl_ff(sim, reference) -> np.ndarray:
+    from .prandtl import pi_feedforward
+
+    return pi_feedforward(prandtl_model(sim), reference.values)
+
+
+def _prandtl_details(sim) -> dict:
+    m = prandtl_model(sim)
+    return {"PI operator (zigzag fit)": f"{m.r.size} plays up to {m.r[-1]:.2f} V, lag {m.lag} ticks, "
+                                        f"residual {m.rms_nm:.1f} nm RMS / {m.max_nm:.1f} nm max"}
+
+
+def _master_command(ref: str) -> Gains:
+    return replace(thesis_gains(ref, "lin_sync"), sync_mode="off")
+
+
+def _koren(ref: str):
+    from .ccc import KorenGains
+
+    beta1, ka0, ka1 = table_row(ref)
+    kp, ki = OUTER_PI
+    return KorenGains(kp, ki, BETA_F, ka0, ka1, beta1, SYNC_PI[0], SYNC_PI[1], True)
+
+
+def _koren_run(sim, references, gains, seeds, record=False, u_ff=None):
+    from .ccc import run_batch
+
+    return run_batch(sim, references, gains, seeds, record=record, u_ff=u_ff)
+
+
+def _robust_ccc(ref: str) -> Gains:
+    return replace(thesis_gains(ref, "lin_sync"), sync_kp=0.0, sync_ki=ROBUST_CCC_K_PER_S * TS)
+
+
+def _robust_details(sim) -> dict:
+    from .robust import integrator_argument
+
+    a = integrator_argument(sim)
+    u = a["units"]
+    amp = ", ".join(f"{n} {u[n]['sync_amplitude_nm']:.1f}" for n in u)
+    stair = ", ".join(f"{n} {u[n]['stair_sync_std_nm']:.1f}" for n in u)
+    return {"30 Hz sync error y0 − y1, amplitude [nm] (seed 0)": amp,
+            "stair sync error std [nm] (seed 0)": stair,
+            "|C|, ∠C at 30 Hz (eq. R1)": f"1/s: {u['integrator_literal']['gain_v_per_um']:.4f} V/µm, "
+                                          f"{a['k_per_s']:g}/s: {u['integrator']['gain_v_per_um']:.3f} V/µm, "
+                                          f"{u['integrator']['phase_deg']:.2f}°"}
+
+
 BASELINES: dict[str, Baseline] = {b.name: b for b in (
     Baseline("thesis", "linearization + sync (thesis, final)", "Tables 7-10…7-13",
              lambda ref: thesis_gains(ref, "lin_sync"), published="thesis"),
@@ -114,6 +212,26 @@ BASELINES: dict[str, Baseline] = {b.name: b for b in (
              published="charge_feedback",
              notes=("The twin's charge capacitor does not leak, so the drift Chen et al. show on the stair "
                     "cannot appear here (a leakage term is a diagnosis candidate, docs/DIAGNOSIS.md).",)),
+    Baseline("inverse_prandtl", "inverse Prandtl-Ishlinskii feed-forward (Qin et al., open loop)",
+             "ch. 1.2, 7.6.2, Fig. 7-21", _inverse, feedforward=_prandtl_ff, details=_prandtl_details,
+             notes=("The PI operator is fitted to the twin's Fig. 5-1 zigzag (both actuators, laser A); its "
+                    "analytic inverse is the feed-forward.",)),
+    Baseline("inverse_prandtl_pi", "inverse Prandtl-Ishlinskii feed-forward + outer PI",
+             "ch. 1.2, 7.6.2, Fig. 7-21", _charge, feedforward=_prandtl_ff, details=_prandtl_details,
+             notes=("The thesis's outer PI (0.9, 0.215, F 0.8) on r − F·y0 beside the feed-forward; no "
+                    "linearization, no sync.",)),
+    Baseline("master_command", "master command alone (Lorenz/Koren, Fig. 6-6)", "ch. 6.2.1, Fig. 6-6",
+             _master_command,
+             notes=("The thesis's loop without its sync unit: u_ctrl to both axes, each axis's Table 7-1 "
+                    "linearization.",)),
+    Baseline("koren_ccc", "cross-coupled controller (Koren, Fig. 6-8)", "ch. 1.2, 6.2.1, Fig. 6-8", _koren,
+             runner=_koren_run,
+             notes=("A tracking PI per axis on its own laser; W(z) = (0.21, 0.02) on the contour error "
+                    "(y1 − y0)/√2, distributed ±W/√2; each axis's linearization.",)),
+    Baseline("robust_ccc", "robust cross-coupled control, C = k/s (Yen et al.)", "ch. 7.5.2, Fig. 7-17",
+             _robust_ccc, details=_robust_details,
+             notes=(f"The thesis's structure with the sync unit an integrator k/s, k = {ROBUST_CCC_K_PER_S:g} s⁻¹ "
+                    "(Di = 0.02 per tick, Dp = 0).",)),
 )}
 
 

@@ -1,4 +1,5 @@
-"""The compared methods (issue 3 §5) as policies on the twin, and `evaluate --baseline NAME`."""
+"""The compared methods as policies on the twin, and `evaluate --baseline NAME` (the methods added for the
+like-for-like comparison have their closed forms in test_baselines_compared.py)."""
 
 from __future__ import annotations
 
@@ -34,13 +35,24 @@ def test_every_baseline_runs_stably_at_every_reference(report):
             assert 0.5 < e["error_std_nm"]["b"] < 1000.0, (name, e["reference"])
 
 
-def test_thesis_beats_every_other_method_on_the_edge_path_at_the_sines(report):
-    """The thesis's claim (ch. 7.6), measured on one twin: lowest edge error at 30/60/100 Hz."""
+def _std_worse(rep, name, ref):
+    e = next(e for e in rep["methods"][name]["results"] if e["reference"] == ref)["error_std_nm"]
+    return max(e["a"], e["b"])
+
+
+def test_thesis_beats_every_other_method_on_the_edge_path_at_the_sines_but_korens_ccc(report):
+    """The thesis's claim (ch. 7.6), measured on one twin with the published gains: lowest edge
+    error at 30/60/100 Hz against every method but Koren's cross-coupled controller. Koren's CCC
+    closes a tracking PI on each laser, so its edge path B is lower than the thesis's at the
+    three sines; it pays on the centre path A, and on the worse of the two paths the thesis is
+    lower (docs/BASELINES.md)."""
     for ref in ("sine30", "sine60", "sine100"):
         th = _std_b(report, "thesis", ref)
         for name in BASELINES:
-            if name != "thesis":
+            if name not in ("thesis", "koren_ccc"):
                 assert th < _std_b(report, name, ref), (name, ref)
+        assert _std_b(report, "koren_ccc", ref) < th, ref
+        assert _std_worse(report, "thesis", ref) < _std_worse(report, "koren_ccc", ref), ref
 
 
 def test_charge_feedback_is_within_a_factor_3_of_chen_on_the_sines(report):
