@@ -232,3 +232,37 @@ def test_new_baselines_are_registered():
         assert name in BASELINES
     g = get("robust_ccc").gains("sine60")
     assert g.sync_kp == 0.0 and g.sync_ki == pytest.approx(0.02) and g.sync_mode == "stage2"
+
+
+# ---------------------------------------------------------------- parameter spaces (for a tuner)
+
+def test_parameter_spaces_hold_the_published_points_and_reproduce_them():
+    from baselines.spaces import INTEGER, PARAMETER_SPACES, ROBUST_STABILITY, baseline_with, published_point
+
+    assert set(PARAMETER_SPACES) == set(ROBUST_STABILITY)
+    for method, space in PARAMETER_SPACES.items():
+        for name, (lo, hi, log, unit, desc) in space.items():
+            assert lo < hi and (lo > 0 or not log) and unit and desc, (method, name)
+        for ref in ("stair", "sine30", "sine60", "sine100"):
+            pt = published_point(method, ref)
+            assert set(pt) == set(space)
+            for k, v in pt.items():
+                assert space[k][0] <= v <= space[k][1], (method, ref, k, v)
+                assert k not in INTEGER or int(v) == v
+            assert baseline_with(method, **pt).gains(ref) == get(method).gains(ref)
+    assert published_point("robust_ccc", "sine30")["k_i_per_s"] == pytest.approx(ROBUST_CCC_K_PER_S)
+    b = baseline_with("koren_ccc", w_p=0.5)
+    assert b.gains("sine60").w_p == 0.5 and b.runner is get("koren_ccc").runner
+    with pytest.raises(ValueError, match="outside its box"):
+        baseline_with("robust_ccc", k_i_per_s=1e5)
+    with pytest.raises(KeyError, match="unknown parameter"):
+        baseline_with("master_command", w_p=0.1)
+
+
+def test_a_point_of_the_prandtl_space_changes_the_identified_operator(sim):
+    from baselines.spaces import baseline_with
+
+    ref = references.by_name("sine30", 0.2)
+    ff6 = baseline_with("inverse_prandtl", n_plays=6).feedforward(sim, ref)
+    ff10 = get("inverse_prandtl").feedforward(sim, ref)
+    assert ff6.shape == ff10.shape and not np.allclose(ff6, ff10)

@@ -1,0 +1,113 @@
+"""The tunable parameters of each added compared method, in the form of ``control.gains.GAIN_BOUNDS``.
+
+``PARAMETER_SPACES[method][name] = (low, high, log scale, unit, description)``: a box a tuner
+can sample (``piezo-lab tune --method NAME`` is for later; nothing here tunes). The gains the
+thesis's loop shares keep ``GAIN_BOUNDS``'s boxes, so that every method is searched over the same
+outer PI, F(z) and linearization ranges; a method's own parameters get their own. Integer
+parameters are listed in :data:`INTEGER`. :func:`published_point` gives a method's default
+(published) point for a reference, :func:`baseline_with` the method at any point of its box.
+
+:data:`ROBUST_STABILITY` says, per method, whether the small-gain constraint of
+``piezo_env.stability`` (the thesis's loop, sync modes off/stage2/both) applies to it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from piezo_env.control.gains import GAIN_BOUNDS
+
+from .methods import TS, get
+
+__all__ = ["PARAMETER_SPACES", "INTEGER", "ROBUST_STABILITY", "published_point", "baseline_with"]
+
+_OUTER = {k: GAIN_BOUNDS[k] for k in ("kp", "ki", "beta_f")}
+_LIN = {k: GAIN_BOUNDS[k] for k in ("k_a0", "k_a1", "beta_f1")}
+_N_PLAYS = {"n_plays": (4, 24, False, "1", "thresholds of the PI operator r_i = i·max(u)/n, fitted on the zigzag "
+                                           "(eq. P4; default 10)")}
+
+PARAMETER_SPACES: dict[str, dict[str, tuple]] = {
+    "inverse_prandtl": dict(_N_PLAYS),
+    "inverse_prandtl_pi": {**_N_PLAYS, **_OUTER},
+    "master_command": {**_OUTER, **_LIN},
+    "koren_ccc": {**_OUTER, **_LIN,
+                  "w_p": (0.0, 1.2, False, "V/µm", "sync-error compensator W(z) proportional gain (eq. K3; default "
+                                                   "the thesis's Dp 0.21)"),
+                  "w_i": (0.0, 0.4, False, "V/µm per tick", "W(z) integral gain (eq. K3; default the thesis's Di 0.02)")},
+    "robust_ccc": {**_OUTER, **_LIN,
+                   "k_i_per_s": (1.0, 3000.0, True, "V/µm per s", "the sync unit C = k/s (ch. 7.5.2; default 100, the "
+                                                                  "thesis's Di; the literal 1/s is the box's low end)")},
+}
+INTEGER = frozenset({"n_plays"})
+ROBUST_STABILITY = {
+    "inverse_prandtl": "not applicable: open loop (no feedback), stable when the plant is",
+    "inverse_prandtl_pi": "applies: the thesis's outer loop with sync and linearization off (the feed-forward is "
+                          "outside the loop)",
+    "master_command": "applies: the thesis's loop, sync mode off",
+    "koren_ccc": "not applicable as it stands: a tracking loop per axis, not a loop of piezo_env.stability "
+                 "(the linear model would need a second C·F path)",
+    "robust_ccc": "applies: the thesis's loop, sync mode stage2 with D = k·Ts/(1 − z⁻¹)",
+}
+
+_GAIN_NAMES = {"kp", "ki", "beta_f", "k_a0", "k_a1", "beta_f1", "w_p", "w_i"}
+
+
+def _check(method: str, params: dict) -> dict:
+    try:
+        space = PARAMETER_SPACES[method]
+    except KeyError:
+        raise KeyError(f"no parameter space for {method!r}; known: {', '.join(PARAMETER_SPACES)}") from None
+    unknown = set(params) - set(space)
+    if unknown:
+        raise KeyError(f"{method}: unknown parameter(s) {sorted(unknown)}; its space: {sorted(space)}")
+    for k, v in params.items():
+        lo, hi = space[k][:2]
+        if not lo <= v <= hi:
+            raise ValueError(f"{method}: {k} = {v} outside its box [{lo}, {hi}] {space[k][3]}")
+        if k in INTEGER and int(v) != v:
+            raise ValueError(f"{method}: {k} = {v} must be an integer")
+    return params
+
+
+def published_point(method: str, reference: str) -> dict:
+    """The method's default (published) values of its space's parameters at ``reference``."""
+    _check(method, {})
+    space = PARAMETER_SPACES[method]
+    g = get(method).gains(reference)
+    out = {}
+    for k in space:
+        if k == "n_plays":
+            from .prandtl import N_PLAYS
+
+            out[k] = N_PLAYS
+        elif k == "k_i_per_s":
+            out[k] = g.sync_ki / TS
+        else:
+            out[k] = getattr(g, k)
+    return out
+
+
+def baseline_with(method: str, **params):
+    """The method with ``params`` (a point of its space) instead of its defaults, for every
+    reference: a :class:`baselines.methods.Baseline` that ``evaluate`` can run."""
+    _check(method, params)
+    b = get(method)
+    over = {k: v for k, v in params.items() if k in _GAIN_NAMES}
+    if "k_i_per_s" in params:
+        over["sync_ki"] = float(params["k_i_per_s"]) * TS
+    rule = (lambda ref: replace(b.gains(ref), **over)) if over else b.gains
+    ff = b.feedforward
+    if "n_plays" in params:
+        n = int(params["n_plays"])
+        models: dict = {}
+
+        def ff(sim, reference, _n=n):
+            from .prandtl import identify_pi, pi_feedforward
+
+            key = sim.params.digest()
+            if key not in models:
+                models[key] = identify_pi(sim, n=_n)
+            return pi_feedforward(models[key], reference.values)
+
+    return replace(b, gains=rule, feedforward=ff)
+
