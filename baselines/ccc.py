@@ -58,14 +58,14 @@ from piezo_env.metrics import summarize
 from piezo_env.plant.sensing import daq_convert
 from piezo_env.plant.tick import PlantState, load_state, plant_advance, plant_constants, plant_position, plant_sense, store_state
 
-__all__ = ["KorenGains", "koren_core", "koren_step_py", "run_batch", "NKG", "KORE_STATE"]
+__all__ = ["KorenGains", "koren_core", "koren_step_py", "run_batch", "NKG", "KOREN_STATE"]
 
 # Koren gain vector layout
 KG_KP, KG_KI, KG_BETA_F, KG_KA0, KG_KA1, KG_BETA_F1, KG_WP, KG_WI, KG_COMP_ON = range(9)
 NKG = 9
 #: Koren controller state: (I0, yf0, I1, yf1, W integrator, f1_0, f1_1, prev0, prev1)
-KORE_STATE = ("integ0", "yf0", "integ1", "yf1", "w_integ", "f1_0", "f1_1", "prev0", "prev1")
-NKS = len(KORE_STATE)
+KOREN_STATE = ("integ0", "yf0", "integ1", "yf1", "w_integ", "f1_0", "f1_1", "prev0", "prev1")
+NKS = len(KOREN_STATE)
 INV_SQRT2 = 1.0 / math.sqrt(2.0)
 
 
@@ -121,7 +121,7 @@ def koren_core(y0, y1, r, u_ff0, u_ff1, g, st, cstk, cpre, cmeta, kind, coeffs, 
     """One tick of (K1)-(K3) and the per-axis linearization, on scalars.
 
     :param g: Koren gain vector (``KG_*`` layout, a tuple or array).
-    :param st: the state, in the order of :data:`KORE_STATE`.
+    :param st: the state, in the order of :data:`KOREN_STATE`.
     :returns: ((u0, u1, m0, u_cmp0, u_cmp1), new state).
     """
     i0, yf0, i1, yf1, w, f1_0, f1_1, prev0, prev1 = st
@@ -154,7 +154,7 @@ def koren_core(y0, y1, r, u_ff0, u_ff1, g, st, cstk, cpre, cmeta, kind, coeffs, 
 def koren_step_py(y0, y1, r, u_ff0, u_ff1, gains: KorenGains, state: dict, models) -> tuple:
     """Plain-Python (K1)-(K3) and linearization, the reference of :func:`koren_core`.
 
-    :param state: dict of :data:`KORE_STATE`, updated in place.
+    :param state: dict of :data:`KOREN_STATE`, updated in place.
     :param models: the two controller Preisach models, each a callable input [V] → output
         (e.g. ``piezo_env.loop.reference.TurningPointPreisach(...).step``).
     :returns: (u0, u1, m0, u_cmp0, u_cmp1).

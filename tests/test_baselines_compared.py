@@ -157,7 +157,7 @@ def test_koren_core_equals_its_plain_python_reference(sim):
         op.step(0.0)
         models.append(op.step)
     st = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, cs[CS_PREV0], cs[CS_PREV1])
-    ref_state = dict(zip(ccc.KORE_STATE, st))
+    ref_state = dict(zip(ccc.KOREN_STATE, st))
     r = 1.2 + 1.2 * np.sin(np.arange(3000) * 0.02)
     y0 = r + _random_walk(rng, r.size, 0.01)
     y1 = y0 + _random_walk(rng, r.size, 0.01)
@@ -167,7 +167,7 @@ def test_koren_core_equals_its_plain_python_reference(sim):
                                np.zeros((1, 1)), sim.u_lo, sim.u_hi, 1.0)
         o_py = ccc.koren_step_py(y0[k], y1[k], r[k], ff[k, 0], ff[k, 1], kg, ref_state, models)
         assert np.allclose(o, o_py, rtol=1e-12, atol=1e-12), k
-    assert np.allclose(st, [ref_state[n] for n in ccc.KORE_STATE], rtol=1e-12, atol=1e-12)
+    assert np.allclose(st, [ref_state[n] for n in ccc.KOREN_STATE], rtol=1e-12, atol=1e-12)
 
 
 def test_koren_distribution_equals_the_kernels_symmetric_sync_without_axis_loops(sim):
