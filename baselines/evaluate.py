@@ -153,10 +153,11 @@ def comparison_plot(all_report: dict, path) -> str:
     names = list(methods)
     fig, ax = plt.subplots(figsize=(10, 4.5))
     w = 0.8 / len(names)
+    cmap = plt.get_cmap("tab20")  # more than the 10 default colours: the dark hues first, then the light ones
     for j, name in enumerate(names):
         vals = [e["error_std_nm"]["b"] if not e["diverged"] else math.nan for e in methods[name]["results"]]
         xs = [i + (j - len(names) / 2 + 0.5) * w for i in range(len(REFERENCES))]
-        ax.bar(xs, vals, w, label=name)
+        ax.bar(xs, vals, w, label=name, color=cmap((2 * j) % 20 + (2 * j) // 20))
         key = get(name).published
         if key:
             pub = [PUBLISHED[key]["std_nm"][r] for r in REFERENCES]
