@@ -160,3 +160,4 @@ def test_help_names_no_issue_numbers():
     assert {"simulate", "evaluate", "tune", "compare", "train"} <= set(sub.choices)
     for name, p in sub.choices.items():
         assert not re.search(r"issue[- ]?\d", p.format_help(), re.I), name
+    assert not re.search(r"issue[- ]?\d", ap.format_help(), re.I)     # the one-line help of each command

@@ -6,7 +6,7 @@ from __future__ import annotations
 def register(sub) -> None:
     d = sub.add_parser(
         "diagnose",
-        help="locate and name the twin-recording mismatch of an open-loop recording (issue 6)",
+        help="locate and name the twin-recording mismatch of an open-loop recording (docs/DIAGNOSIS.md)",
         description="Calibrate the nominal twin on the first part of an open-loop recording (u0 [V] -> y0 [µm], "
                     "optionally u1/y1 and ve0 [V]), test the residual (Ljung-Box, prewhitened cross-correlation, "
                     "coherence, ARX error model, bins with Holm control), fit the catalogue of candidate physics "
