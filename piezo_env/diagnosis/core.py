@@ -136,10 +136,11 @@ def _scalar_search(model: RecordingModel, make, grid, refine: bool):
     return make(best_v)
 
 
-def _candidates(model: RecordingModel, base: Spec, nominal_fit: Fit, quick: bool):
-    """{effect: (spec or None, parameters)} of each candidate fitted on top of ``base``."""
+def _candidates(model: RecordingModel, base: Spec, nominal_fit: Fit, quick: bool, tick=None):
+    """{effect: (spec or None, parameters)} of each candidate fitted on top of ``base``;
+    ``tick(effect)`` (optional) after each candidate's search."""
     nom = model.nominal_spec()
-    out = {}
+    out = _Ticking(tick)
     ng = 7 if quick else 11
     # delay: integer extra samples
     best = None
@@ -217,6 +218,46 @@ def _candidates(model: RecordingModel, base: Spec, nominal_fit: Fit, quick: bool
     return out
 
 
+class _Ticking(dict):
+    """The candidates found so far: a dict that calls ``tick(effect)`` when one is added."""
+
+    def __init__(self, tick=None):
+        super().__init__()
+        self.tick = tick
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        if self.tick is not None:
+            self.tick(key)
+
+
+class _Steps:
+    """The diagnosis's progress, ``progress(done, total, what)`` after each step. The total is
+    planned for every round of the catalogue and re-planned when the rounds end early, so that a
+    bar drawn from it never goes back."""
+
+    def __init__(self, progress, total: int):
+        self.progress, self.done, self.total = progress, 0, total
+
+    def __call__(self, what: str) -> None:
+        self.done += 1
+        self._report(what)
+
+    def reach(self, done: int, what: str) -> None:
+        """The block of steps up to ``done`` is over (steps it skipped count as done)."""
+        self.done = max(self.done, done)
+        self._report(what)
+
+    def plan(self, remaining: int) -> None:
+        """``remaining`` more steps after those done."""
+        self.total = self.done + remaining
+
+    def _report(self, what):
+        self.total = max(self.total, self.done)
+        if self.progress is not None:
+            self.progress(self.done, self.total, what)
+
+
 def _front_end_of(model, spec):
     from ..hysteresis.preisach import relax_coefficient
     from ..plant.amplifier import lag_coefficient
@@ -292,6 +333,8 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
     :param quick: coarser candidate grids (default: the setting the proof on concealed effects
         was measured with, and the one that diagnoses a 60 s two-axis recording in under a
         minute); ``False`` for the finer grids (``diagnose --fine``).
+    :param progress: ``progress(done, total, what)`` after each step (a candidate effect searched, a
+        re-identification of G), or None; ``total`` may shrink when the rounds end early.
     :returns: :class:`DiagnosisResult`, the JSON dict of the issue.
     :raises DiagnosisError: missing columns, NaN, too short, constant input.
     """
@@ -331,9 +374,15 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
     considered = {}
     ve_base = nominal.ve
     round_cands = None
+    plant_on = plant and not model.static_plant
+    # steps: the calibration, the catalogue once per round, G re-identified (nominal, each found term,
+    # final), the gain
+    steps = _Steps(progress, 1 + max_effects * len(EFFECTS) + (2 + max_effects if plant_on else 0) + 1)
+    steps("nominal calibrated, residual tested")
     for _round in range(max_effects):
         n_eff = _n_eff(model, current)
-        cands = _candidates(search, current.spec, nominal, quick)
+        round_start = steps.done
+        cands = _candidates(search, current.spec, nominal, quick, tick=steps)
         if round_cands is not None:
             cands = {k: v for k, v in cands.items() if k in round_cands}
         scored = []
@@ -360,6 +409,7 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
                     considered["charge_leakage"] = {"delta_bic": dbic, "nrmse_test_after": fl.ve["nrmse_test"],
                                                     "test_gain": gain,
                                                     "parameters": _effect_parameters("charge_leakage", fl, model)}
+        steps.reach(round_start + len(EFFECTS), f"round {_round + 1} of the catalogue")
         sig = [s for s in scored if s[0] < BIC_THRESHOLD and s[3] >= MIN_TEST_GAIN]
         if not sig:
             break
@@ -389,8 +439,12 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
             break
     # the linear dynamics: G re-identified on the training part with the found terms in place; each
     # found term must still hold on top of the new G (else it only stood for a wrong G)
-    if plant and not model.static_plant:
-        current, plant_finding, plant_info, dropped = _plant_confirm(model, search, current, chosen, findings)
+    steps.plan((2 + len(chosen) if plant_on else 0) + 1)
+    if plant_on:
+        plant_start = steps.done
+        current, plant_finding, plant_info, dropped = _plant_confirm(model, search, current, chosen, findings,
+                                                                     tick=steps)
+        steps.reach(plant_start + 2 + len(chosen), "G re-identified")
         chosen = [c for c in chosen if c not in dropped]
         findings = [f for f in findings if f["effect"] not in dropped]
     # output-error refinement of the amplifier gain on the final model (after the catalogue, so
@@ -407,6 +461,8 @@ def diagnose(rec, params=None, *, train_frac: float = 0.65, quick: bool = True, 
         else:
             model.pc.gain = g0
             g = 1.0
+    steps.plan(1)
+    steps("amplifier gain")
     structured = (tests["ljung_box"]["p_adj"] < 0.01 and _ar_share(e_nom[used]) >= STRUCTURE_SHARE)
     if plant_finding is not None:
         findings.append(plant_finding)
@@ -493,13 +549,15 @@ def _reidentify(model, src, spec, C_start, f_start):
     return C1, info, f1
 
 
-def _plant_confirm(model, search, current, chosen, findings):
+def _plant_confirm(model, search, current, chosen, findings, tick=None):
     """The linear dynamics (docs/DIAGNOSIS.md, 1a). G_0 is re-identified on the calibrated nominal
     (no catalogue term); it is kept when it explains the residual (ΔBIC < threshold with 5
     parameters per path, held-out gain ≥ PLANT_MIN_TEST_GAIN). Each term the catalogue found is then
     re-tested alone on top of G_0 (ΔBIC < threshold and ≥ MIN_TEST_GAIN held-out gain against the
     nominal with G_0) and dropped if it no longer holds: it only stood for a wrong G. Finally G is
-    re-identified with the kept terms in place. Returns (fit, plant finding or None, info, dropped)."""
+    re-identified with the kept terms in place. Returns (fit, plant finding or None, info, dropped);
+    ``tick(what)`` (optional) after each re-identification of G."""
+    tick = tick or (lambda what: None)
     C0 = model.pc.C.copy()
     nom = model.nominal_spec()
     src = search  # G is re-identified on the search part (the first SEARCH_SAMPLES) of long recordings
@@ -510,6 +568,7 @@ def _plant_confirm(model, search, current, chosen, findings):
         model.set_plant(C0)
         src.set_plant(C0)
         return current, None, {"kept": False, "paths": {}}, []
+    tick("G re-identified on the nominal")
     n_eff = _n_eff(model, f_nom)
     dbic = _bic(n_eff, f_nom.rss_train, f_g0.rss_train, info0["n_params"] if info0 else 1)
     gain = 1 - f_g0.nrmse_test / f_nom.nrmse_test if f_nom.nrmse_test > 0 else 0.0
@@ -541,11 +600,13 @@ def _plant_confirm(model, search, current, chosen, findings):
         g = 1 - f_e.nrmse_test / f_g0.nrmse_test if f_g0.nrmse_test > 0 else 0.0
         info.setdefault("recheck", {})[eff] = {"delta_bic": d, "test_gain": g}
         (kept if (d < BIC_THRESHOLD and g >= MIN_TEST_GAIN) else dropped).append(eff)
+        tick(f"{eff} re-tested on the new G")
     spec = _with_terms(nom, current.spec, kept)
     try:
         C1, info1, f1 = _reidentify(model, src, spec, G0, model.fit(spec, want_ve=True))
     except (ValueError, np.linalg.LinAlgError, FloatingPointError):
         C1, info1, f1 = G0, None, model.fit(spec, want_ve=True)
+    tick("G re-identified with the kept terms")
     info1 = info1 or info0
     # the kept terms with the twin's G: if the re-identified G does not beat it, G is not claimed
     model.set_plant(C0)

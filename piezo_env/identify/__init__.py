@@ -56,7 +56,7 @@ def _has_axis(rec, axis: int) -> bool:
 def identify(ramp=None, zigzag=None, chirps=None, *, chirps_val=None, params: TwinParams | None = None,
              gamma_n_per_um: float | None = None, ramp_axis: int = 0, zigzag_axis: int = 0,
              preisach_rows: str = "thesis+envelope", linear_source: str = "observer", order: int = 3,
-             return_details: bool = False):
+             return_details: bool = False, progress=None):
     """Identify what the recordings allow and return ``TwinParams`` overrides (flat dict).
 
     :param ramp: slow-ramp recording → ``charge.t_em`` (:func:`.charge.estimate_t_em`, on
@@ -77,9 +77,14 @@ def identify(ramp=None, zigzag=None, chirps=None, *, chirps_val=None, params: Tw
         :func:`twin_equivalent_gamma`).
     :param return_details: also return ``{"t_em": TemResult, "preisach": {axis: PreisachFit},
         "linear": LinearModel}``.
+    :param progress: ``progress(done, total, what)``, called after each identification step
+        (T_em, Preisach, plant: those the recordings allow), or None.
     :raises IdentificationError: (subclasses) bad data, rank deficiency, no T_em root, or
         identified values that ``TwinParams`` rejects (the message names them).
     """
+    from ..progress import step_counter
+
+    step = step_counter(progress, (ramp is not None) + (zigzag is not None) + (chirps is not None))
     p = params if params is not None else TwinParams()
     c_e, c_p, n_par = p["charge.c_e_uF"], p["charge.c_p_uF"], p["charge.n_parallel"]
     gain, u_lo, u_hi = p["amplifier.gain"], p["hysteresis.u_lo"], p["hysteresis.u_hi"]
@@ -93,6 +98,7 @@ def identify(ramp=None, zigzag=None, chirps=None, *, chirps_val=None, params: Tw
         t_em = r.t_em
         out["charge.t_em"] = float(t_em)
         details["t_em"] = r
+        step("T_em (ramp)")
     if zigzag is not None:
         kw = dict(t_em=t_em, c_e_uF=c_e, c_p_uF=c_p, n_parallel=n_par, gain=gain, u_lo=u_lo, u_hi=u_hi,
                   rows=preisach_rows)
@@ -108,6 +114,7 @@ def identify(ramp=None, zigzag=None, chirps=None, *, chirps_val=None, params: Tw
             m1 = replay_loss(f1.u_in, f1.coeffs, u_lo, u_hi)
             out["hysteresis.scale_1"] = float(np.dot(m1, m0) / np.dot(m0, m0))
         details["preisach"] = fits
+        step("Preisach (zigzag)")
     if chirps is not None:
         from .linear import identify_plant
 
@@ -138,6 +145,7 @@ def identify(ramp=None, zigzag=None, chirps=None, *, chirps_val=None, params: Tw
         if "g10" in lm.paths and "g01" in lm.paths:
             out["mechanics.g10_ratio"] = float(lm.paths["g10"].dc_gain / lm.paths["g01"].dc_gain)
         details["linear"] = lm
+        step("2x2 plant (chirps)")
     try:
         TwinParams({**p.as_dict(), **out})
     except ParameterError as e:

@@ -355,7 +355,7 @@ def _recordings(recordings):
 
 def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_parallel="auto", gamma_n_per_um=None,
                    ve_row="auto", extra_delay="auto", order: int = 3, replay: bool = True,
-                   scan: bool = True) -> tuple[TwinParams, dict]:
+                   scan: bool = True, progress=None) -> tuple[TwinParams, dict]:
     """Identify a twin of a stage from its identification recordings (module doc).
 
     :param recordings: ``{"ramp", "zigzag", "chirp0", "chirp1"}`` → recording
@@ -369,12 +369,16 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
     :param extra_delay: ``"auto"`` or the extra loop delay [samples] beyond G's z⁻¹.
     :param replay: run the identified twin on the recordings (end-to-end fit %).
     :param scan: report the chirp fits over a T_em scan (evidence for step 5).
+    :param progress: ``progress(done, total, what)``, called after each step (or None).
     :returns: ``(TwinParams, report)``; the report is JSON-able (see :func:`format_report`).
     :raises IdentificationError: subclasses (InputDataError, AlignmentError, TopologyError,
         UnstableModelError, NumericalError, RankDeficientError), each saying what to try.
     """
+    from ..progress import step_counter
     from .preisach_fit import fit_preisach, replay_loss
 
+    # V_e row, delay, topology, loss, bandwidth, 4 paths of G, noise (+ the T_em scan, the replay)
+    step = step_counter(progress, 10 + bool(scan) + bool(replay))
     p = params if params is not None else TwinParams()
     recs = _recordings(recordings)
     ts = p.ts
@@ -400,6 +404,7 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
         raise InputDataError(f"ve_row = {ve_row!r}: use 'auto', 0 (same row) or 1 (next row)")
     rep["alignment"] = {"ve_row": r, "ve_convention": "same_row" if r == 0 else "next_row", "estimated": ve_row == "auto",
                         "evidence": ev}
+    step("V_e row")
     # 3: extra delay
     d_est, dev = estimate_delay(chirps, r, sigma)
     if extra_delay == "auto":
@@ -409,6 +414,7 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
             raise InputDataError(f"extra_delay = {extra_delay!r}: use 'auto' or an integer 0…10 [samples]")
         d = int(extra_delay)
     rep["alignment"].update({"extra_delay_samples": d, "delay_estimated": extra_delay == "auto", "delay_evidence": dev})
+    step("extra delay")
     # 5: topology, T_em, Γ
     ramp = recs["ramp"]
     hyps = {}
@@ -457,6 +463,7 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
                      "hypotheses": {str(k): v for k, v in hyps.items()},
                      "note": "the recordings fix σ = n T_em/(2(c_e + n c_p)); every n with its T_em reproduces "
                              "them, n is chosen by the rule"}
+    step("stacks per actuator, T_em, Γ")
     kw = dict(r=r, d=d, n=n_sel, t_em=t_em, c_e=c_e, c_p=c_p, gain=gain)
     # 6: the loss (zigzag) and G (chirps)
     zz = recs["zigzag"]
@@ -482,6 +489,7 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
                                    "condition": f.condition, "rank": f.rank} for ax, f in pfits.items()}
     rep["hysteresis"]["scale_1"] = scale_1
     rep["hysteresis"]["scale_1_identified"] = 1 in pfits
+    step("Preisach loss")
     # 4: amplifier bandwidth, with the loss model of the zigzag
     obs = {}
     for ax in (0, 1):
@@ -491,6 +499,7 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
     f_amp, fev = estimate_bandwidth(chirps, d, ts, obs, coeffs, p["hysteresis.u_lo"], p["hysteresis.u_hi"], gain)
     rep["amplifier"] = {"bandwidth_hz": f_amp, "model": "first-order lag", "at_grid_edge": fev["at_edge"],
                         "evidence": fev}
+    step("amplifier bandwidth")
     paths = {}
     for name, (ai, ao) in {"g00": (0, 0), "g01": (0, 1), "g10": (1, 0), "g11": (1, 1)}.items():
         _, up, _, _ = observer(chirps[ai], ai, f"chirp{ai}", **kw)
@@ -507,6 +516,7 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
                 f"{n_sel}: the recordings do not fit a stable model of eqs. 5.20-5.22; check the chirp (both lasers, "
                 f"other actuator at 0 V) or give ve_row= / extra_delay= / n_parallel= explicitly")
         paths[name] = pm
+        step(name.upper())
     rep["linear"] = {k: {"n4sid_fit_pct": m.fit_est_pct if m.fit_est_pct > -1e3 else -1e3, "fit_pct": m.structured_fit_est_pct, "structured_fit_pct": m.structured_fit_est_pct,
                          "dc_gain_um_per_v": m.dc_gain, "structured": m.structured} for k, m in paths.items()}
     # 7: noise
@@ -515,6 +525,7 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
     laser_nm = float(np.nanmean(yr)) * 1e3
     ai_v = float(np.nanmean(ver))
     rep["noise"] = {"laser_nm": [v * 1e3 for v in yr], "ai_v": ver}
+    step("noise")
     over = {"timing.extra_delay_samples": d, "charge.n_parallel": n_sel, "charge.t_em": t_em,
             "hysteresis.coeffs": tuple(float(c) for c in coeffs), "hysteresis.scale_1": scale_1,
             "hysteresis.relax_tau_ms": 0.0}
@@ -540,8 +551,10 @@ def identify_stage(recordings: dict, *, params: TwinParams | None = None, n_para
     rep["overrides"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in over.items()}
     if scan:
         rep["t_em_scan"] = _t_em_scan(chirps, kw, order)
+        step("T_em scan")
     if replay:
         rep["replay"] = replay_fit(twin, recs)
+        step("replay")
     return twin, rep
 
 
