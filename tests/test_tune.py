@@ -391,23 +391,23 @@ def test_compare_plots(tmp_path):
     assert all(p.stat().st_size > 10_000 for p in paths)
 
 
-def test_progress_in_a_log_file_is_a_line_every_10_percent():
-    """tune's progress when stderr is not a terminal: no tqdm carriage returns, one line per 10 %."""
-    import io
+def test_progress_in_a_log_file_is_one_summary_line(capsys):
+    """tune's progress when stderr is not a terminal (the lab's one convention, piezo_env/progress.py):
+    no carriage returns, no line per trial, one summary line at the end; a resumed count shows."""
+    from piezo_env.logs import configure
+    from piezo_env.progress import Progress
+    from tuners.bo import progress_bar_of
 
-    from tuners.bo import LineProgress, progress_bar_of
-
-    buf = io.StringIO()
-    bar = LineProgress(2400, "tune", file=buf)
-    for _ in range(2400):
-        bar.update(1)
-    bar.close()
-    text = buf.getvalue()
-    lines = text.splitlines()
-    assert "\r" not in text and len(lines) == 10
-    assert lines[0].startswith("tune: 240/2400 trials (10 %)") and lines[-1].startswith("tune: 2400/2400 trials (100 %)")
-    resumed = LineProgress(100, "tune", file=io.StringIO())
-    resumed.n = 57                      # a resumed study: spawn_workers sets n from the storage
-    resumed.refresh()
-    assert resumed.file.getvalue().startswith("tune: 57/100 trials (57 %)")
-    assert isinstance(progress_bar_of(10, "tune"), LineProgress)   # pytest's captured stderr is no terminal
+    configure()
+    bar = progress_bar_of(2400, "tune")
+    assert isinstance(bar, Progress) and not bar.live     # pytest's captured stderr is no terminal
+    with bar:
+        for _ in range(2400):
+            bar.update(1)
+    err = capsys.readouterr().err
+    assert "\r" not in err and len(err.splitlines()) == 1
+    assert err.startswith("tune: 2400/2400 trials in ")
+    with progress_bar_of(100, "tune") as resumed:
+        resumed.n = 57                  # a resumed study: spawn_workers sets n from the storage
+        resumed.refresh()
+    assert capsys.readouterr().err.startswith("tune: 57/100 trials in ")

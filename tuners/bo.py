@@ -926,47 +926,17 @@ def _worker_main(argv) -> int:
     return 0
 
 
-class LineProgress:
-    """Progress for a log file: one line per ``every`` of the total (default 10 %), with tqdm's
-    ``update``, ``n``, ``refresh`` and ``close`` (no carriage returns)."""
-
-    def __init__(self, total: int, desc: str, unit: str = "trial", every: float = 0.1, file=None):
-        self.total, self.desc, self.unit, self.file = max(int(total), 1), desc, unit, file or sys.stderr
-        self.step = max(1, int(math.ceil(self.total * every)))
-        self.n = 0
-        self._shown = 0
-        self._t0 = time.perf_counter()
-
-    def update(self, k: int = 1) -> None:
-        self.n += k
-        self.refresh()
-
-    def refresh(self) -> None:
-        if self.n >= self._shown + self.step or (self.n >= self.total > self._shown):
-            self._shown = self.n - (self.n % self.step) if self.n < self.total else self.n
-            el = time.perf_counter() - self._t0
-            print(f"{self.desc}: {self.n}/{self.total} {self.unit}s ({100 * self.n / self.total:.0f} %), {el:.0f} s",
-                  file=self.file, flush=True)
-
-    def close(self) -> None:
-        if self.n > self._shown:
-            self._shown = self.n
-            print(f"{self.desc}: {self.n}/{self.total} {self.unit}s, {time.perf_counter() - self._t0:.0f} s",
-                  file=self.file, flush=True)
-
-
 def progress_bar_of(total: int, desc: str, unit: str = "trial"):
-    """A tqdm bar on a terminal; :class:`LineProgress` (a line every 10 %) when stderr is not one
-    (a log file gets no carriage-return updates)."""
-    if sys.stderr.isatty():
-        from tqdm import tqdm
+    """The tune's progress (:class:`piezo_env.progress.Progress`, the lab's one convention): a live
+    bar when stderr is a terminal, else one summary line at the end (a log file gets no per-trial
+    lines); nothing with ``piezo-lab -q``."""
+    from piezo_env.progress import Progress
 
-        return tqdm(total=total, desc=desc, unit=unit)
-    return LineProgress(total, desc, unit)
+    return Progress(total, desc, unit)
 
 
 def spawn_workers(cfg: TuneConfig, k: int, progress_bar: bool = True, poll_s: float = 1.0) -> list[tuple[int, dict]]:
-    """Start k worker processes (``python -m tuners.bo worker CONFIG W``) and wait; a tqdm bar polls the storage.
+    """Start k worker processes (``python -m tuners.bo worker CONFIG W``) and wait; the progress bar polls the storage.
 
     Returns ``(exit code, {"worker", "ran": {freq: trials run}})`` per worker.
     """
@@ -978,23 +948,25 @@ def spawn_workers(cfg: TuneConfig, k: int, progress_bar: bool = True, poll_s: fl
     procs = [subprocess.Popen([sys.executable, "-m", "tuners.bo", "worker", "-", str(w)], env=env,
                               stdout=subprocess.PIPE, text=True) for w in range(k)]
     total = cfg.n_trials * len(cfg.breakpoints())
-    bar = None
-    if progress_bar:
-        bar = progress_bar_of(total, f"tune ({k} workers)")
+    bar = progress_bar_of(total, f"tune ({k} workers)") if progress_bar else None
     storage = make_storage(cfg.storage, None)
+    error = None
     try:
         while any(p.poll() is None for p in procs):
             time.sleep(poll_s)
             if bar is not None:
                 bar.n = min(total, _count_all(cfg, storage))
                 bar.refresh()
+    except BaseException as e:  # an interrupt: the bar says how far the workers got
+        error = type(e)
+        raise
     finally:
         for p in procs:
             if p.poll() is None:
                 p.wait()
         if bar is not None:
             bar.n = min(total, _count_all(cfg, storage))
-            bar.close()
+            bar.close(error=error)
     out = []
     for p in procs:
         text = p.stdout.read() if p.stdout else ""
@@ -1119,17 +1091,13 @@ def tune(cfg: TuneConfig, workers: int = 1, progress_bar: bool = True):
 def _tune(cfg: TuneConfig, workers: int, progress_bar: bool):
     t0 = time.perf_counter()
     if workers <= 1:
-        bar = None
         if progress_bar:
-            bar = progress_bar_of(cfg.n_trials * len(cfg.breakpoints()), "tune")
-            storage = make_storage(cfg.storage, None)
-            bar.n = _count_all(cfg, storage)
-            bar.refresh()
-        try:
-            run_worker(cfg, 0, (lambda tr: bar.update(1)) if bar is not None else None)
-        finally:
-            if bar is not None:
-                bar.close()
+            with progress_bar_of(cfg.n_trials * len(cfg.breakpoints()), "tune") as bar:
+                bar.n = _count_all(cfg, make_storage(cfg.storage, None))   # a resumed tune starts there
+                bar.refresh()
+                run_worker(cfg, 0, lambda tr: bar.update(1))
+        else:
+            run_worker(cfg, 0, None)
     else:
         make_storage(cfg.storage, None)       # create the tables once, before the workers race for it
         res = spawn_workers(cfg, workers, progress_bar)
