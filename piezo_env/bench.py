@@ -331,8 +331,11 @@ def _print_table(out: dict, n_batch: int, quick: bool) -> None:
         print(f"{a:<{w0}}  {b:>{w1}}  {c}")
     print(f"all targets met: {out['all_targets_met']}")
     if out["numba_cache_stale_sources"]:
-        print("WARNING: the cached kernel is older than " + ", ".join(out["numba_cache_stale_sources"])
-              + ": numba may be running stale code; delete piezo_env/**/__pycache__ (or NUMBA_CACHE_DIR) and re-run")
+        from .logs import get_logger
+
+        get_logger("piezo_env.bench").warning(
+            "the cached kernel is older than " + ", ".join(out["numba_cache_stale_sources"])
+            + ": numba may be running stale code; delete piezo_env/**/__pycache__ (or NUMBA_CACHE_DIR) and re-run")
 
 
 if __name__ == "__main__":  # pragma: no cover

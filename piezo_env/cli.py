@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import time
@@ -11,6 +12,9 @@ from pathlib import Path
 
 import numpy as np
 from .errors import PiezoLabError
+from .logs import get_logger
+
+log = get_logger("piezo_env.cli")
 
 
 class CliError(PiezoLabError):
@@ -130,16 +134,16 @@ def cmd_simulate(a) -> int:
         print(f"  {verdict}")
     if a.out:
         p = write_recording_csv(res, a.out, params=params, overwrite=a.overwrite)
-        print(f"  recording written to {p}")
+        log.info(f"recording written to {p}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps({"reference": ref.name, "gains": gains.as_dict(), "seed": a.seed, **m,
                                             "verdict": verdict or "ok"}, indent=2) + "\n")
-        print(f"  metrics written to {a.json}")
+        log.info(f"metrics written to {a.json}")
     if a.plot:
         from .plots import tracking_plot
 
-        print(f"  plot written to {tracking_plot(res, a.plot, f'{ref.name}, {a.config}')}")
+        log.info(f"plot written to {tracking_plot(res, a.plot, f'{ref.name}, {a.config}')}")
     return 1 if (m["diverged"] or verdict) else 0
 
 
@@ -181,7 +185,7 @@ def _open_loop_axis(a, params, ref):
     print(f"{ref.name}: {ref.n} ticks open loop, actuator {a.drive_axis} driven, the other at 0 V")
     if a.out:
         rec = Recording.from_signals(sig, ref, a.seed, params=params, extra_meta={"driven_axis": a.drive_axis})
-        print(f"  recording written to {write_recording(rec, a.out, overwrite=a.overwrite)}")
+        log.info(f"recording written to {write_recording(rec, a.out, overwrite=a.overwrite)}")
     return 0
 
 
@@ -220,6 +224,7 @@ def cmd_identify(a) -> int:
     from .identify.charge import twin_equivalent_gamma
     from .identify.common import IdentificationError
     from .params import TwinParams
+    from .progress import Progress
 
     check_outputs(a, ("--out", a.out), ("--json", a.json), ("--plots", a.plots, True),
                   inputs=(a.ramp, a.zigzag, a.chirp0, a.chirp1, a.loop, a.validate, a.params))
@@ -237,9 +242,11 @@ def cmd_identify(a) -> int:
     gamma = twin_equivalent_gamma(params) if a.gamma == "twin" else (_gamma(a.gamma) if a.gamma else None)
     if a.ramp and a.zigzag and a.chirp0 and a.chirp1 and not a.thesis_only:
         return _identify_stage_cli(a, params, gamma, rd)
+    ramp, zigzag = rd(a.ramp), rd(a.zigzag)
     try:
-        out, det = identify(rd(a.ramp), rd(a.zigzag), chirps or None, params=params, gamma_n_per_um=gamma,
-                            return_details=True)
+        with Progress(0, "identify", unit="step") as bar:
+            out, det = identify(ramp, zigzag, chirps or None, params=params, gamma_n_per_um=gamma,
+                                return_details=True, progress=bar.report)
     except IdentificationError as e:
         raise CliError(str(e)) from None
     if "t_em" in det:
@@ -258,7 +265,7 @@ def cmd_identify(a) -> int:
     new = TwinParams({**params.as_dict(), **out})
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        print(f"parameter set written to {new.save(a.out, overwrite=a.overwrite)}")
+        log.info(f"parameter set written to {new.save(a.out, overwrite=a.overwrite)}")
     else:
         print(json.dumps(out, indent=2))
     return 0
@@ -283,6 +290,7 @@ def _identify_stage_cli(a, params, gamma, rd) -> int:
     """``identify`` with all four recordings: :func:`piezo_env.identify.stage.identify_stage`."""
     from .identify.common import IdentificationError
     from .identify.stage import format_report, identify_stage
+    from .progress import Progress
 
     recs = {"ramp": rd(a.ramp), "zigzag": rd(a.zigzag), "chirp0": rd(a.chirp0), "chirp1": rd(a.chirp1)}
     n_par = _auto_int(a.n_parallel, "--n-parallel", what="a positive integer (stacks per actuator)")
@@ -293,17 +301,18 @@ def _identify_stage_cli(a, params, gamma, rd) -> int:
         raise CliError(f"--ve-row {a.ve_row!r}: use auto, same or next")
     delay = _auto_int(a.extra_delay, "--extra-delay", what="a number of samples")
     try:
-        twin, rep = identify_stage(recs, params=params, n_parallel=n_par, gamma_n_per_um=gamma, ve_row=ve_row,
-                                   extra_delay=delay)
+        with Progress(0, "identify", unit="step") as bar:
+            twin, rep = identify_stage(recs, params=params, n_parallel=n_par, gamma_n_per_um=gamma, ve_row=ve_row,
+                                       extra_delay=delay, progress=bar.report)
     except IdentificationError as e:
         raise CliError(f"{type(e).__name__}: {e}") from None
     print(format_report(rep))
     if a.report:
         Path(a.report).parent.mkdir(parents=True, exist_ok=True)
         Path(a.report).write_text(json.dumps(_jsonable(rep), indent=2) + "\n")
-        print(f"report written to {a.report}")
+        log.info(f"report written to {a.report}")
     if a.out:
-        print(f"parameter set written to {twin.save(a.out, overwrite=a.overwrite)}")
+        log.info(f"parameter set written to {twin.save(a.out, overwrite=a.overwrite)}")
     else:
         print(json.dumps(_jsonable(rep["overrides"]), indent=2))
     return 0
@@ -345,11 +354,11 @@ def _identify_loop(a) -> int:
               f"{pr['span']:.3g} {a.y_unit} span (one free offset)")
         out["validation"] = {"recording": a.validate, "rms_pct": pr["rms_pct"], "max_pct": pr["max_pct"]}
     if a.plots:
-        print(f"plot: {plot_fit(fit, Path(a.plots) / (Path(a.loop).stem + '_loop.png'), Path(a.loop).name, unit=a.y_unit)}")
+        log.info(f"plot: {plot_fit(fit, Path(a.plots) / (Path(a.loop).stem + '_loop.png'), Path(a.loop).name, unit=a.y_unit)}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable(out), indent=2, allow_nan=False) + "\n")
-        print(f"JSON written to {a.json}")
+        log.info(f"JSON written to {a.json}")
     return 0
 
 
@@ -406,62 +415,72 @@ def cmd_evaluate(a) -> int:
     if a.baseline != "thesis":
         return _evaluate_baselines(a)
     from baselines.reproduce import format_table, reproduce, write_json
+    from baselines.thesis import CONFIGS, REFERENCES
+
+    from .progress import Progress
 
     params = _load_params(a.params)
     t0 = time.perf_counter()
-    n = [0]
+    # one unit per episode: every configuration at every reference, once per seed
+    with Progress(len(CONFIGS) * len(REFERENCES) * len(a.seeds), "evaluate", unit="episode") as bar:
+        def progress(entry):
+            bar.update(len(a.seeds), note=f"{entry['config']} {entry['reference']}: std B "
+                                          f"{entry['error_std_nm']['b']:.1f} nm")
 
-    def progress(entry):
-        n[0] += 1
-        print(f"  [{n[0]:2d}/12] {entry['config']:8s} {entry['reference']:8s} std B {entry['error_std_nm']['b']:8.1f} nm",
-              file=sys.stderr, flush=True)
-
-    report = reproduce(params, seeds=a.seeds, duration_s=a.duration, sync_mode=a.sync_mode, progress=progress)
+        report = reproduce(params, seeds=a.seeds, duration_s=a.duration, sync_mode=a.sync_mode, progress=progress)
     report["settings"]["wall_s"] = time.perf_counter() - t0
     print(format_table(report))
-    print(f"\n{len(report['results'])} runs x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
+    log.info(f"{len(report['results'])} runs x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
     if a.json:
-        print(f"JSON written to {write_json(report, a.json)}")
+        log.info(f"JSON written to {write_json(report, a.json)}")
     if a.plots:
         from baselines.figures import thesis_figures
 
         for p in thesis_figures(params, a.plots, seed=a.seeds[0], duration_s=a.duration, sync_mode=a.sync_mode):
-            print(f"plot: {p}")
+            log.info(f"plot: {p}")
     return 0
 
 
 def _evaluate_baselines(a) -> int:
     from baselines.evaluate import (comparison_plot, evaluate_all, evaluate_baseline, format_baseline,
                                     format_comparison, tracking_plots)
+    from baselines.methods import BASELINES
     from baselines.reproduce import write_json
+    from baselines.thesis import REFERENCES
+
+    from .progress import Progress
 
     params = _load_params(a.params)
     t0 = time.perf_counter()
+    methods = list(BASELINES) if a.baseline == "all" else [a.baseline]
+    # one unit per episode: every method at every reference, once per seed
+    with Progress(len(methods) * len(REFERENCES) * len(a.seeds), "evaluate", unit="episode") as bar:
+        def progress(entry):
+            bar.update(len(a.seeds), note=f"{entry['baseline']} {entry['reference']}: std B "
+                                          f"{entry['error_std_nm']['b']:.1f} nm")
 
-    def progress(entry):
-        print(f"  {entry['baseline']:22s} {entry['reference']:8s} std B {entry['error_std_nm']['b']:8.1f} nm",
-              file=sys.stderr, flush=True)
-
+        if a.baseline == "all":
+            report = evaluate_all(params, a.seeds, a.duration, names=methods, progress=progress)
+        else:
+            report = evaluate_baseline(a.baseline, params, a.seeds, a.duration, progress=progress)
     if a.baseline == "all":
-        report = evaluate_all(params, a.seeds, a.duration, progress=progress)
         for rep in report["methods"].values():
             print(format_baseline(rep) + "\n")
         print(format_comparison(report))
         names = list(report["methods"])
     else:
-        report = evaluate_baseline(a.baseline, params, a.seeds, a.duration, progress=progress)
         print(format_baseline(report))
         names = ["thesis", a.baseline]
     wall = time.perf_counter() - t0
-    print(f"\n{len(a.seeds)} seed(s), {a.duration:g} s per sine, {wall:.1f} s wall")
+    log.info(f"{len(a.seeds)} seed(s), {a.duration:g} s per sine, {wall:.1f} s wall")
     if a.json:
         report["wall_s"] = wall
-        print(f"JSON written to {write_json(report, a.json)}")
+        log.info(f"JSON written to {write_json(report, a.json)}")
     if a.plots:
         if a.baseline == "all":
-            print(f"plot: {comparison_plot(report, Path(a.plots) / 'baselines_std.png')}")
+            log.info(f"plot: {comparison_plot(report, Path(a.plots) / 'baselines_std.png')}")
         for p in tracking_plots(names, params, a.plots):
-            print(f"plot: {p}")
+            log.info(f"plot: {p}")
     return 0
 
 
@@ -518,7 +537,7 @@ def cmd_stability(a) -> int:
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable({k: v for k, v in r.items() if k != "poles"}), indent=2) + "\n")
-        print(f"JSON written to {a.json}")
+        log.info(f"JSON written to {a.json}")
     return 0 if r["robust"] else 1  # 1: nominally unstable, or stable but not certified robust
 
 
@@ -535,6 +554,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).")
     ap.add_argument("--version", action="version", version=f"piezo-lab {__version__}")
+    _add_verbosity(ap, global_options=True)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("simulate", help="run one closed-loop (or open-loop) episode of the twin",
@@ -617,7 +637,30 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
     for modname in EXTENSIONS:
         _register_extension(modname, sub)
+    for p in {id(p): p for p in sub.choices.values()}.values():
+        _add_verbosity(p, global_options=False)
     return ap
+
+
+#: what -v and -q set: the level of the ``piezo_env`` loggers (piezo_env/logs.py)
+VERBOSITY = ((("-v", "--verbose"), logging.DEBUG, "debug lines too (what each step did, with the time)"),
+             (("-q", "--quiet"), logging.WARNING, "warnings and errors only: no progress, no status lines "
+                                                  "(results still go to stdout)"))
+
+
+def _add_verbosity(p, global_options: bool) -> None:
+    """-v/-q before the subcommand (``piezo-lab -q evaluate``) and after it (``piezo-lab evaluate -q``).
+    A subcommand's parser gets them with default SUPPRESS, so that it does not reset what was given
+    before it; a subcommand with an option of the same name keeps its own (``train --quiet``)."""
+    for flags, level, text in VERBOSITY:
+        kw = dict(dest="log_level", action="store_const", const=level, help=text)
+        try:
+            if global_options:
+                p.add_argument(*flags, default=None, **kw)
+            else:
+                p.add_argument(*flags, default=argparse.SUPPRESS, **kw)
+        except argparse.ArgumentError:   # the subcommand has its own -q or --quiet
+            pass
 
 
 #: subcommands that live beside their code; each module has ``register(sub)`` that adds its
@@ -663,10 +706,12 @@ def error_line(err: BaseException) -> str:
 #: known I/O errors of a hostile or broken input); anything else is a bug and keeps its traceback
 CLEAN_ERRORS = (PiezoLabError, OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError, MemoryError)
 
-
 def main(argv=None) -> int:
+    from .logs import configure
+
     ap = build_parser()
     a = ap.parse_args(argv)
+    configure(a.log_level if a.log_level is not None else logging.INFO)
     try:
         return a.func(a)
     except CLEAN_ERRORS as err:  # every error the lab raises on purpose (errors.py), and I/O errors

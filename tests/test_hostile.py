@@ -242,6 +242,7 @@ def test_export_into_a_missing_folder_and_xlsx_out(tmp_path, capsys):
     out = tmp_path / "a" / "b" / "t.csv"
     assert main(["export", "thesis", "--format", "csv", "--out", str(out)]) == 0
     assert out.read_text().startswith("# piezo-lab-gaintable/1")
+    assert f"3 rows written as csv to {out}" in capsys.readouterr().err     # a status line: stderr
     assert main(["simulate", "--duration", "0.15", "--out", str(tmp_path / "x.xlsx")]) == 2
     assert "xlsx" in _one_error_line(capsys.readouterr().err, "simulate")
 

@@ -12,6 +12,10 @@ import sys
 import time
 from pathlib import Path
 
+from piezo_env.logs import get_logger
+
+log = get_logger("tuners.cli")
+
 #: presets of ``tune``: defaults that explicit options override
 PRESETS = {
     "demo": {"frequencies": [30.0, 60.0, 100.0], "trials": 600, "sampler": "cmaes", "tune_outer": True,
@@ -85,9 +89,9 @@ def cmd_tune(a) -> int:
                      gain_uncertainty=a.gain_uncertainty, batch=a.batch)
     try:
         cfg.validate()
-        print(f"tune: {len(cfg.frequencies_hz)} frequencies {cfg.frequencies_hz} Hz x {cfg.n_trials} trials, "
-              f"sampler {cfg.sampler}, {a.workers} worker(s), storage {cfg.storage.split('@')[-1]}, "
-              f"studies {cfg.study_name(cfg.frequencies_hz[0])} ...", file=sys.stderr)
+        log.info(f"tune: {len(cfg.frequencies_hz)} frequencies {cfg.frequencies_hz} Hz x {cfg.n_trials} trials, "
+                 f"sampler {cfg.sampler}, {a.workers} worker(s), storage {cfg.storage.split('@')[-1]}, "
+                 f"studies {cfg.study_name(cfg.frequencies_hz[0])} ...")
         table, wall = tune(cfg, workers=a.workers, progress_bar=not a.no_progress)
     except TuneError as e:
         raise _cli_error(str(e)) from None
@@ -101,9 +105,9 @@ def cmd_tune(a) -> int:
         print(f"{f:9g} {b['objective']:9.3f} {b['std_a_nm']:6.2f} {b['std_b_nm']:6.2f} {b['sync_std_nm']:6.2f} "
               f"{m:6.3f}  {g.k_a0:6.2f} {g.k_a1:6.2f} {g.beta_f1:6.3f} {g.sync_kp:6.3f} {g.sync_ki:6.4f}  "
               f"{s['trials']['COMPLETE']}/{s['trials']['PRUNED']}/{s['feasible_complete']}")
-    print(f"{n_total} trials in the studies; this run {wall:.1f} s wall "
-          f"({60 * n_total / max(wall, 1e-9):.0f} trials/min if none were done before)")
-    print(f"gain table written to {out}")
+    log.info(f"{n_total} trials in the studies; this run {wall:.1f} s wall "
+             f"({60 * n_total / max(wall, 1e-9):.0f} trials/min if none were done before)")
+    log.info(f"gain table written to {out}")
     return 0
 
 
@@ -128,7 +132,7 @@ def cmd_export(a) -> int:
             stair_hz = (table.provenance.get("settings") or {}).get("stair_hz") if "stair_row" in table.provenance else None
             rows = [(f, g) for f, g in zip(table.breakpoints_hz, table.gains) if f != stair_hz]
             if stair_hz:
-                print(f"(the {stair_hz:g} Hz row is tuned on the stair: left out of the fit)")
+                log.info(f"the {stair_hz:g} Hz row is tuned on the stair: left out of the fit")
             fits = fit_ka([f for f, _ in rows], {"k_a0": [g.k_a0 for _, g in rows],
                                                  "k_a1": [g.k_a1 for _, g in rows]}, a.fit_ka)
             for axis, r in fits.items():
@@ -142,7 +146,7 @@ def cmd_export(a) -> int:
                 table.to_csv(a.out)
             else:
                 table.to_c_header(a.out, prefix=a.prefix)
-            print(f"{name}: {len(table)} rows written as {a.format} to {a.out}")
+            log.info(f"{name}: {len(table)} rows written as {a.format} to {a.out}")
         elif not a.fit_ka:
             text = (json.dumps(table.to_dict(), indent=2, ensure_ascii=False) if a.format == "json"
                     else table.to_csv() if a.format == "csv" else table.to_c_header(prefix=a.prefix))
@@ -154,10 +158,11 @@ def cmd_export(a) -> int:
 
 # --------------------------------------------------------------------------- compare
 def cmd_compare(a) -> int:
-    from .compare import evaluate, format_table, load_table, plot, write_json
-    from .gaintable import GainTableError
-
     from piezo_env.cli import check_outputs
+    from piezo_env.progress import Progress
+
+    from .compare import evaluate, format_table, load_table, plot, reference_list, write_json
+    from .gaintable import GainTableError
 
     check_outputs(a, ("--json", a.json), ("--plots", a.plots, True),
                   inputs=(a.params, *[t for t in a.tables if t != "thesis"]))
@@ -176,7 +181,11 @@ def cmd_compare(a) -> int:
     except GainTableError as e:
         raise _cli_error(str(e)) from None
     t0 = time.perf_counter()
-    report = evaluate(tables, a.frequencies, a.seeds, a.duration, params)
+    # one unit per table at each reference (a kernel batch of every table x seed runs each reference)
+    n_refs = len(reference_list(a.frequencies, a.duration))
+    with Progress(len(tables) * n_refs, "compare", unit="evaluation") as bar:
+        report = evaluate(tables, a.frequencies, a.seeds, a.duration, params,
+                          progress=lambda row: bar.update(note=f"{row['table']} {row['reference']}"))
     report["settings"]["wall_s"] = time.perf_counter() - t0
     print(format_table(report))
     print(f"\nrobust margin of the scheduled gains every 1 Hz from 10 to 200 Hz (rows and between rows; "
@@ -186,12 +195,12 @@ def cmd_compare(a) -> int:
         where = (f"below at {len(below)} of {d['n']} frequencies ({below[0]:g}-{below[-1]:g} Hz)" if below
                  else f"held at all {d['n']} frequencies")
         print(f"  {n:24s} min {d['min_margin']:.3f} at {d['at_hz']:g} Hz: {where}")
-    print(f"\n{len(report['results'])} evaluations x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
+    log.info(f"{len(report['results'])} evaluations x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
     if a.json:
-        print(f"JSON written to {write_json(report, a.json)}")
+        log.info(f"JSON written to {write_json(report, a.json)}")
     if a.plots:
         for p in plot(report, tables, a.plots):
-            print(f"plot written to {p}")
+            log.info(f"plot written to {p}")
     return 0
 
 
@@ -267,7 +276,7 @@ def register(sub) -> None:
                         "delay (default 0)")
     t.add_argument("--gain-uncertainty", type=float, default=0.0, metavar="REL",
                    help="... and with the plant gain scaled by 1 +- this fraction (default 0)")
-    t.add_argument("--no-progress", action="store_true", help="no progress output (default: a tqdm bar on a terminal, a line every 10 %% of the trials when stderr is a file or pipe)")
+    t.add_argument("--no-progress", action="store_true", help="no progress output (default: a live bar when stderr is a terminal; else one summary line at the end)")
     t.add_argument("--out", default="out/table.json", help="gain table to write (default out/table.json)")
     t.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out file (a rerun that resumes the studies needs it)")

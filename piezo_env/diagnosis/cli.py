@@ -78,11 +78,14 @@ def cmd_diagnose(a) -> int:
     from pathlib import Path
 
     from ..cli import CliError, check_magnitudes, check_outputs, with_path
+    from ..logs import get_logger
     from ..params import ParameterError, TwinParams
+    from ..progress import Progress
     from ..recording import RecordingError, read_recording
     from . import DiagnosisError, diagnose
     from .report import to_json, write_report
 
+    log = get_logger("piezo_env.diagnosis.cli")
     check_outputs(a, ("--json", a.json), ("--params-out", a.params_out), ("--report", a.report, True),
                   ("--identified-out", getattr(a, "identified_out", None)),
                   inputs=(a.recording, a.params, getattr(a, "fit", None), getattr(a, "test", None)))
@@ -122,13 +125,15 @@ def cmd_diagnose(a) -> int:
             params, id_summary = identify_twin(load_identification(a.identify_from, **kw), params)
         except (DiagnosisError, IdentificationError, ParameterError) as e:
             raise CliError(f"--identify-from: {e}") from None
-        print("identified twin: " + "; ".join(f"{k}: {v if isinstance(v, (str, int)) else 'ok'}"
-                                              for k, v in id_summary["steps"].items()))
+        log.info("identified twin: " + "; ".join(f"{k}: {v if isinstance(v, (str, int)) else 'ok'}"
+                                                 for k, v in id_summary["steps"].items()))
         if a.identified_out:
             params.save(a.identified_out, overwrite=a.overwrite)
-            print(f"identified twin: {a.identified_out}")
+            log.info(f"identified twin written to {a.identified_out}")
     try:
-        res = diagnose(rec, params, train_frac=a.train_frac, quick=a.quick, split=a.split, test=test, plant=a.plant)
+        with Progress(0, "diagnose", unit="step") as bar:
+            res = diagnose(rec, params, train_frac=a.train_frac, quick=a.quick, split=a.split, test=test,
+                           plant=a.plant, progress=bar.report)
     except DiagnosisError as e:
         raise CliError(with_path(a.recording, e)) from None
     js = to_json(res)
@@ -136,17 +141,18 @@ def cmd_diagnose(a) -> int:
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(js, indent=2) + "\n")
+        log.info(f"JSON written to {a.json}")
     if a.params_out:
         try:
             Path(a.params_out).parent.mkdir(parents=True, exist_ok=True)
             TwinParams({**(params or TwinParams()).as_dict(), **full["effects"]}).save(a.params_out, overwrite=a.overwrite)
         except ParameterError as e:
             raise CliError(f"--params-out: {e}") from None
-        print(f"twin with effects: {a.params_out}")
+        log.info(f"twin with effects written to {a.params_out}")
     if a.report:
         p = write_report(res, a.report)
         (Path(a.report) / "diagnosis_full.json").write_text(json.dumps(to_json(res, full=True), indent=2) + "\n")
-        print(f"report: {p}")
+        log.info(f"report written to {p}")
     n = js["nominal"]
     print(f"nominal NRMSE train {n['nrmse_train']:.4g}, test {n['nrmse_test']:.4g}; "
           f"with findings test {full['final']['nrmse_test']:.4g}")

@@ -7,7 +7,10 @@ imported inside :func:`cmd_run`.
 from __future__ import annotations
 
 import argparse
-import sys
+
+from piezo_env.logs import get_logger
+
+log = get_logger("piezo_env.hardware.cli")
 
 
 def _err(msg):
@@ -123,7 +126,7 @@ def _setup(a):
         raise _err("limits beyond the hardware's ratings: " + "; ".join(beyond) + ". Pass --i-know to run with them "
                    "(the recording's metadata then says so)")
     for b in beyond:
-        print(f"warning: {b} (--i-know)", file=sys.stderr)
+        log.warning(f"{b} (--i-know)")
     a._beyond = beyond
     if a.rt_priority is not None and not 1 <= a.rt_priority <= 99:
         raise _err(f"--rt-priority {a.rt_priority}: must be 1..99 (SCHED_FIFO)")
@@ -309,7 +312,7 @@ def _run_table(a, params, sim, sched) -> int:
     if a.json:
         _write_json(a.json, {"table": str(a.table), "backend": a.backend, "stage": a.stage, "seed": a.seed,
                              "params_digest": params.digest(), "provenance": table.provenance, "runs": rows})
-        print(f"verify report written to {a.json}")
+        log.info(f"verify report written to {a.json}")
     return 0 if all(r["reason"] == "completed" for r in rows) else 1
 
 
@@ -339,7 +342,7 @@ def cmd_record(a) -> int:
         print(f"  note: the safety layer shaped the command ({lim}); the recording holds the commands applied")
     print(f"  late {t['late']}, missed {t['missed']}")
     if res.recording:
-        print(f"  recording written to {res.recording}")
+        log.info(f"recording written to {res.recording}")
     if a.json:
         _write_json(a.json, {"metrics": res.metrics, "reason": res.reason.value, "message": res.message,
                              "signal": a.signal, "drive_axis": axis})
@@ -377,19 +380,19 @@ def cmd_calibrate(a) -> int:
         ref = references.by_name(signal)
         res = _run_on_backend(a, sim, ref, Gains(compensation=False), safety, record=str(files[stem]), drive_axis=axis,
                               meta={"signal": signal, "excitation": signal, "driven_axes": str(axis)})
-        print(f"[{stem}] {ref.name} on actuator {axis}: {res.reason.value} ({res.timing['ticks']} ticks) -> {files[stem]}",
-              flush=True)
+        log.info(f"[{stem}] {ref.name} on actuator {axis}: {res.reason.value} ({res.timing['ticks']} ticks) -> "
+                 f"{files[stem]}")
         if not res.ok:
             raise _err(f"recording {stem} ended {res.reason.value}: {res.message}; nothing identified")
     recs = {stem: read_recording(f) for stem, f in files.items()}
-    print("identifying the stage (alignment, topology, T_em and Γ, Preisach, 2x2 G) ...", flush=True)
+    log.info("identifying the stage (alignment, topology, T_em and Γ, Preisach, 2x2 G) ...")
     try:
         twin, rep = identify_stage(recs, params=params)
     except IdentificationError as e:
         raise _err(f"{type(e).__name__}: {e}") from None
     print(format_report(rep))
     twin_path = twin.save(out / "twin.toml", overwrite=a.overwrite)
-    print(f"twin written to {twin_path}")
+    log.info(f"twin written to {twin_path}")
     report = {"backend": a.backend, "stage": a.stage, "seed": a.seed, "recordings": {k: str(v) for k, v in files.items()},
               "identification": rep, "twin": str(twin_path), "twin_digest": twin.digest(), "verify": []}
     if not a.no_verify:
@@ -412,10 +415,10 @@ def cmd_calibrate(a) -> int:
                                      "within_25pct": bool(abs(ra - 1) <= 0.25 and abs(rb - 1) <= 0.25)})
             print(f"{name:10s} {ma:10.2f} {mb:10.2f} {pa:8.2f} {pb:7.2f} {ra:5.2f} {rb:5.2f}", flush=True)
     (out / "calibration.json").write_text(json.dumps(_jsonable(report), indent=2, allow_nan=True) + "\n")
-    print(f"report written to {out / 'calibration.json'}")
-    print(f"next: piezo-lab tune --params {twin_path} --batch 24 --delay-uncertainty 1 --min-margin 0.1 "
-          f"--out {out / 'table.json'}; then piezo-lab run --backend {a.backend}"
-          f"{' --stage ' + a.stage if a.stage else ''} --table {out / 'table.json'}")
+    log.info(f"report written to {out / 'calibration.json'}")
+    log.info(f"next: piezo-lab tune --params {twin_path} --batch 24 --delay-uncertainty 1 --min-margin 0.1 "
+             f"--out {out / 'table.json'}; then piezo-lab run --backend {a.backend}"
+             f"{' --stage ' + a.stage if a.stage else ''} --table {out / 'table.json'}")
     return 0
 
 
