@@ -552,7 +552,9 @@ def cmd_bench(a) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).")
+    ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).",
+                                 epilog="exit codes: " + "; ".join(f"{k} {v['short']}" for k, v in EXIT_CODES.items())
+                                        + " (README.md, Exit codes)")
     ap.add_argument("--version", action="version", version=f"piezo-lab {__version__}")
     _add_verbosity(ap, global_options=True)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -706,6 +708,38 @@ def error_line(err: BaseException) -> str:
 #: known I/O errors of a hostile or broken input); anything else is a bug and keeps its traceback
 CLEAN_ERRORS = (PiezoLabError, OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError, MemoryError)
 
+#: the exit codes of every command (README.md's "Exit codes" tables are checked against these two
+#: dicts by tests/test_progress.py)
+EXIT_CODES = {
+    0: {"short": "success", "meaning": "success"},
+    1: {"short": "ran, but the result failed its check",
+        "meaning": "the command ran, but its result failed its check (the commands below)"},
+    2: {"short": "bad usage or input, or a missing extra",
+        "meaning": "bad usage (argparse prints the usage and the error), bad input or a missing optional extra "
+                   "(one line `piezo-lab <cmd>: error: ...` on stderr)"},
+    130: {"short": "interrupted", "meaning": "interrupted (Ctrl-C): one line `piezo-lab <cmd>: interrupted` on stderr"},
+}
+#: the commands that exit 1, and when; every other command exits 0 whatever its output reports
+#: (evaluate, compare, tune, diagnose, identify, export, calibrate, train, rl-export)
+EXIT_1 = {
+    "simulate": "the run diverged, or the gains are nominally unstable (`UNSTABLE`), or the outputs sat at a "
+                "limit on more than 1 % of the ticks (`SATURATED`)",
+    "stability": "the gains are not certified robustly stable (nominally unstable, or ‖M‖∞ ≥ 1: `NOT certified`)",
+    "bench": "a speed target is missed (with `--no-fail`: 0)",
+    "run": "the run did not complete (the safety layer stopped it, or refused unstable gains); with `--table`: "
+           "any of its references",
+    "record": "the recording did not complete (the safety layer stopped it)",
+}
+
+
+def exit_code_tables() -> str:
+    """:data:`EXIT_CODES` and :data:`EXIT_1` as the two Markdown tables of README.md (which must
+    hold them verbatim: tests/test_progress.py)."""
+    rows = ["| code | meaning |", "|---|---|"] + [f"| {k} | {v['meaning']} |" for k, v in EXIT_CODES.items()]
+    rows += ["", "| command | exits 1 when |", "|---|---|"] + [f"| `{k}` | {v} |" for k, v in EXIT_1.items()]
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     from .logs import configure
 
@@ -725,6 +759,9 @@ def main(argv=None) -> int:
             raise
         print(f"piezo-lab {a.cmd}: error: {msg}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: one line, no traceback, the shell's code for SIGINT
+        print(f"piezo-lab {a.cmd}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover
