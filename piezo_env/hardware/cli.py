@@ -386,8 +386,11 @@ def cmd_calibrate(a) -> int:
             raise _err(f"recording {stem} ended {res.reason.value}: {res.message}; nothing identified")
     recs = {stem: read_recording(f) for stem, f in files.items()}
     log.info("identifying the stage (alignment, topology, T_em and Γ, Preisach, 2x2 G) ...")
+    from piezo_env.progress import Progress
+
     try:
-        twin, rep = identify_stage(recs, params=params)
+        with Progress(0, "identify", unit="step") as bar:
+            twin, rep = identify_stage(recs, params=params, progress=bar.report)
     except IdentificationError as e:
         raise _err(f"{type(e).__name__}: {e}") from None
     print(format_report(rep))
