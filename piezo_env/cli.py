@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 import time
@@ -11,6 +12,9 @@ from pathlib import Path
 
 import numpy as np
 from .errors import PiezoLabError
+from .logs import get_logger
+
+log = get_logger("piezo_env.cli")
 
 
 class CliError(PiezoLabError):
@@ -130,16 +134,16 @@ def cmd_simulate(a) -> int:
         print(f"  {verdict}")
     if a.out:
         p = write_recording_csv(res, a.out, params=params, overwrite=a.overwrite)
-        print(f"  recording written to {p}")
+        log.info(f"recording written to {p}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps({"reference": ref.name, "gains": gains.as_dict(), "seed": a.seed, **m,
                                             "verdict": verdict or "ok"}, indent=2) + "\n")
-        print(f"  metrics written to {a.json}")
+        log.info(f"metrics written to {a.json}")
     if a.plot:
         from .plots import tracking_plot
 
-        print(f"  plot written to {tracking_plot(res, a.plot, f'{ref.name}, {a.config}')}")
+        log.info(f"plot written to {tracking_plot(res, a.plot, f'{ref.name}, {a.config}')}")
     return 1 if (m["diverged"] or verdict) else 0
 
 
@@ -181,7 +185,7 @@ def _open_loop_axis(a, params, ref):
     print(f"{ref.name}: {ref.n} ticks open loop, actuator {a.drive_axis} driven, the other at 0 V")
     if a.out:
         rec = Recording.from_signals(sig, ref, a.seed, params=params, extra_meta={"driven_axis": a.drive_axis})
-        print(f"  recording written to {write_recording(rec, a.out, overwrite=a.overwrite)}")
+        log.info(f"recording written to {write_recording(rec, a.out, overwrite=a.overwrite)}")
     return 0
 
 
@@ -220,6 +224,7 @@ def cmd_identify(a) -> int:
     from .identify.charge import twin_equivalent_gamma
     from .identify.common import IdentificationError
     from .params import TwinParams
+    from .progress import Progress
 
     check_outputs(a, ("--out", a.out), ("--json", a.json), ("--plots", a.plots, True),
                   inputs=(a.ramp, a.zigzag, a.chirp0, a.chirp1, a.loop, a.validate, a.params))
@@ -237,9 +242,11 @@ def cmd_identify(a) -> int:
     gamma = twin_equivalent_gamma(params) if a.gamma == "twin" else (_gamma(a.gamma) if a.gamma else None)
     if a.ramp and a.zigzag and a.chirp0 and a.chirp1 and not a.thesis_only:
         return _identify_stage_cli(a, params, gamma, rd)
+    ramp, zigzag = rd(a.ramp), rd(a.zigzag)
     try:
-        out, det = identify(rd(a.ramp), rd(a.zigzag), chirps or None, params=params, gamma_n_per_um=gamma,
-                            return_details=True)
+        with Progress(0, "identify", unit="step") as bar:
+            out, det = identify(ramp, zigzag, chirps or None, params=params, gamma_n_per_um=gamma,
+                                return_details=True, progress=bar.report)
     except IdentificationError as e:
         raise CliError(str(e)) from None
     if "t_em" in det:
@@ -260,7 +267,7 @@ def cmd_identify(a) -> int:
     new = TwinParams({**params.as_dict(), **out})
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-        print(f"parameter set written to {new.save(a.out, overwrite=a.overwrite)}")
+        log.info(f"parameter set written to {new.save(a.out, overwrite=a.overwrite)}")
     else:
         print(json.dumps(out, indent=2))
     return 0
@@ -269,7 +276,7 @@ def cmd_identify(a) -> int:
 def _identify_fit_plot(a, paths, chirps, params) -> None:
     """``identify --plots DIR``: the N4SID fit beside the chirp data, DIR/identify_fit.png."""
     if not paths:
-        print("plots: no chirp recording given (--chirp0/--chirp1), so there is no N4SID fit to plot")
+        log.warning("plots: no chirp recording given (--chirp0/--chirp1), so there is no N4SID fit to plot")
         return
     from .plots import identification_fit_plot
 
@@ -278,7 +285,7 @@ def _identify_fit_plot(a, paths, chirps, params) -> None:
     fs = 1.0 / dt if dt > 0 and math.isfinite(dt) else 1.0 / params.ts
     src = ", ".join(str(Path(f).name) for f in (a.chirp0, a.chirp1) if f)
     path = identification_fit_plot(paths, Path(a.plots) / "identify_fit.png", fs, f"piezo-lab identify: N4SID fit on {src}")
-    print(f"plot: {path}")
+    log.info(f"plot: {path}")
 
 
 def _auto_int(text, name, choices=None, what="a non-negative integer"):
@@ -300,6 +307,7 @@ def _identify_stage_cli(a, params, gamma, rd) -> int:
     """``identify`` with all four recordings: :func:`piezo_env.identify.stage.identify_stage`."""
     from .identify.common import IdentificationError
     from .identify.stage import format_report, identify_stage
+    from .progress import Progress
 
     recs = {"ramp": rd(a.ramp), "zigzag": rd(a.zigzag), "chirp0": rd(a.chirp0), "chirp1": rd(a.chirp1)}
     n_par = _auto_int(a.n_parallel, "--n-parallel", what="a positive integer (stacks per actuator)")
@@ -311,8 +319,9 @@ def _identify_stage_cli(a, params, gamma, rd) -> int:
     delay = _auto_int(a.extra_delay, "--extra-delay", what="a number of samples")
     paths: dict = {}
     try:
-        twin, rep = identify_stage(recs, params=params, n_parallel=n_par, gamma_n_per_um=gamma, ve_row=ve_row,
-                                   extra_delay=delay, paths_out=paths)
+        with Progress(0, "identify", unit="step") as bar:
+            twin, rep = identify_stage(recs, params=params, n_parallel=n_par, gamma_n_per_um=gamma, ve_row=ve_row,
+                                       extra_delay=delay, paths_out=paths, progress=bar.report)
     except IdentificationError as e:
         raise CliError(f"{type(e).__name__}: {e}") from None
     print(format_report(rep))
@@ -321,9 +330,9 @@ def _identify_stage_cli(a, params, gamma, rd) -> int:
     if a.report:
         Path(a.report).parent.mkdir(parents=True, exist_ok=True)
         Path(a.report).write_text(json.dumps(_jsonable(rep), indent=2) + "\n")
-        print(f"report written to {a.report}")
+        log.info(f"report written to {a.report}")
     if a.out:
-        print(f"parameter set written to {twin.save(a.out, overwrite=a.overwrite)}")
+        log.info(f"parameter set written to {twin.save(a.out, overwrite=a.overwrite)}")
     else:
         print(json.dumps(_jsonable(rep["overrides"]), indent=2))
     return 0
@@ -365,11 +374,11 @@ def _identify_loop(a) -> int:
               f"{pr['span']:.3g} {a.y_unit} span (one free offset)")
         out["validation"] = {"recording": a.validate, "rms_pct": pr["rms_pct"], "max_pct": pr["max_pct"]}
     if a.plots:
-        print(f"plot: {plot_fit(fit, Path(a.plots) / (Path(a.loop).stem + '_loop.png'), Path(a.loop).name, unit=a.y_unit)}")
+        log.info(f"plot: {plot_fit(fit, Path(a.plots) / (Path(a.loop).stem + '_loop.png'), Path(a.loop).name, unit=a.y_unit)}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable(out), indent=2, allow_nan=False) + "\n")
-        print(f"JSON written to {a.json}")
+        log.info(f"JSON written to {a.json}")
     return 0
 
 
@@ -426,62 +435,72 @@ def cmd_evaluate(a) -> int:
     if a.baseline != "thesis":
         return _evaluate_baselines(a)
     from baselines.reproduce import format_table, reproduce, write_json
+    from baselines.thesis import CONFIGS, REFERENCES
+
+    from .progress import Progress
 
     params = _load_params(a.params)
     t0 = time.perf_counter()
-    n = [0]
+    # one unit per episode: every configuration at every reference, once per seed
+    with Progress(len(CONFIGS) * len(REFERENCES) * len(a.seeds), "evaluate", unit="episode") as bar:
+        def progress(entry):
+            bar.update(len(a.seeds), note=f"{entry['config']} {entry['reference']}: std B "
+                                          f"{entry['error_std_nm']['b']:.1f} nm")
 
-    def progress(entry):
-        n[0] += 1
-        print(f"  [{n[0]:2d}/12] {entry['config']:8s} {entry['reference']:8s} std B {entry['error_std_nm']['b']:8.1f} nm",
-              file=sys.stderr, flush=True)
-
-    report = reproduce(params, seeds=a.seeds, duration_s=a.duration, sync_mode=a.sync_mode, progress=progress)
+        report = reproduce(params, seeds=a.seeds, duration_s=a.duration, sync_mode=a.sync_mode, progress=progress)
     report["settings"]["wall_s"] = time.perf_counter() - t0
     print(format_table(report))
-    print(f"\n{len(report['results'])} runs x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
+    log.info(f"{len(report['results'])} runs x {len(a.seeds)} seeds in {report['settings']['wall_s']:.1f} s wall")
     if a.json:
-        print(f"JSON written to {write_json(report, a.json)}")
+        log.info(f"JSON written to {write_json(report, a.json)}")
     if a.plots:
         from baselines.figures import thesis_figures
 
         for p in thesis_figures(params, a.plots, seed=a.seeds[0], duration_s=a.duration, sync_mode=a.sync_mode):
-            print(f"plot: {p}")
+            log.info(f"plot: {p}")
     return 0
 
 
 def _evaluate_baselines(a) -> int:
     from baselines.evaluate import (comparison_plot, evaluate_all, evaluate_baseline, format_baseline,
                                     format_comparison, tracking_plots)
+    from baselines.methods import BASELINES
     from baselines.reproduce import write_json
+    from baselines.thesis import REFERENCES
+
+    from .progress import Progress
 
     params = _load_params(a.params)
     t0 = time.perf_counter()
+    methods = list(BASELINES) if a.baseline == "all" else [a.baseline]
+    # one unit per episode: every method at every reference, once per seed
+    with Progress(len(methods) * len(REFERENCES) * len(a.seeds), "evaluate", unit="episode") as bar:
+        def progress(entry):
+            bar.update(len(a.seeds), note=f"{entry['baseline']} {entry['reference']}: std B "
+                                          f"{entry['error_std_nm']['b']:.1f} nm")
 
-    def progress(entry):
-        print(f"  {entry['baseline']:22s} {entry['reference']:8s} std B {entry['error_std_nm']['b']:8.1f} nm",
-              file=sys.stderr, flush=True)
-
+        if a.baseline == "all":
+            report = evaluate_all(params, a.seeds, a.duration, names=methods, progress=progress)
+        else:
+            report = evaluate_baseline(a.baseline, params, a.seeds, a.duration, progress=progress)
     if a.baseline == "all":
-        report = evaluate_all(params, a.seeds, a.duration, progress=progress)
         for rep in report["methods"].values():
             print(format_baseline(rep) + "\n")
         print(format_comparison(report))
         names = list(report["methods"])
     else:
-        report = evaluate_baseline(a.baseline, params, a.seeds, a.duration, progress=progress)
         print(format_baseline(report))
         names = ["thesis", a.baseline]
     wall = time.perf_counter() - t0
-    print(f"\n{len(a.seeds)} seed(s), {a.duration:g} s per sine, {wall:.1f} s wall")
+    log.info(f"{len(a.seeds)} seed(s), {a.duration:g} s per sine, {wall:.1f} s wall")
     if a.json:
         report["wall_s"] = wall
-        print(f"JSON written to {write_json(report, a.json)}")
+        log.info(f"JSON written to {write_json(report, a.json)}")
     if a.plots:
         if a.baseline == "all":
-            print(f"plot: {comparison_plot(report, Path(a.plots) / 'baselines_std.png')}")
+            log.info(f"plot: {comparison_plot(report, Path(a.plots) / 'baselines_std.png')}")
         for p in tracking_plots(names, params, a.plots):
-            print(f"plot: {p}")
+            log.info(f"plot: {p}")
     return 0
 
 
@@ -544,11 +563,11 @@ def cmd_stability(a) -> int:
         src = Path(a.gains).name if a.gains else f"Table 7-1 (30 Hz row), sync {r['sync_mode']}"
         out["plots"] = [str(p) for p in stability_plots(loop, r, a.plots, f"piezo-lab stability: {src}")]
         for p in out["plots"]:
-            print(f"plot: {p}")
+            log.info(f"plot: {p}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(_jsonable(out), indent=2) + "\n")
-        print(f"JSON written to {a.json}")
+        log.info(f"JSON written to {a.json}")
     return 0 if r["robust"] else 1  # 1: nominally unstable, or stable but not certified robust
 
 
@@ -563,8 +582,11 @@ def cmd_bench(a) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
-    ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).")
+    ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).",
+                                 epilog="exit codes: " + "; ".join(f"{k} {v['short']}" for k, v in EXIT_CODES.items())
+                                        + " (README.md, Exit codes)")
     ap.add_argument("--version", action="version", version=f"piezo-lab {__version__}")
+    _add_verbosity(ap, global_options=True)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     s = sub.add_parser("simulate", help="run one closed-loop (or open-loop) episode of the twin",
@@ -587,7 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="reproduce the thesis's chapter 7 on the twin",
                        description="Run the thesis configurations (none, lin, lin_sync) at the stair and 30/60/100 Hz with Table 7-1 gains and compare with Tables 7-2…7-13 (edge path B; errors in nm).")
-    e.add_argument("--baseline", default="thesis", help="controller to evaluate: thesis (the full chapter-7 reproduction, default), plain_pi, simple_linearization (Wu et al.), inverse_preisach (inverse-Preisach feed-forward), master_slave, charge_feedback (Chen et al.), or all (every baseline side by side with the thesis's comparison figures 7-23/24, 7-29/30, 7-35/36); docs/BASELINES.md")
+    e.add_argument("--baseline", default="thesis", help="controller to evaluate: thesis (the full chapter-7 reproduction, default), plain_pi, simple_linearization (Wu et al.), inverse_preisach (inverse-Preisach feed-forward), master_slave, charge_feedback (Chen et al.), inverse_prandtl / inverse_prandtl_pi (Qin et al.'s inverse Prandtl-Ishlinskii, without / with the outer PI), master_command (no sync unit), koren_ccc (Koren's cross-coupled controller), robust_ccc (the integrator sync C = k/s), or all (every baseline side by side with the thesis's comparison figures 7-23/24, 7-29/30, 7-35/36); docs/BASELINES.md")
     e.add_argument("--params", help="twin parameter file (.toml or .json)")
     e.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="noise seeds, comma separated; metrics are averaged (default 0,1,2)")
     e.add_argument("--duration", type=_duration, default=1.0, help="length of each sine run [s] (the first 0.1 s are not scored; default 1.0)")
@@ -653,7 +675,30 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=cmd_bench)
     for modname in EXTENSIONS:
         _register_extension(modname, sub)
+    for p in {id(p): p for p in sub.choices.values()}.values():
+        _add_verbosity(p, global_options=False)
     return ap
+
+
+#: what -v and -q set: the level of the ``piezo_env`` loggers (piezo_env/logs.py)
+VERBOSITY = ((("-v", "--verbose"), logging.DEBUG, "debug lines too (what each step did, with the time)"),
+             (("-q", "--quiet"), logging.WARNING, "warnings and errors only: no progress, no status lines "
+                                                  "(results still go to stdout)"))
+
+
+def _add_verbosity(p, global_options: bool) -> None:
+    """-v/-q before the subcommand (``piezo-lab -q evaluate``) and after it (``piezo-lab evaluate -q``).
+    A subcommand's parser gets them with default SUPPRESS, so that it does not reset what was given
+    before it; a subcommand with an option of the same name keeps its own (``train --quiet``)."""
+    for flags, level, text in VERBOSITY:
+        kw = dict(dest="log_level", action="store_const", const=level, help=text)
+        try:
+            if global_options:
+                p.add_argument(*flags, default=None, **kw)
+            else:
+                p.add_argument(*flags, default=argparse.SUPPRESS, **kw)
+        except argparse.ArgumentError:   # the subcommand has its own -q or --quiet
+            pass
 
 
 #: subcommands that live beside their code; each module has ``register(sub)`` that adds its
@@ -699,10 +744,44 @@ def error_line(err: BaseException) -> str:
 #: known I/O errors of a hostile or broken input); anything else is a bug and keeps its traceback
 CLEAN_ERRORS = (PiezoLabError, OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError, MemoryError)
 
+#: the exit codes of every command (README.md's "Exit codes" tables are checked against these two
+#: dicts by tests/test_progress.py)
+EXIT_CODES = {
+    0: {"short": "success", "meaning": "success"},
+    1: {"short": "ran, but the result failed its check",
+        "meaning": "the command ran, but its result failed its check (the commands below)"},
+    2: {"short": "bad usage or input, or a missing extra",
+        "meaning": "bad usage (argparse prints the usage and the error), bad input or a missing optional extra "
+                   "(one line `piezo-lab <cmd>: error: ...` on stderr)"},
+    130: {"short": "interrupted", "meaning": "interrupted (Ctrl-C): one line `piezo-lab <cmd>: interrupted` on stderr"},
+}
+#: the commands that exit 1, and when; every other command exits 0 whatever its output reports
+#: (evaluate, compare, tune, diagnose, identify, export, calibrate, train, rl-export)
+EXIT_1 = {
+    "simulate": "the run diverged, or the gains are nominally unstable (`UNSTABLE`), or the outputs sat at a "
+                "limit on more than 1 % of the ticks (`SATURATED`)",
+    "stability": "the gains are not certified robustly stable (nominally unstable, or ‖M‖∞ ≥ 1: `NOT certified`)",
+    "bench": "a speed target is missed (with `--no-fail`: 0)",
+    "run": "the run did not complete (the safety layer stopped it, or refused unstable gains); with `--table`: "
+           "any of its references",
+    "record": "the recording did not complete (the safety layer stopped it)",
+}
+
+
+def exit_code_tables() -> str:
+    """:data:`EXIT_CODES` and :data:`EXIT_1` as the two Markdown tables of README.md (which must
+    hold them verbatim: tests/test_progress.py)."""
+    rows = ["| code | meaning |", "|---|---|"] + [f"| {k} | {v['meaning']} |" for k, v in EXIT_CODES.items()]
+    rows += ["", "| command | exits 1 when |", "|---|---|"] + [f"| `{k}` | {v} |" for k, v in EXIT_1.items()]
+    return "\n".join(rows)
+
 
 def main(argv=None) -> int:
+    from .logs import configure
+
     ap = build_parser()
     a = ap.parse_args(argv)
+    configure(a.log_level if a.log_level is not None else logging.INFO)
     try:
         return a.func(a)
     except CLEAN_ERRORS as err:  # every error the lab raises on purpose (errors.py), and I/O errors
@@ -716,6 +795,9 @@ def main(argv=None) -> int:
             raise
         print(f"piezo-lab {a.cmd}: error: {msg}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: one line, no traceback, the shell's code for SIGINT
+        print(f"piezo-lab {a.cmd}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -131,3 +131,14 @@ def test_comparison_table_names_the_thesis_figures(report):
     single = evaluate_baseline("plain_pi", seeds=(0,), duration_s=0.5)
     assert single["results"][1]["error_std_nm"] == next(
         e for e in report["methods"]["plain_pi"]["results"] if e["reference"] == "sine30")["error_std_nm"]
+
+
+def test_evaluate_help_names_every_baseline():
+    """`piezo-lab evaluate --help` lists every name `--baseline` accepts (the registry, not a copy)."""
+    from baselines.methods import BASELINES
+    from piezo_env.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "cmd").choices["evaluate"]
+    text = next(a for a in sub._actions if a.dest == "baseline").help
+    missing = [n for n in BASELINES if n not in text]
+    assert not missing, f"evaluate --baseline help does not name {missing}"

@@ -277,9 +277,10 @@ def test_identify_plots_the_n4sid_fit_without_loop(tmp_path, capsys):
     capsys.readouterr()
     assert main(["identify", "--chirp0", str(tmp_path / "c0.csv"), "--chirp1", str(tmp_path / "c1.csv"),
                  "--plots", str(tmp_path / "plots")]) == 0
-    out = capsys.readouterr().out
+    cap = capsys.readouterr()
+    out = cap.out
     png = tmp_path / "plots" / "identify_fit.png"
-    assert f"plot: {png}" in out and png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 50_000
+    assert f"plot: {png}" in cap.err and png.read_bytes()[:4] == b"\x89PNG" and png.stat().st_size > 50_000
     printed = {m[0].lower(): float(m[1]) for m in re.findall(r"^(G\d\d) \(N4SID order 3\): fit (-?[\d.]+) %", out, re.M)}
     assert set(printed) == {"g00", "g01", "g10", "g11"}
     recs = {ax: read_recording(tmp_path / f"c{ax}.csv") for ax in (0, 1)}
