@@ -93,6 +93,39 @@ def test_sustained_oscillation_trips_and_decaying_ringing_does_not():
     assert OscillationDetector().run(rs, 1.03 * rs + noise, 0.97 * rs) is None
 
 
+def test_ringing_after_a_stair_edge_must_persist_one_more_window():
+    """Right after an edge the previous window holds the quiet before it, so any ringing in the first
+    window is "not decaying". A foreign stage's retuned stair rang 419.8 nm RMS in that window against
+    a 418.5 nm threshold and was stopped, though the ringing died out (3.2 nm error std unguarded;
+    docs/HARDWARE.md). Near an edge the condition must hold one window later as well."""
+    t = np.arange(3000) / FS
+    j = np.arange(t.size) - 1000
+    step = np.where(j >= 0, 0.4, 0.0)
+    # 1 µm at 820 Hz decaying with τ = 10 ms: first-window RMS ≈ 0.5 µm > 50 nm + 1.5·0.4·e^(−1/2) µm
+    ring = np.where(j >= 0, 1.0 * np.exp(-np.maximum(j, 0) / 50.0) * np.sin(2 * np.pi * 820 * t), 0.0)
+    det = OscillationDetector()
+    tripped_first_window = False
+    for k in range(t.size):
+        assert det.update(step[k], step[k] + ring[k], step[k]) == 0, f"tick {k}: {det.rms_um} > {det.threshold_um}"
+        if 1000 + 40 <= k < 1000 + 80:
+            e, ep = det.rms_um[0], det.previous_rms_um[0]
+            tripped_first_window |= e > det.threshold_um and e >= 0.9 * ep
+    assert tripped_first_window  # the one-window rule alone would have stopped this run
+    # the same edge followed by a ringing that does not decay (212 nm RMS) is stopped one window (40 ticks)
+    # after the condition first holds, once the allowance has decayed below the ringing
+    ring2 = np.where(j >= 0, 0.3 * np.sin(2 * np.pi * 900 * t), 0.0)
+    det, first, k = OscillationDetector(), None, None
+    for i in range(t.size):
+        trip = det.update(step[i], step[i] + ring2[i], step[i])
+        e, ep = det.rms_um[0], det.previous_rms_um[0]
+        if first is None and e > det.threshold_um and e >= 0.9 * ep:
+            first = i
+        if trip:
+            k = i
+            break
+    assert first is not None and k is not None and first + 38 <= k <= first + 42, (first, k)
+
+
 def test_bad_detector_settings_are_named():
     with pytest.raises(ValueError, match="osc_window"):
         SafetyConfig(osc_window=1)

@@ -14,9 +14,15 @@ follows a step of the reference. Per tick k and laser path i (A: y0, B: y1), wit
 3. the reference allowance ``A(k) = max(|Δ²r_k|, λ·A(k−1))``, λ = exp(−1/memory): the
    reference's curvature (a step of h gives h, a 200 Hz sine of 1.2 µm 0.076 µm), held with
    a decay of ``memory`` ticks so that the ringing after a step is allowed to die out;
-4. trip when, for either path, ``E_i(k) > floor + allowance·A(k)`` and
+4. the condition ``C_i(k)``: ``E_i(k) > floor + allowance·A(k)`` and
    ``E_i(k) ≥ sustain·E_i(k − window)`` (the energy is not decaying), after the first
-   ``window`` ticks.
+   ``window`` ticks;
+5. trip when ``C_i(k)`` holds, and, while the allowance part of the threshold is above the floor
+   (``allowance·A(k) > floor``: within a few windows of a stair edge), when ``C_i(k − window)``
+   held as well. Right after an edge the previous window still holds the quiet before it, so
+   "not decaying" is true of any ringing in the first window; the ringing must then also be
+   above the threshold and not decaying one window later. Away from edges (sines, a constant
+   reference) one window is enough, so a limit cycle is stopped as early as before.
 
 Plain floats and two arrays: :func:`osc_update` is compiled (``cache=True``) and can run
 inside the real-time loop (``piezo_env.hardware.safety.Guard``) or a whole-episode kernel.
@@ -49,7 +55,8 @@ def highpass_biquad(f_hz: float, fs_hz: float) -> tuple[float, float, float, flo
 
 def osc_init(highpass_hz: float, window: int, floor_um: float, allowance: float, memory_ticks: float,
              sustain: float, fs_hz: float):
-    """(state float64[NOSC], ring float64[2, 2·window]) of a detector at rest."""
+    """(state float64[NOSC], ring float64[4, 2·window]) of a detector at rest (ring rows 0-1: the
+    squared high-passed errors of paths A, B; rows 2-3: their conditions C_i, 0 or 1)."""
     st = np.zeros(NOSC)
     st[S_B0], st[S_B1], st[S_B2], st[S_A1], st[S_A2] = highpass_biquad(highpass_hz, fs_hz)
     st[S_W] = int(window)
@@ -57,7 +64,7 @@ def osc_init(highpass_hz: float, window: int, floor_um: float, allowance: float,
     st[S_ALLOW] = allowance
     st[S_LAM] = math.exp(-1.0 / memory_ticks)
     st[S_SUSTAIN] = sustain
-    return st, np.zeros((2, 2 * int(window)))
+    return st, np.zeros((4, 2 * int(window)))
 
 
 @nb.njit(cache=True, inline="always")
@@ -85,6 +92,7 @@ def osc_update(st, ring, r, y0, y1):
     st[S_AREF] = a
     thr = st[S_FLOOR] + st[S_ALLOW] * a
     st[S_THR] = thr
+    confirm = st[S_ALLOW] * a > st[S_FLOOR]   # near an edge: C must hold one window earlier too
     j = k % (2 * w)          # ring slot of tick k (it held tick k − 2w)
     jw = (k + w) % (2 * w)   # slot of tick k − w
     trip = 0
@@ -110,7 +118,10 @@ def osc_update(st, ring, r, y0, y1):
         e_prev = math.sqrt(max(st[inow + 1], 0.0) / w)
         st[S_EA + p] = e_now
         st[S_EPA + p] = e_prev
-        if trip == 0 and k >= w and e_now > thr and e_now >= st[S_SUSTAIN] * e_prev:
+        cond = k >= w and e_now > thr and e_now >= st[S_SUSTAIN] * e_prev
+        held = ring[2 + p, jw] > 0.5             # C at tick k − w
+        ring[2 + p, j] = 1.0 if cond else 0.0
+        if trip == 0 and cond and (held or not confirm):
             trip = p + 1
     st[S_K] = k + 1
     return trip

@@ -25,7 +25,8 @@ oscillation                  closed loop: RMS of the 400 Hz high-passed error r 
                              (either path) over ``osc_window`` ticks above
                              ``osc_floor_um`` + ``osc_allowance``·(held reference
                              curvature) and not decaying (≥ ``osc_sustain``× the
-                             window before): :mod:`piezo_env.control.oscillation`
+                             window before), near a stair edge for two windows:
+                             :mod:`piezo_env.control.oscillation`
 gains                        nominal closed-loop poles inside the unit circle         the gains never reach the
                              (:func:`piezo_env.stability.small_gain`), before use    actuator; trip ``unstable_gains``
 ============================ ======================================================= ===========
