@@ -249,3 +249,19 @@ def test_eval_keeps_the_best_model_and_watching_does_not_change_the_training(tmp
     from stable_baselines3 import PPO as SB3PPO
 
     assert SB3PPO.load(tmp_path / "best_model.zip", device="cpu").num_timesteps == best["timesteps"]
+
+
+def test_train_status_goes_through_the_loggers(tmp_path, capsys):
+    """`train`'s status lines (training…, trained in…, table written…) are log lines on stderr, like every
+    other command's; `piezo-lab -q train` keeps stderr empty, and the results table stays on stdout."""
+    from piezo_env.cli import main
+
+    args = ["train", "--algo", "ppo", "--timesteps", "64", "--seed", "1", "--breakpoints", "30",
+            "--n-envs", "1", "--progress-every", "32"]
+    assert main(args + ["--out", str(tmp_path / "a.json"), "--no-eval"]) == 0
+    cap = capsys.readouterr()
+    assert "training PPO on" in cap.err and "trained in" in cap.err and "written to" in cap.err
+    assert "steps  mean episode reward" in cap.err and cap.out == ""
+    assert main(["-q"] + args + ["--out", str(tmp_path / "b.json"), "--no-eval"]) == 0
+    cap = capsys.readouterr()
+    assert cap.err == "" and cap.out == ""

@@ -12,9 +12,12 @@ import sys
 import time
 
 from piezo_env.control.gains import GAIN_BOUNDS
+from piezo_env.logs import get_logger
 from piezo_env.cli import _positive as _pos_float, _seed  # the argparse types the other commands use
 
 from .cli import _breakpoints as _freqs, _pos_int
+
+log = get_logger(__name__)
 
 #: reward weights of the env (piezo_env.envs.core.EnvConfig; docs/ENV.md)
 REWARD_WEIGHTS = ("max", "a", "b", "sync", "effort")
@@ -107,17 +110,17 @@ def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None,
                           validation_reward(thesis_gains_at, env_id, env_kwargs))
             table.provenance["validation_reward"] = round(validation[0], 5)
         except RLError as e:
-            print(f"validation skipped: {e}")
+            log.warning(f"validation skipped: {e}")
     path = table.save(a.out)
-    print(f"gain table ({len(table)} rows) written to {path} (export {export_s:.1f} s); "
+    log.info(f"gain table ({len(table)} rows) written to {path} (export {export_s:.1f} s); "
           f"margins {', '.join(f'{m:.3f}' for m in table.margins)}")
     if table.provenance.get("projected"):
-        print(f"  projected onto margin >= {a.min_margin:g} ({table.provenance['projection']}): "
+        log.info(f"projected onto margin >= {a.min_margin:g} ({table.provenance['projection']}): "
               f"{table.provenance['projected']}")
     if table.provenance.get("dropped_unstable_hz"):
-        print(f"  left out (nominally unstable): {table.provenance['dropped_unstable_hz']} Hz")
+        log.info(f"left out (nominally unstable): {table.provenance['dropped_unstable_hz']} Hz")
     if model is not None and a.weights:
-        print(f"policy state_dict written to {save_weights(model, a.weights)} (plain tensors; "
+        log.info(f"policy state_dict written to {save_weights(model, a.weights)} (plain tensors; "
               "an SB3 model zip would be pickle: load only your own)")
     if not a.no_eval:
         from baselines.policy import thesis_gains_at
@@ -139,7 +142,7 @@ def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None,
             p.parent.mkdir(parents=True, exist_ok=True)
             p.write_text(json.dumps({"rl": rl, "thesis": th, "train": {"wall_s": wall_s, "history": history,
                                                                        "provenance": prov}}, indent=2) + "\n")
-            print(f"evaluation written to {p}")
+            log.info(f"evaluation written to {p}")
 
 
 def _checkpoint_dir(a):
@@ -231,15 +234,14 @@ def cmd_train(a) -> int:
 
     def progress(d):
         e, m = d["median_error_std_nm"], d.get("mean_fast_margin")
-        print(f"  {d['timesteps']:>8d} steps  mean episode reward {d['mean_episode_reward']:8.3f}  "
+        log.info(f"{d['timesteps']:>8d} steps  mean episode reward {d['mean_episode_reward']:8.3f}  "
               f"median error std A/B {e['a']:7.2f}/{e['b']:7.2f} nm" + (f"  fast margin {m:.3f}" if m is not None else "")
-              + f"  {d['wall_s']:7.1f} s", file=sys.stderr, flush=True)
+              + f"  {d['wall_s']:7.1f} s")
 
     def notify(line):
-        print(f"  {line}", file=sys.stderr, flush=True)
+        log.info(f"{line}")
 
-    print(f"training {a.algo.upper()} on {env_id}: {a.timesteps} steps, seed {a.seed}, {a.n_envs} env(s)",
-          file=sys.stderr, flush=True)
+    log.info(f"training {a.algo.upper()} on {env_id}: {a.timesteps} steps, seed {a.seed}, {a.n_envs} env(s)")
     algo_kwargs = {}
     for opt, key in (("learning_rate", "learning_rate"), ("batch_size", "batch_size"),
                      ("gradient_steps", "gradient_steps"), ("learning_starts", "learning_starts"), ("gamma", "gamma"),
@@ -263,18 +265,17 @@ def cmd_train(a) -> int:
                     overwrite=a.overwrite, notify=notify, extra={"command": command})
     except RLError as e:
         raise CliError(str(e)) from None
-    print(f"trained in {res.wall_s:.1f} s ({res.steps_per_s:.0f} steps/s, {res.vec} vec env)"
+    log.info(f"trained in {res.wall_s:.1f} s ({res.steps_per_s:.0f} steps/s, {res.vec} vec env)"
           + (f"; {res.trained_timesteps} steps in all, {res.train_wall_s:.1f} s of training since step 0"
-             if res.resumed_from else ""), file=sys.stderr)
+             if res.resumed_from else ""))
     if res.tensorboard_run:
-        print(f"TensorBoard run {res.tensorboard_run} (watch: tensorboard --logdir {a.tensorboard})", file=sys.stderr)
+        log.info(f"TensorBoard run {res.tensorboard_run} (watch: tensorboard --logdir {a.tensorboard})")
     if res.checkpoints:
-        print(f"checkpoints in {Path(res.checkpoints[-1][1]).parent} (newest: {res.checkpoints[-1][0]} steps)",
-              file=sys.stderr)
+        log.info(f"checkpoints in {Path(res.checkpoints[-1][1]).parent} (newest: {res.checkpoints[-1][0]} steps)")
     if res.best is not None:
-        print(f"best held-out mean reward {res.best['mean_reward']:.4f} at {res.best['timesteps']} steps: "
+        log.info(f"best held-out mean reward {res.best['mean_reward']:.4f} at {res.best['timesteps']} steps: "
               f"best_model.zip in {ckpt_dir or Path(res.resumed_from[-1]['checkpoint']).parent} "
-              "(the table is the final policy's)", file=sys.stderr)
+              "(the table is the final policy's)")
     prov = {"tuner": f"rl-{a.algo}", "seed": a.seed, "study": None, "timesteps": a.timesteps, "env": env_id,
             "n_envs": a.n_envs, "vec": res.vec, "wall_s": round(res.train_wall_s, 2), "reward_scale": a.reward_scale,
             "algo_kwargs": res.algo_kwargs, "env_kwargs": env_kwargs,
@@ -325,7 +326,7 @@ def cmd_rl_export(a) -> int:
         prov.pop(k, None)
     prov["exported_from"] = {"weights": str(a.weights), "like": str(a.like),
                              "command": "piezo-lab " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["rl-export"] else None}
-    print(f"policy of {a.weights} ({prov.get('tuner')}, {prov.get('timesteps')} steps) loaded", file=sys.stderr)
+    log.info(f"policy of {a.weights} ({prov.get('tuner')}, {prov.get('timesteps')} steps) loaded")
     _export_and_report(a, predict, env_id, env_kwargs, prov, params)
     return 0
 
