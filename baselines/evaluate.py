@@ -59,12 +59,31 @@ def evaluate_baseline(name: str, params: TwinParams | None = None, seeds=(0, 1, 
         results.append(entry)
         if progress:
             progress(entry)
-    return {"baseline": name, "title": b.title, "source": b.source, "notes": list(b.notes),
+    extra = _extra_results(b, sim, params, seeds, duration_s) if b.extra_references else []
+    return {"baseline": name, "title": b.title, "source": b.source, "notes": list(b.notes), "extra_results": extra,
             "charge_feedback": list(sim.charge_feedback) if sim.charge_feedback else None,
             "details": b.details(sim) if b.details else {},
             "results": results,
             "settings": {"seeds": list(seeds), "duration_s": duration_s, "params_digest": sim.params.digest(),
                          "compared_path": "b"}}
+
+
+def _extra_results(b, sim, params, seeds, duration_s) -> list:
+    """The method's own comparison signals (``Baseline.extra_references``), with the thesis's final
+    configuration on the same signals (its Table 7-1 row nearest in log frequency)."""
+    from .policy import thesis_gains_at
+
+    th_sim = Simulator(params)
+    out = []
+    for ref in b.extra_references(duration_s):
+        g = b.gains(ref.name)
+        runs = b.run(sim, [ref] * len(seeds), [g] * len(seeds), list(seeds))
+        gt = thesis_gains_at(ref.freq_hz)
+        th = th_sim.run_batch([ref] * len(seeds), [gt] * len(seeds), list(seeds))
+        entry = {"baseline": b.name, "reference": ref.name, **seed_average([r.metrics for r in runs]),
+                 "gains": g.as_dict(), "thesis": seed_average([r.metrics for r in th])}
+        out.append(entry)  # not reported to ``progress``: its bar counts the thesis's four references
+    return out
 
 
 def evaluate_all(params: TwinParams | None = None, seeds=(0, 1, 2), duration_s: float = 1.0, names=None,
@@ -98,6 +117,16 @@ def format_baseline(report: dict) -> str:
         lines.append(f"{r['reference']:9s} {_f(r['error_std_nm']['a'])} {_f(r['error_std_nm']['b'])} "
                      f"{_f(r.get('published_std_nm'))} {_f(r['sync_std_nm'])} {_rng(r['error_range_nm']['b']):>18s} "
                      f"{_rng(r.get('published_range_nm')):>16s}  {' '.join(flags)}")
+    if report.get("extra_results"):
+        lines.append(f"its own comparison signals, beside the thesis's controller on them (path A = centre, B = edge):")
+        lines.append(f"{'reference':13s} {'std A':>7s} {'std B':>7s} {'thesis A':>8s} {'thesis B':>8s} {'range B [nm]':>18s} "
+                     f"{'thesis range B':>18s}")
+        for r in report["extra_results"]:
+            t = r["thesis"]
+            lines.append(f"{r['reference']:13s} {_f(r['error_std_nm']['a'])} {_f(r['error_std_nm']['b'])} "
+                         f"{_f(t['error_std_nm']['a'], 1, 8)} {_f(t['error_std_nm']['b'], 1, 8)} "
+                         f"{_rng(r['error_range_nm']['b']):>18s} {_rng(t['error_range_nm']['b']):>18s}"
+                         + ("  DIVERGED" if r["diverged"] or t["diverged"] else ""))
     for n in report["notes"]:
         lines.append(f"note: {n}")
     for k, v in report.get("details", {}).items():

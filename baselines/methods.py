@@ -31,6 +31,9 @@ name                      what runs on the twin
                           (y1 − y0)/√2 distributed to both axes (:mod:`baselines.ccc`)
 ``robust_ccc``            the thesis's structure with the sync unit C = k/s (ch. 7.5.2,
                           Fig. 7-17: the simplest C of Yen et al.'s conditions), k = 100 s⁻¹
+``yi_dob``                Yi et al.: a disturbance observer estimates the hysteresis as an input
+                          disturbance through the inverse of the nominal plant ψ(1)·G and
+                          subtracts it; the outer PI, no linearization, no sync (:mod:`baselines.dob`)
 ========================  ==================================================================
 
 The gains of the compared papers are not published for this stage; each baseline uses the
@@ -89,6 +92,8 @@ class Baseline:
         kernel (``Simulator.run_batch``).
     :param details: ``simulator -> {name: value}`` printed with the results (an identified
         model's fit), or ``None``.
+    :param extra_references: ``duration_s -> [Reference]``: the method's own comparison signals,
+        run beside the thesis's four with the thesis's controller on them too (Yi's 0.5 µm sines).
     """
 
     name: str
@@ -101,6 +106,7 @@ class Baseline:
     notes: tuple[str, ...] = field(default_factory=tuple)
     runner: Callable | None = None
     details: Callable | None = None
+    extra_references: Callable | None = None
 
     def run(self, sim, references, gains, seeds, record: bool = False, u_ff=None):
         """Run stages of this method (its runner, or the kernel)."""
@@ -197,6 +203,30 @@ def _robust_details(sim) -> dict:
                                           f"{u['integrator']['phase_deg']:.2f}°"}
 
 
+def _yi_dob(ref: str):
+    from .dob import DobGains
+
+    return DobGains(OUTER_PI[0], OUTER_PI[1], BETA_F)
+
+
+def _dob_run(sim, references, gains, seeds, record=False, u_ff=None):
+    from .dob import run_batch
+
+    return run_batch(sim, references, gains, seeds, record=record, u_ff=u_ff)
+
+
+def _yi_references(duration_s: float):
+    from .dob import yi_references
+
+    return yi_references(duration_s)
+
+
+def _dob_details(sim) -> dict:
+    from .dob import details
+
+    return details(sim)
+
+
 BASELINES: dict[str, Baseline] = {b.name: b for b in (
     Baseline("thesis", "linearization + sync (thesis, final)", "Tables 7-10…7-13",
              lambda ref: thesis_gains(ref, "lin_sync"), published="thesis"),
@@ -232,6 +262,12 @@ BASELINES: dict[str, Baseline] = {b.name: b for b in (
              _robust_ccc, details=_robust_details,
              notes=(f"The thesis's structure with the sync unit an integrator k/s, k = {ROBUST_CCC_K_PER_S:g} s⁻¹ "
                     "(Di = 0.02 per tick, Dp = 0).",)),
+    Baseline("yi_dob", "DOB hysteresis observer (Yi et al.)", "ch. 1.2, 7.6.1, Figs. 7-18…7-20", _yi_dob,
+             runner=_dob_run, details=_dob_details, extra_references=_yi_references,
+             notes=("d̂ = Q·(P0⁻¹·y0 − z⁻¹c), P_n = z⁻¹P0 = ψ(1)·(G00 + G10), Q 2nd order at 300 Hz; c = u_ctrl − d̂ "
+                    "to both axes; the thesis's outer PI, no linearization, no sync.",
+                    "Figs. 7-18/7-19 print no numbers: the thesis says the DOB is 'much higher' at 1 Hz and "
+                    "'close' at 10 and 100 Hz.")),
 )}
 
 
