@@ -51,6 +51,22 @@ ROBUST_STABILITY = {
 
 _GAIN_NAMES = {"kp", "ki", "beta_f", "k_a0", "k_a1", "beta_f1", "w_p", "w_i"}
 
+# Yi et al.'s DOB (baselines/dob.py): the outer PI's box, and the observer's Q and nominal gain
+PARAMETER_SPACES["yi_dob"] = {
+    **_OUTER,
+    "q_hz": (30.0, 1000.0, True, "Hz", "corner of each first-order stage of the DOB's Q (eq. D3; default 300, the "
+                                       "identification band of G, eq. 5.19)"),
+    "q_order": (1, 4, False, "1", "stages n of Q (eq. D3; default 2)"),
+    "nominal_scale": (0.5, 2.0, True, "1", "nominal gain ρ·P_n relative to ψ(1)·G (eq. D2; default 1)"),
+}
+INTEGER = INTEGER | {"q_order"}
+ROBUST_STABILITY["yi_dob"] = (
+    "not applicable as it stands: the DOB is an inner loop (Q·P0⁻¹ on y0, z⁻¹Q on c) that the model of "
+    "piezo_env.stability does not have, and it treats the hysteresis as a disturbance, not as the bounded "
+    "uncertainty of ch. 6.4; its own condition is the small gain ‖z⁻¹Q·Δ_m‖∞ < 1 on the linear model error "
+    "Δ_m = P/P_n − 1 (baselines.dob.model_error_margin)")
+_GAIN_NAMES |= {"q_hz", "q_order", "nominal_scale"}
+
 
 def _check(method: str, params: dict) -> dict:
     try:
