@@ -19,7 +19,8 @@ reversible loss slope; no amplifier lag)::
 
     P_n(z) = ψ_0(1)·G00(z) + ψ_1(1)·G10(z),   P0 = z·P_n biproper, minimum phase           (D2)
 
-(``nominal="static"``: P0 = P_n(1), the DC gain alone). The one-sample loop delay z⁻¹ of G (docs/MODEL.md)
+(``nominal="static"``: P0 = P_n(1), the DC gain alone; ``"dynamic"``: ψ_i(z) with the amplifier lag
+and relaxation instead of ψ_i(1); measured in docs/BASELINES.md). The one-sample loop delay z⁻¹ of G (docs/MODEL.md)
 is not inverted; the observer estimates the delayed disturbance, the standard form for a plant
 with delay::
 
@@ -91,7 +92,8 @@ class DobGains:
     :param kp, ki, beta_f: the outer PI C(z) and F(z) (D4); default the thesis's (0.9, 0.215, 0.8).
     :param q_hz: corner f_Q of each first-order stage of Q (D3) [Hz]; default 300.
     :param q_order: n, stages of Q (1…4); default 2.
-    :param nominal: ``"full"`` (D2, ψ(1)·G) or ``"static"`` (its DC gain).
+    :param nominal: ``"full"`` (D2, ψ(1)·G), ``"dynamic"`` (ψ_i(z)·G with the amplifier lag and
+        relaxation of ``piezo_env.stability``) or ``"static"`` (the DC gain of D2).
     :param nominal_scale: ρ, P_n → ρ·P_n (the nominal gain relative to D2; default 1).
     :param observer: the DOB on (off: the outer PI alone, ``plain_pi`` without linearization).
     """
