@@ -31,6 +31,8 @@ name                      what runs on the twin
                           (y1 − y0)/√2 distributed to both axes (:mod:`baselines.ccc`)
 ``robust_ccc``            the thesis's structure with the sync unit C = k/s (ch. 7.5.2,
                           Fig. 7-17: the simplest C of Yen et al.'s conditions), k = 100 s⁻¹
+``shih_fuzzy``            the thesis's structure with the sync PI replaced by a self-tuning
+                          fuzzy PI (Shih, ch. 7.5.1; Mudi & Pal's form, :mod:`baselines.fuzzy`)
 ========================  ==================================================================
 
 The gains of the compared papers are not published for this stage; each baseline uses the
@@ -232,6 +234,11 @@ BASELINES: dict[str, Baseline] = {b.name: b for b in (
              _robust_ccc, details=_robust_details,
              notes=(f"The thesis's structure with the sync unit an integrator k/s, k = {ROBUST_CCC_K_PER_S:g} s⁻¹ "
                     "(Di = 0.02 per tick, Dp = 0).",)),
+    Baseline("shih_fuzzy", "adaptive fuzzy sync (Shih; Mudi & Pal's self-tuning fuzzy PI)", "ch. 1.2, 7.5.1",
+             lambda ref: __import__("baselines.fuzzy").fuzzy.published_gains(ref),
+             runner=lambda *a, **k: __import__("baselines.fuzzy").fuzzy.run_batch(*a, **k),
+             notes=("The thesis's loop with its sync PI replaced by a 7×7 MacVicar-Whelan fuzzy PI on y0 − y1 "
+                    "(weighted average) and Mudi & Pal's gain-updating factor α; linear core at α = 1 = D.",)),
 )}
 
 

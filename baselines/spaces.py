@@ -51,6 +51,22 @@ ROBUST_STABILITY = {
 
 _GAIN_NAMES = {"kp", "ki", "beta_f", "k_a0", "k_a1", "beta_f1", "w_p", "w_i"}
 
+# shih_fuzzy (baselines/fuzzy.py, eqs. F1-F4): the scaling gains and the adaptation rate of α
+PARAMETER_SPACES["shih_fuzzy"] = {
+    **_OUTER, **_LIN,
+    "g_e": (1.0, 1000.0, True, "1/µm", "input scaling of ε = y0 − y1 (F1; default 1/0.03: e = 1 at 30 nm)"),
+    "g_de": (1.0, 10000.0, True, "1/µm", "input scaling of Δε (F1; default 10.5·g_e, the thesis's Dp/Di)"),
+    "g_u": (1e-5, 0.1, True, "V", "output scaling (F4; default 0.0006: the linear core at α = 1 is D = (0.21, 0.02))"),
+    "gamma": (0.0, 1.0, False, "1", "adaptation rate of Mudi & Pal's α (F3; default 1, their instantaneous α; "
+                                    "0 freezes α = 1)"),
+}
+ROBUST_STABILITY["shih_fuzzy"] = (
+    "not applicable as a certificate: piezo_env.stability checks a linear D(z), the fuzzy unit is nonlinear and "
+    "time-varying (α). Its surface's slopes are in [0, 1] and α in [0, 1], so each increment is bounded by the "
+    "linear core's, |Δu| ≤ g_u·(g_e|ε| + g_de|Δε|); the constraint on that core (Dp = g_u·g_de, Di = g_u·g_e, sync "
+    "mode stage2) is a check of the core only, not a certificate of the fuzzy loop")
+_GAIN_NAMES |= {"g_e", "g_de", "g_u", "gamma"}
+
 
 def _check(method: str, params: dict) -> dict:
     try:

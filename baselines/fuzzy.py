@@ -1,0 +1,437 @@
+"""Adaptive fuzzy synchronisation (Shih et al., ref. [19] of the thesis; ch. 1.2, 7.5.1) on the twin.
+
+The thesis names Shih et al.'s adaptive fuzzy synchronous control (ch. 7.5.1) and rejects it in
+words ("fuzzy control rules are roughly control adjust", "performs bad in higher frequencies"),
+with no equations, no rule base and no numbers; its reference list is not in the lab's copy.
+This module therefore puts a *documented standard form* in the place of the thesis's sync PI
+D(z): the self-tuning fuzzy PI controller of Mudi & Pal (IEEE Trans. Fuzzy Syst. 7(1), 1999,
+"A robust self-tuning scheme for PI- and PD-type fuzzy controllers"), with singleton consequents
+and weighted-average defuzzification (a zero-order Sugeno form, as in Mizumoto 1995, "Realization
+of PID controls by fuzzy control methods", Fuzzy Sets Syst. 70), so that its surface is exactly
+linear in a central region (a checkable closed form). Everything else is the thesis's loop
+(ch. 6): the outer PI C(z) on r − F(z)·y0 (the master command m_i to both axes) and each axis's
+Preisach-difference linearization; only the sync unit on stage 2 differs.
+
+Sync error and its change (the thesis's Δy, eq. 6.8), normalised and clipped::
+
+    ε_k = y0 − y1,   Δε_k = ε_k − ε_{k−1},   e = sat(G_e ε_k),   d = sat(G_Δe Δε_k),   sat = clip to [−1, 1]   (F1)
+
+Seven triangular sets NB NM NS ZE PS PM PB per input, centres c_i = (i − 3)/3, i = 0…6, each
+μ_i(x) = max(0, 1 − 3|x − c_i|) (uniform, 50 % overlap, Σ_i μ_i = 1 on [−1, 1]). Rule (i, j):
+"if e is A_i and d is A_j then Δu_N is U_ij", with the anti-diagonal (MacVicar-Whelan 1976) table
+of singletons U_ij = sat((i + j − 6)/3), and α*'s table A_ij of Mudi & Pal (below). Product
+t-norm, weighted-average (centre-of-sets) defuzzification::
+
+    w_ij = μ_i(e) μ_j(d),   Δu_N = Σ w_ij U_ij / Σ w_ij,   α* = Σ w_ij A_ij / Σ w_ij               (F2)
+
+Self-tuning (Mudi & Pal's gain-updating factor α, on-line from the second rule base), through a
+first-order adaptation of rate γ (γ = 1: Mudi & Pal's instantaneous α; γ = 0: α frozen at its
+initial value α_0 = 1, a fixed fuzzy PI)::
+
+    α_k = α_{k−1} + γ (α*_k − α_{k−1}),    α_0 = 1                                                  (F3)
+
+Incremental (PI-type) output, accumulated, on stage 2 as the thesis's D (Fig. 6-9)::
+
+    Δu_k = α_k G_u Δu_N,    u_s,k = u_s,k−1 + Δu_k,    c0 = m0,   c1 = m1 + u_s,k                    (F4)
+
+Linear core: for |e + d| ≤ 1/3 (and |e|, |d| ≤ 1) the four active rules' singletons are
+unclipped and (F2) gives Δu_N = e + d exactly (the triangles interpolate linearly), so with α
+frozen at 1, u_s,k = G_u G_Δe ε_k + Σ_{j≤k} G_u G_e ε_j: the thesis's D(z) with
+Dp = G_u G_Δe, Di = G_u G_e (tested against the kernel). Defaults G_e = 1/0.03 µm⁻¹ (e = 1 at a
+30 nm sync error, about twice the 30 Hz sync amplitude without a sync unit), G_Δe = 10.5 G_e and
+G_u = 0.0006 V, so that the linear core *at α = 1* is the thesis's (Dp, Di) = (0.21, 0.02); α ≤ 1
+then only lowers it where the second rule base says so.
+
+Mudi & Pal's α table (rows e = NB…PB, columns d = NB…PB; singletons ZE 0, VS 1/6, S 2/6,
+SB 3/6, MB 4/6, B 5/6, VB 1), centrally symmetric (A_{6−i, 6−j} = A_ij), so α* is even in
+(e, d) and Δu odd: large α while the error grows (e, d of one sign), small near the set point and
+when the error is already returning (overshoot suppression). It is transcribed from the paper's
+rule base as the lab's author recalls it; the lab holds no copy of the paper to re-check it
+against (docs/BASELINES.md says so).
+
+The loop: the kernel (``piezo_env/loop/kernel.py``) has no hook for another sync unit, so, as
+``baselines/ccc.py`` does, this module runs its own compiled whole-episode loop with the kernel's
+plant calls; ``law = 0`` runs the thesis's ``controller_core`` in it (reproduces
+``Simulator.run`` bit for bit, tested), ``law = 1`` :func:`fuzzy_core` (equals the plain-Python
+:func:`fuzzy_step_py` to 1e-12, tested).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import numba as nb
+import numpy as np
+
+from piezo_env import layout as L
+from piezo_env.control.compensator import compensator_output, compensator_step
+from piezo_env.control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_PREV0, CS_PREV1, CS_SYNC, CS_YF, controller_core
+from piezo_env.control.gains import GainError, Gains
+from piezo_env.control.observer import observe_u_remain
+from piezo_env.control.tracking import feedback_filter
+from piezo_env.hysteresis.preisach import preisach_step
+from piezo_env.metrics import summarize
+from piezo_env.plant.sensing import daq_convert
+from piezo_env.plant.tick import PlantState, load_state, plant_advance, plant_constants, plant_position, plant_sense, store_state
+
+__all__ = ["FuzzyGains", "fuzzy_sync", "fuzzy_sync_py", "fuzzy_core", "fuzzy_step_py", "run_batch", "RULES_DU",
+           "RULES_ALPHA", "FUZZY_STATE"]
+
+NSETS = 7
+_H = 3.0  # (NSETS − 1)/2: 1/spacing of the centres
+#: MacVicar-Whelan table of Δu_N (singletons): sat((i + j − 6)/3), rows e, columns Δe
+RULES_DU = np.array([[max(-3, min(3, i + j - 6)) / 3.0 for j in range(NSETS)] for i in range(NSETS)])
+_ZE, _VS, _S, _SB, _MB, _B, _VB = (v / 6.0 for v in range(7))
+#: Mudi & Pal's gain-updating factor α (singletons), rows e NB…PB, columns Δe NB…PB
+RULES_ALPHA = np.array([
+    [_VB, _VB, _VB, _B, _SB, _S, _ZE],
+    [_VB, _VB, _B, _B, _MB, _S, _VS],
+    [_VB, _MB, _B, _VB, _VS, _S, _VS],
+    [_S, _SB, _MB, _ZE, _MB, _SB, _S],
+    [_VS, _S, _VS, _VB, _B, _MB, _VB],
+    [_VS, _S, _MB, _B, _B, _VB, _VB],
+    [_ZE, _S, _SB, _B, _VB, _VB, _VB],
+])
+
+# gain vector layout
+FG_KP, FG_KI, FG_BETA_F, FG_KA0, FG_KA1, FG_BETA_F1, FG_GE, FG_GDE, FG_GU, FG_GAMMA, FG_COMP_ON = range(11)
+NFG = 11
+#: controller state: the thesis's (integ, yf), the fuzzy sync (u_s, ε_{k−1}, α), the linearization
+FUZZY_STATE = ("integ", "yf", "u_s", "eps_prev", "alpha", "f1_0", "f1_1", "prev0", "prev1")
+NFS = len(FUZZY_STATE)
+ALPHA0 = 1.0
+#: the defaults: e = 1 at 30 nm, G_Δe/G_e = Dp/Di, G_u so that the linear core at α = 1 is D = (0.21, 0.02)
+G_E = 1.0 / 0.03
+G_DE = 10.5 * G_E
+G_U = 0.02 / G_E
+
+
+@dataclass
+class FuzzyGains:
+    """Gains of the adaptive fuzzy sync baseline (equations (F1)-(F4) in the module docstring).
+
+    :param kp, ki, beta_f: the thesis's outer PI C(z) and F(z) [V/µm, V/µm per tick, 1].
+    :param k_a0, k_a1, beta_f1: each axis's linearization (Table 7-1).
+    :param g_e, g_de: input scaling of ε and Δε [1/µm] (F1).
+    :param g_u: output scaling [V] (F4); the linear core at α = 1 is Dp = g_u·g_de, Di = g_u·g_e.
+    :param gamma: adaptation rate of α, 0 ≤ γ ≤ 1 (F3; 1 = Mudi & Pal, 0 = frozen at α_0 = 1).
+    :param compensation: the hysteresis linearization on.
+    """
+
+    kp: float = 0.9
+    ki: float = 0.215
+    beta_f: float = 0.8
+    k_a0: float = 13.6
+    k_a1: float = 13.5
+    beta_f1: float = 0.963
+    g_e: float = G_E
+    g_de: float = G_DE
+    g_u: float = G_U
+    gamma: float = 1.0
+    compensation: bool = True
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "compensation":
+                if not isinstance(v, (bool, np.bool_)):
+                    raise GainError(f"compensation = {v!r}: expected true or false")
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
+                raise GainError(f"gain {f.name} = {v!r}: expected a finite number")
+        for name in ("beta_f", "beta_f1"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise GainError(f"gain {name} = {getattr(self, name)}: a filter pole must satisfy 0 <= β < 1 (eq. 6.10)")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise GainError(f"gamma = {self.gamma}: the adaptation rate must satisfy 0 <= γ <= 1 (F3)")
+        for name in ("g_e", "g_de", "g_u"):
+            if getattr(self, name) < 0.0:
+                raise GainError(f"{name} = {getattr(self, name)}: a scaling gain is >= 0")
+
+    def vector(self) -> np.ndarray:
+        g = np.zeros(NFG)
+        g[FG_KP], g[FG_KI], g[FG_BETA_F] = self.kp, self.ki, self.beta_f
+        g[FG_KA0], g[FG_KA1], g[FG_BETA_F1] = self.k_a0, self.k_a1, self.beta_f1
+        g[FG_GE], g[FG_GDE], g[FG_GU], g[FG_GAMMA] = self.g_e, self.g_de, self.g_u, self.gamma
+        g[FG_COMP_ON] = 1.0 if self.compensation else 0.0
+        return g
+
+    def as_dict(self) -> dict:
+        return {"structure": "shih_fuzzy", **asdict(self)}
+
+
+@nb.njit(cache=True, inline="always")
+def _sat(x):
+    return min(1.0, max(-1.0, x))
+
+
+@nb.njit(cache=True, inline="always")
+def _cell(x):
+    """The two active sets of x ∈ [−1, 1]: (lower index i, μ_i, μ_{i+1})."""
+    s = _H * (x + 1.0)
+    i = min(int(math.floor(s)), NSETS - 2)
+    w = s - i
+    return i, 1.0 - w, w
+
+
+@nb.njit(cache=True, inline="always")
+def fuzzy_sync(eps, eps_prev, alpha, g_e, g_de, g_u, gamma):
+    """(F1)-(F4) for one tick: returns (Δu [V], new α, Δu_N, α*)."""
+    e = _sat(g_e * eps)
+    d = _sat(g_de * (eps - eps_prev))
+    i, mi0, mi1 = _cell(e)
+    j, mj0, mj1 = _cell(d)
+    num = 0.0
+    den = 0.0
+    numa = 0.0
+    for a in range(2):
+        mi = mi0 if a == 0 else mi1
+        for b in range(2):
+            w = mi * (mj0 if b == 0 else mj1)
+            num += w * RULES_DU[i + a, j + b]
+            numa += w * RULES_ALPHA[i + a, j + b]
+            den += w
+    du_n = num / den
+    a_star = numa / den
+    alpha = alpha + gamma * (a_star - alpha)
+    return alpha * g_u * du_n, alpha, du_n, a_star
+
+
+def fuzzy_sync_py(eps, eps_prev, alpha, g_e, g_de, g_u, gamma):
+    """Plain-Python (F1)-(F4) over all 49 rules, the reference of :func:`fuzzy_sync`."""
+
+    def mu(x):
+        return [max(0.0, 1.0 - 3.0 * abs(x - (k - 3) / 3.0)) for k in range(NSETS)]
+
+    e = min(1.0, max(-1.0, g_e * eps))
+    d = min(1.0, max(-1.0, g_de * (eps - eps_prev)))
+    me, md = mu(e), mu(d)
+    w = [[me[i] * md[j] for j in range(NSETS)] for i in range(NSETS)]
+    den = sum(map(sum, w))
+    du_n = sum(w[i][j] * float(RULES_DU[i, j]) for i in range(NSETS) for j in range(NSETS)) / den
+    a_star = sum(w[i][j] * float(RULES_ALPHA[i, j]) for i in range(NSETS) for j in range(NSETS)) / den
+    alpha = alpha + gamma * (a_star - alpha)
+    return alpha * g_u * du_n, alpha, du_n, a_star
+
+
+@nb.njit(cache=True, inline="always")
+def fuzzy_core(y0, y1, r, u_ff0, u_ff1, g, st, cstk, cpre, cmeta, kind, coeffs, table, u_lo, u_hi, h):
+    """One tick: the thesis's outer PI and F(z) (ch. 6.3), the fuzzy sync unit (F1)-(F4) on
+    stage 2, each axis's linearization. Returns ((u0, u1, m0, u_cmp0, u_cmp1), new state)."""
+    integ, yf, u_s, eps_prev, alpha, f1_0, f1_1, prev0, prev1 = st
+    yf = feedback_filter(yf, y0, g[FG_BETA_F])
+    e = r - yf
+    integ = integ + g[FG_KI] * e
+    m0 = g[FG_KP] * e + integ + u_ff0
+    m1 = g[FG_KP] * e + integ + u_ff1
+    eps = y0 - y1
+    du, alpha, _dn, _as = fuzzy_sync(eps, eps_prev, alpha, g[FG_GE], g[FG_GDE], g[FG_GU], g[FG_GAMMA])
+    u_s = u_s + du
+    c0 = m0
+    c1 = m1 + u_s
+    p0 = preisach_step(cstk[0], cpre[0], cmeta[0], c0, kind, coeffs[0], table, u_lo, u_hi, h)
+    p1 = preisach_step(cstk[1], cpre[1], cmeta[1], c1, kind, coeffs[1], table, u_lo, u_hi, h)
+    on = g[FG_COMP_ON]
+    u_cmp0 = compensator_output(p0, prev0, f1_0, g[FG_KA0], g[FG_BETA_F1], on)
+    u_cmp1 = compensator_output(p1, prev1, f1_1, g[FG_KA1], g[FG_BETA_F1], on)
+    f1_0 = compensator_step(p0, prev0, f1_0, g[FG_KA0], g[FG_BETA_F1])
+    f1_1 = compensator_step(p1, prev1, f1_1, g[FG_KA1], g[FG_BETA_F1])
+    return (c0 + u_cmp0, c1 + u_cmp1, m0, u_cmp0, u_cmp1), (integ, yf, u_s, eps, alpha, f1_0, f1_1, p0, p1)
+
+
+def fuzzy_step_py(y0, y1, r, u_ff0, u_ff1, gains: FuzzyGains, state: dict, models) -> tuple:
+    """Plain-Python tick of :func:`fuzzy_core` (state: dict of :data:`FUZZY_STATE`, in place;
+    models: the two controller Preisach models as callables). Returns (u0, u1, m0, u_cmp0, u_cmp1)."""
+    s = state
+    b = gains.beta_f
+    s["yf"] = b * s["yf"] + (1.0 - b) * y0
+    e = r - s["yf"]
+    s["integ"] += gains.ki * e
+    m0 = gains.kp * e + s["integ"] + u_ff0
+    m1 = gains.kp * e + s["integ"] + u_ff1
+    eps = y0 - y1
+    du, s["alpha"], _, _ = fuzzy_sync_py(eps, s["eps_prev"], s["alpha"], gains.g_e, gains.g_de, gains.g_u, gains.gamma)
+    s["eps_prev"] = eps
+    s["u_s"] += du
+    c = (m0, m1 + s["u_s"])
+    on = 1.0 if gains.compensation else 0.0
+    out = []
+    for i, ka in ((0, gains.k_a0), (1, gains.k_a1)):
+        p = models[i](c[i])
+        f1 = gains.beta_f1 * s[f"f1_{i}"] + (1.0 - gains.beta_f1) * ka * (p - s[f"prev{i}"])
+        s[f"f1_{i}"], s[f"prev{i}"] = f1, p
+        out.append(on * f1)
+    return c[0] + out[0], c[1] + out[1], m0, out[0], out[1]
+
+
+@nb.njit(cache=True)
+def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_thesis, g_fuzzy, law, mask,
+               fs, cs, ks, stk, pre, meta, m, out, record, fx):
+    """One stage, one whole episode: ``baselines.ccc._run_stage`` (the kernel's loop) with the
+    controller ``law`` (0: the thesis's ``controller_core``; 1: :func:`fuzzy_core`)."""
+    pc = plant_constants(p, B, A, fs)
+    lsb, daq_range, trav = p[L.P_DAQ_LSB], p[L.P_DAQ_RANGE], p[L.P_TRAVEL]
+    obs_cp, obs_ce, obs_tem = p[L.P_OBS_CP], p[L.P_OBS_CE], p[L.P_OBS_TEM]
+    cu_lo, cu_hi, ch = p[L.P_CU_LO], p[L.P_CU_HI], p[L.P_CH]
+    ckind = int(p[L.P_CKIND])
+    s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = load_state(fs)
+    cst = (cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1])
+    kst = (ks[0], ks[1], ks[2], ks[3], ks[4], ks[5], ks[6], ks[7], ks[8])
+    gt = (g_thesis[0], g_thesis[1], g_thesis[2], g_thesis[3], g_thesis[4], g_thesis[5], g_thesis[6], g_thesis[7],
+          g_thesis[8], g_thesis[9])
+    gf = (g_fuzzy[0], g_fuzzy[1], g_fuzzy[2], g_fuzzy[3], g_fuzzy[4], g_fuzzy[5], g_fuzzy[6], g_fuzzy[7],
+          g_fuzzy[8], g_fuzzy[9], g_fuzzy[10])
+    n_m, sa, sa2, mina, maxa = m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA]
+    sb, sb2, minb, maxb = m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB]
+    ss, ss2, mins, maxs = m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS]
+    u0sq, u1sq, ao_clip, amp_hit, ai_clip = m[L.M_U0SQ], m[L.M_U1SQ], m[L.M_AO_CLIP], m[L.M_AMP_HIT], m[L.M_AI_CLIP]
+    travel, ticks = m[L.M_TRAVEL], m[L.M_TICKS]
+    stk0, pre0, meta0, hcoef0 = stk[0], pre[0], meta[0], hcoef[0]
+    stk1, pre1, meta1, hcoef1 = stk[1], pre[1], meta[1], hcoef[1]
+    cstk, cpre, cmeta = stk[2:4], pre[2:4], meta[2:4]
+    n = r.shape[0]
+    stop = n
+    for k in range(n):
+        st = PlantState(s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1)
+        y0, y1 = plant_position(st)
+        if not (np.isfinite(y0) and np.isfinite(y1)) or abs(y0) > L.DIVERGE_UM or abs(y1) > L.DIVERGE_UM:
+            m[L.M_STATUS] = L.STATUS_DIVERGED
+            m[L.M_STOP_TICK] = k
+            stop = k
+            break
+        rk = r[k]
+        yt0, yt1, y0m, y1m, ai0, ai1, clips = plant_sense(pc, p, fs, st, y0, y1, noise, k, fx)
+        ai_clip += clips
+        if law == 0:
+            ctl, cst = controller_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gt, cst, cstk, cpre, cmeta, ckind, ccoef,
+                                       ctable, cu_lo, cu_hi, ch)
+        else:
+            ctl, kst = fuzzy_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gf, kst, cstk, cpre, cmeta, ckind, ccoef,
+                                  ctable, cu_lo, cu_hi, ch)
+        st, u0, u1, ao_c, amp_h, u_h0, u_h1 = plant_advance(pc, p, fs, st, y0, y1, ctl[0], ctl[1], stk0, pre0, meta0,
+                                                            stk1, pre1, meta1, hkind, hcoef0, hcoef1, htable, fx)
+        s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = st
+        ao_clip += ao_c
+        amp_hit += 0.0 + amp_h
+        ticks += 1.0
+        if abs(yt0) > trav or abs(yt1) > trav:
+            travel += 1.0
+        if mask[k]:
+            ea = rk - y0m
+            eb = rk - y1m
+            es = y0m - y1m
+            n_m += 1.0
+            sa += ea
+            sa2 += ea * ea
+            mina = min(mina, ea)
+            maxa = max(maxa, ea)
+            sb += eb
+            sb2 += eb * eb
+            minb = min(minb, eb)
+            maxb = max(maxb, eb)
+            ss += es
+            ss2 += es * es
+            mins = min(mins, es)
+            maxs = max(maxs, es)
+            u0sq += u0 * u0
+            u1sq += u1 * u1
+        if record:
+            ve0 = daq_convert(ai0, lsb, daq_range)[0]
+            ve1 = daq_convert(ai1, lsb, daq_range)[0]
+            o = out[k]
+            o[L.SIG_R] = rk
+            o[L.SIG_Y0] = yt0
+            o[L.SIG_Y1] = yt1
+            o[L.SIG_Y0_MEAS] = y0m
+            o[L.SIG_Y1_MEAS] = y1m
+            o[L.SIG_U_CTRL] = ctl[2]
+            o[L.SIG_U0] = ctl[0]
+            o[L.SIG_U1] = ctl[1]
+            o[L.SIG_U_CMP0] = ctl[3]
+            o[L.SIG_U_CMP1] = ctl[4]
+            o[L.SIG_V_AMP0] = v_amp0
+            o[L.SIG_V_AMP1] = v_amp1
+            o[L.SIG_U_H0] = u_h0
+            o[L.SIG_U_H1] = u_h1
+            o[L.SIG_U_P0] = u_p0
+            o[L.SIG_U_P1] = u_p1
+            o[L.SIG_V_E0] = ve0
+            o[L.SIG_V_E1] = ve1
+            o[L.SIG_U_REMAIN0] = observe_u_remain(ve0, y0m, obs_ce, obs_tem, obs_cp) / L.REF_GAIN
+            o[L.SIG_U_REMAIN1] = observe_u_remain(ve1, y1m, obs_ce, obs_tem, obs_cp) / L.REF_GAIN
+    store_state(fs, PlantState(s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1))
+    cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1] = cst
+    for j in range(NFS):
+        ks[j] = kst[j]
+    m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA] = n_m, sa, sa2, mina, maxa
+    m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB] = sb, sb2, minb, maxb
+    m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS] = ss, ss2, mins, maxs
+    m[L.M_U0SQ], m[L.M_U1SQ], m[L.M_AO_CLIP], m[L.M_AMP_HIT], m[L.M_AI_CLIP] = u0sq, u1sq, ao_clip, amp_hit, ai_clip
+    m[L.M_TRAVEL], m[L.M_TICKS] = travel, ticks
+    return stop
+
+
+def initial_state(cs) -> np.ndarray:
+    """The fuzzy controller's rest state: zeros, α = α_0, the models' rest outputs (controller_reset)."""
+    ks = np.zeros(NFS)
+    ks[4] = ALPHA0
+    ks[7], ks[8] = cs[CS_PREV0], cs[CS_PREV1]
+    return ks
+
+
+def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None, final_state: list | None = None) -> list:
+    """Run stages through :func:`_run_stage`, with the arguments of ``Simulator.run_batch``.
+
+    :param gains: per stage a :class:`FuzzyGains` (law 1) or a constant thesis ``Gains`` (law 0).
+    :param final_state: if a list, receives each stage's final fuzzy state (:data:`FUZZY_STATE`).
+    :returns: ``piezo_env.simulator.Result`` per stage.
+    """
+    from piezo_env.simulator import GainSchedule, Result
+
+    n = len(references)
+    if not (len(gains) == len(seeds) == n) or n == 0:
+        raise ValueError(f"need as many gains ({len(gains)}) and seeds ({len(seeds)}) as references ({n}), n > 0")
+    if sim.charge_feedback is not None:
+        raise ValueError("the fuzzy sync loop does not read the charge (charge_feedback is for the kernel)")
+    fx = bool(sim.P[L.P_FX] != 0.0)
+    results = []
+    for s, (ref, g) in enumerate(zip(references, gains)):
+        if ref.kind != "position":
+            raise ValueError(f"reference {ref.name}: the fuzzy sync loop tracks a position reference (µm)")
+        if abs(ref.sample_rate_hz - 1.0 / sim.ts) > 1e-9:
+            raise ValueError(f"reference {ref.name} is sampled at {ref.sample_rate_hz} Hz, the twin at {1 / sim.ts} Hz")
+        nt = ref.n
+        uff = np.zeros((nt, 2))
+        if u_ff is not None and u_ff[s] is not None:
+            ff = np.asarray(u_ff[s], dtype=float)
+            ff = np.column_stack([ff, ff]) if ff.shape == (nt,) else ff
+            if ff.shape != (nt, 2) or not np.all(np.isfinite(ff)):
+                raise ValueError(f"u_ff[{s}] must be {nt} finite voltages [V] or [{nt}, 2]")
+            uff += ff
+        if isinstance(g, FuzzyGains):
+            law, gt, gf = 1, Gains().vector(), g.vector()
+        elif isinstance(g, Gains):
+            law, gt, gf = 0, g.vector(), FuzzyGains().vector()
+        else:
+            raise GainError(f"gains[{s}]: expected FuzzyGains or Gains, got {type(g).__name__}")
+        fs, cs, stk, pre, meta, m = (a[0] for a in sim.initial_state(1))
+        ks = initial_state(cs)
+        out = np.zeros((nt if record else 1, L.NSIG))
+        _run_stage(sim.P, sim.B, sim.A, sim.hkind, sim.plant_coeffs, sim.htable, sim.controller_coeffs,
+                   np.zeros((1, 1)), np.ascontiguousarray(ref.values, dtype=float), uff, sim.noise(nt, seeds[s]), gt, gf,
+                   law, np.ascontiguousarray(ref.mask, dtype=np.uint8), fs, cs, ks, stk, pre, meta, m, out, record, fx)
+        if final_state is not None:
+            final_state.append(dict(zip(FUZZY_STATE, ks.tolist())))
+        sig = {name: out[:, i].copy() for i, name in enumerate(L.SIGNALS)} if record else None
+        results.append(Result(summarize(m), sig, ref, GainSchedule([0], [g]), int(seeds[s])))
+    return results
+
+
+def published_gains(reference: str) -> FuzzyGains:
+    """The default point at one of the thesis's references: its outer PI, its Table 7-1 row, the
+    fuzzy defaults (linear core at α = 1 = the thesis's D)."""
+    from .thesis import BETA_F, OUTER_PI, table_row
+
+    beta1, ka0, ka1 = table_row(reference)
+    return FuzzyGains(OUTER_PI[0], OUTER_PI[1], BETA_F, ka0, ka1, beta1)
