@@ -1,0 +1,193 @@
+"""The compared baselines' whole-episode loop: one compiled loop for ``baselines/ccc.py`` and
+``baselines/fuzzy.py``.
+
+The kernel (``piezo_env/loop/kernel.py``) has one tracking loop on y0 and the thesis's sync PI;
+Koren's cross-coupled controller (two tracking loops) and the fuzzy sync unit need another
+controller in the loop. :func:`_run_stage` is the kernel's loop, with the very plant calls of
+``plant/tick.py`` and the kernel's metric accumulators, and a controller chosen by ``law``:
+
+* ``LAW_THESIS`` (0): the thesis's ``controller_core`` with ``g_thesis`` (reproduces
+  ``Simulator.run`` bit for bit, tested in both baselines' tests);
+* ``LAW_KOREN`` (1): :func:`baselines.ccc.koren_core` with the first ``NKG`` entries of ``g_law``;
+* ``LAW_FUZZY`` (2): :func:`baselines.fuzzy.fuzzy_core` with the first ``NFG`` entries of ``g_law``.
+
+``g_law`` has ``NLG = max(NKG, NFG)`` entries (a shorter vector zero-padded by :func:`law_gains`)
+and the law's state ``ks`` ``NLS = max(NKS, NFS)`` entries; one loop, so one compile.
+
+Imports: this module imports both cores; ``ccc.run_batch`` and ``fuzzy.run_batch`` import it
+inside the function, so neither core module imports the other or this one at import time.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from piezo_env import layout as L
+from piezo_env.control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_PREV0, CS_PREV1, CS_SYNC, CS_YF, controller_core
+from piezo_env.control.observer import observe_u_remain
+from piezo_env.plant.sensing import daq_convert
+from piezo_env.plant.tick import PlantState, load_state, plant_advance, plant_constants, plant_position, plant_sense, store_state
+
+from .ccc import NKG, NKS, koren_core
+from .fuzzy import NFG, NFS, fuzzy_core
+
+__all__ = ["LAW_THESIS", "LAW_KOREN", "LAW_FUZZY", "NLG", "NLS", "law_gains", "run_stage"]
+
+LAW_THESIS, LAW_KOREN, LAW_FUZZY = 0, 1, 2
+#: length of the law gain vector g_law and of the law state ks
+NLG = max(NKG, NFG)
+NLS = max(NKS, NFS)
+# both laws' states are carried in one 9-float tuple in the loop (numba needs one type for it)
+assert NKS == NFS == NLS == 9, "the loop's law-state tuple is 9 floats; widen it with the states"
+
+
+def law_gains(vector=None) -> np.ndarray:
+    """A law's gain vector zero-padded to ``NLG`` entries (zeros for ``None``, the thesis law)."""
+    g = np.zeros(NLG)
+    if vector is not None:
+        v = np.asarray(vector, dtype=float)
+        if v.ndim != 1 or v.size > NLG:
+            raise ValueError(f"a law gain vector has at most {NLG} entries, got shape {v.shape}")
+        g[:v.size] = v
+    return g
+
+
+@nb.njit(cache=True)
+def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_thesis, g_law, law, mask,
+               fs, cs, ks, stk, pre, meta, m, out, record, fx):
+    """One stage, one whole episode: the loop of ``loop/kernel.run_stage`` with the controller
+    ``law`` (``LAW_THESIS``: the thesis's ``controller_core`` with ``g_thesis``; ``LAW_KOREN``:
+    ``koren_core``, ``LAW_FUZZY``: ``fuzzy_core``, each with its leading entries of ``g_law``,
+    ``NLG`` long). ``ks``: the law's state, ``NLS`` long (unused by ``LAW_THESIS``). Constant
+    gains; no charge feedback. Returns the tick it stopped at."""
+    pc = plant_constants(p, B, A, fs)
+    lsb, daq_range, trav = p[L.P_DAQ_LSB], p[L.P_DAQ_RANGE], p[L.P_TRAVEL]
+    obs_cp, obs_ce, obs_tem = p[L.P_OBS_CP], p[L.P_OBS_CE], p[L.P_OBS_TEM]
+    cu_lo, cu_hi, ch = p[L.P_CU_LO], p[L.P_CU_HI], p[L.P_CH]
+    ckind = int(p[L.P_CKIND])
+    s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = load_state(fs)
+    cst = (cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1])
+    kst = (ks[0], ks[1], ks[2], ks[3], ks[4], ks[5], ks[6], ks[7], ks[8])
+    gt = (g_thesis[0], g_thesis[1], g_thesis[2], g_thesis[3], g_thesis[4], g_thesis[5], g_thesis[6], g_thesis[7],
+          g_thesis[8], g_thesis[9])
+    gk = (g_law[0], g_law[1], g_law[2], g_law[3], g_law[4], g_law[5], g_law[6], g_law[7], g_law[8])
+    gf = (g_law[0], g_law[1], g_law[2], g_law[3], g_law[4], g_law[5], g_law[6], g_law[7], g_law[8], g_law[9], g_law[10])
+    n_m, sa, sa2, mina, maxa = m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA]
+    sb, sb2, minb, maxb = m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB]
+    ss, ss2, mins, maxs = m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS]
+    u0sq, u1sq, ao_clip, amp_hit, ai_clip = m[L.M_U0SQ], m[L.M_U1SQ], m[L.M_AO_CLIP], m[L.M_AMP_HIT], m[L.M_AI_CLIP]
+    travel, ticks = m[L.M_TRAVEL], m[L.M_TICKS]
+    stk0, pre0, meta0, hcoef0 = stk[0], pre[0], meta[0], hcoef[0]
+    stk1, pre1, meta1, hcoef1 = stk[1], pre[1], meta[1], hcoef[1]
+    cstk, cpre, cmeta = stk[2:4], pre[2:4], meta[2:4]
+    n = r.shape[0]
+    stop = n
+    for k in range(n):
+        st = PlantState(s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1)
+        y0, y1 = plant_position(st)
+        if not (np.isfinite(y0) and np.isfinite(y1)) or abs(y0) > L.DIVERGE_UM or abs(y1) > L.DIVERGE_UM:
+            m[L.M_STATUS] = L.STATUS_DIVERGED
+            m[L.M_STOP_TICK] = k
+            stop = k
+            break
+        rk = r[k]
+        yt0, yt1, y0m, y1m, ai0, ai1, clips = plant_sense(pc, p, fs, st, y0, y1, noise, k, fx)
+        ai_clip += clips
+        if law == 0:
+            ctl, cst = controller_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gt, cst, cstk, cpre, cmeta, ckind, ccoef,
+                                       ctable, cu_lo, cu_hi, ch)
+        elif law == 1:
+            ctl, kst = koren_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gk, kst, cstk, cpre, cmeta, ckind, ccoef,
+                                  ctable, cu_lo, cu_hi, ch)
+        else:
+            ctl, kst = fuzzy_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gf, kst, cstk, cpre, cmeta, ckind, ccoef,
+                                  ctable, cu_lo, cu_hi, ch)
+        st, u0, u1, ao_c, amp_h, u_h0, u_h1 = plant_advance(pc, p, fs, st, y0, y1, ctl[0], ctl[1], stk0, pre0, meta0,
+                                                            stk1, pre1, meta1, hkind, hcoef0, hcoef1, htable, fx)
+        s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = st
+        ao_clip += ao_c
+        amp_hit += 0.0 + amp_h
+        ticks += 1.0
+        if abs(yt0) > trav or abs(yt1) > trav:
+            travel += 1.0
+        if mask[k]:
+            ea = rk - y0m
+            eb = rk - y1m
+            es = y0m - y1m
+            n_m += 1.0
+            sa += ea
+            sa2 += ea * ea
+            mina = min(mina, ea)
+            maxa = max(maxa, ea)
+            sb += eb
+            sb2 += eb * eb
+            minb = min(minb, eb)
+            maxb = max(maxb, eb)
+            ss += es
+            ss2 += es * es
+            mins = min(mins, es)
+            maxs = max(maxs, es)
+            u0sq += u0 * u0
+            u1sq += u1 * u1
+        if record:
+            ve0 = daq_convert(ai0, lsb, daq_range)[0]
+            ve1 = daq_convert(ai1, lsb, daq_range)[0]
+            o = out[k]
+            o[L.SIG_R] = rk
+            o[L.SIG_Y0] = yt0
+            o[L.SIG_Y1] = yt1
+            o[L.SIG_Y0_MEAS] = y0m
+            o[L.SIG_Y1_MEAS] = y1m
+            o[L.SIG_U_CTRL] = ctl[2]
+            o[L.SIG_U0] = ctl[0]
+            o[L.SIG_U1] = ctl[1]
+            o[L.SIG_U_CMP0] = ctl[3]
+            o[L.SIG_U_CMP1] = ctl[4]
+            o[L.SIG_V_AMP0] = v_amp0
+            o[L.SIG_V_AMP1] = v_amp1
+            o[L.SIG_U_H0] = u_h0
+            o[L.SIG_U_H1] = u_h1
+            o[L.SIG_U_P0] = u_p0
+            o[L.SIG_U_P1] = u_p1
+            o[L.SIG_V_E0] = ve0
+            o[L.SIG_V_E1] = ve1
+            o[L.SIG_U_REMAIN0] = observe_u_remain(ve0, y0m, obs_ce, obs_tem, obs_cp) / L.REF_GAIN
+            o[L.SIG_U_REMAIN1] = observe_u_remain(ve1, y1m, obs_ce, obs_tem, obs_cp) / L.REF_GAIN
+    store_state(fs, PlantState(s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1))
+    cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1] = cst
+    for j in range(NLS):
+        ks[j] = kst[j]
+    m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA] = n_m, sa, sa2, mina, maxa
+    m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB] = sb, sb2, minb, maxb
+    m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS] = ss, ss2, mins, maxs
+    m[L.M_U0SQ], m[L.M_U1SQ], m[L.M_AO_CLIP], m[L.M_AMP_HIT], m[L.M_AI_CLIP] = u0sq, u1sq, ao_clip, amp_hit, ai_clip
+    m[L.M_TRAVEL], m[L.M_TICKS] = travel, ticks
+    return stop
+
+
+def run_stage(sim, values, uff, noise, g_thesis, g_law, law, mask, ks, record: bool) -> tuple:
+    """Run one stage of ``sim`` from its initial state through :func:`_run_stage`.
+
+    :param values, uff, noise, mask: the reference [µm], feedforward [n, 2] [V], the noise, the
+        metric mask, as ``baselines.ccc.run_batch`` builds them.
+    :param g_thesis: the thesis gain vector (law 0); :param g_law: ``law_gains(...)`` (laws 1, 2).
+    :param ks: a callable cs → the law's initial state (``NLS`` floats), updated to its final state.
+    :returns: (metric accumulators m, recorded signals out (1 row unless ``record``), ks).
+    """
+    if law not in (LAW_THESIS, LAW_KOREN, LAW_FUZZY):
+        raise ValueError(f"law = {law!r}: expected 0 (thesis), 1 (Koren) or 2 (fuzzy)")
+    g_law = np.ascontiguousarray(g_law, dtype=float)
+    if g_law.shape != (NLG,):
+        raise ValueError(f"g_law must have {NLG} entries (law_gains pads it), got shape {g_law.shape}")
+    nt = values.shape[0]
+    fs, cs, stk, pre, meta, m = (a[0] for a in sim.initial_state(1))
+    st = np.ascontiguousarray(ks(cs), dtype=float)
+    if st.shape != (NLS,):
+        raise ValueError(f"the law state must have {NLS} entries, got shape {st.shape}")
+    out = np.zeros((nt if record else 1, L.NSIG))
+    fx = bool(sim.P[L.P_FX] != 0.0)
+    _run_stage(sim.P, sim.B, sim.A, sim.hkind, sim.plant_coeffs, sim.htable, sim.controller_coeffs, np.zeros((1, 1)),
+               np.ascontiguousarray(values, dtype=float), uff, noise, g_thesis, g_law, law,
+               np.ascontiguousarray(mask, dtype=np.uint8), fs, cs, st, stk, pre, meta, m, out, record, fx)
+    return m, out, st
