@@ -171,15 +171,19 @@ def run_stage(sim, values, uff, noise, g_thesis, g_law, law, mask, ks, record: b
 
     :param values, uff, noise, mask: the reference [µm], feedforward [n, 2] [V], the noise, the
         metric mask, as ``baselines.ccc.run_batch`` builds them.
-    :param g_thesis: the thesis gain vector (law 0); :param g_law: ``law_gains(...)`` (laws 1, 2).
-    :param ks: a callable cs → the law's initial state (``NLS`` floats), updated to its final state.
-    :returns: (metric accumulators m, recorded signals out (1 row unless ``record``), ks).
+    :param g_thesis: the thesis gain vector (used by law 0).
+    :param g_law: the law's gains padded by :func:`law_gains` (used by laws 1, 2).
+    :param ks: a callable cs → the law's initial state (``NLS`` floats) from the stage's initial
+        controller state ``cs``.
+    :returns: (metric accumulators m, recorded signals out (1 row unless ``record``), the law's
+        final state).
     """
     if law not in (LAW_THESIS, LAW_KOREN, LAW_FUZZY):
         raise ValueError(f"law = {law!r}: expected 0 (thesis), 1 (Koren) or 2 (fuzzy)")
     g_law = np.ascontiguousarray(g_law, dtype=float)
     if g_law.shape != (NLG,):
         raise ValueError(f"g_law must have {NLG} entries (law_gains pads it), got shape {g_law.shape}")
+    values = np.ascontiguousarray(values, dtype=float)
     nt = values.shape[0]
     fs, cs, stk, pre, meta, m = (a[0] for a in sim.initial_state(1))
     st = np.ascontiguousarray(ks(cs), dtype=float)
@@ -188,6 +192,6 @@ def run_stage(sim, values, uff, noise, g_thesis, g_law, law, mask, ks, record: b
     out = np.zeros((nt if record else 1, L.NSIG))
     fx = bool(sim.P[L.P_FX] != 0.0)
     _run_stage(sim.P, sim.B, sim.A, sim.hkind, sim.plant_coeffs, sim.htable, sim.controller_coeffs, np.zeros((1, 1)),
-               np.ascontiguousarray(values, dtype=float), uff, noise, g_thesis, g_law, law,
+               values, uff, noise, g_thesis, g_law, law,
                np.ascontiguousarray(mask, dtype=np.uint8), fs, cs, st, stk, pre, meta, m, out, record, fx)
     return m, out, st
