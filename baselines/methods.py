@@ -34,6 +34,8 @@ name                      what runs on the twin
 ``yi_dob``                Yi et al.: a disturbance observer estimates the hysteresis as an input
                           disturbance through the inverse of the nominal plant ψ(1)·G and
                           subtracts it; the outer PI, no linearization, no sync (:mod:`baselines.dob`)
+``shih_fuzzy``            the thesis's structure with the sync PI replaced by a self-tuning
+                          fuzzy PI (Shih, ch. 7.5.1; Mudi & Pal's form, :mod:`baselines.fuzzy`)
 ========================  ==================================================================
 
 The gains of the compared papers are not published for this stage; each baseline uses the
@@ -268,6 +270,11 @@ BASELINES: dict[str, Baseline] = {b.name: b for b in (
                     "to both axes; the thesis's outer PI, no linearization, no sync.",
                     "Figs. 7-18/7-19 print no numbers: the thesis says the DOB is 'much higher' at 1 Hz and "
                     "'close' at 10 and 100 Hz.")),
+    Baseline("shih_fuzzy", "adaptive fuzzy sync (Shih; Mudi & Pal's self-tuning fuzzy PI)", "ch. 1.2, 7.5.1",
+             lambda ref: __import__("baselines.fuzzy").fuzzy.published_gains(ref),
+             runner=lambda *a, **k: __import__("baselines.fuzzy").fuzzy.run_batch(*a, **k),
+             notes=("The thesis's loop with its sync PI replaced by a 7×7 MacVicar-Whelan fuzzy PI on y0 − y1 "
+                    "(weighted average) and Mudi & Pal's gain-updating factor α; linear core at α = 1 = D.",)),
 )}
 
 
