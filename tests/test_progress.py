@@ -6,11 +6,9 @@ import io
 import logging
 import os
 import re
-import signal
 import subprocess
 import sys
 import threading
-import time
 import tty
 from pathlib import Path
 
@@ -239,20 +237,24 @@ def test_documented_exit_codes_of_real_invocations(tmp_path, capsys):
 
 
 def test_interrupt_is_one_line_and_exit_130(tmp_path):
-    """A real Ctrl-C (SIGINT) in a running command: one line, no traceback, exit code 130."""
+    """A real Ctrl-C (SIGINT) in a running command: one line, no traceback, exit code 130. The command
+    sends the signal to itself once its third episode is done (no race with how fast the episodes run:
+    a warm numba cache runs all twelve in 0.4 s)."""
+    script = (
+        "import os, signal, sys\n"
+        "from piezo_env import progress\n"
+        "orig = progress.Progress.update\n"
+        "def update(self, k=1, note=None):\n"
+        "    orig(self, k, note)\n"
+        "    if self.desc == 'evaluate' and self.n == 3:\n"
+        "        os.kill(os.getpid(), signal.SIGINT)\n"
+        "progress.Progress.update = update\n"
+        "from piezo_env.cli import main\n"
+        "sys.exit(main(['-v', 'evaluate', '--seeds', '0', '--duration', '1']))\n")
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.Popen([sys.executable, "-m", "piezo_env.cli", "-v", "evaluate", "--seeds", "0", "--duration", "1"],
-                         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    lines = []
-    deadline = time.monotonic() + 600
-    for line in p.stderr:                                # wait until the first episodes are done
-        lines.append(line)
-        if re.search(r"debug: evaluate: 3/12 ", line):
-            break
-        assert time.monotonic() < deadline, lines
-    p.send_signal(signal.SIGINT)
-    _, rest = p.communicate(timeout=600)
-    err = "".join(lines) + rest
+    p = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True,
+                       timeout=900)
+    err = p.stderr
     assert p.returncode == 130, err
     assert "Traceback" not in err and err.rstrip().splitlines()[-1] == "piezo-lab evaluate: interrupted"
     assert re.search(r"evaluate: \d+/12 episodes in .*, interrupted", err), err

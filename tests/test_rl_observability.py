@@ -172,10 +172,12 @@ def test_a_killed_run_resumes_from_its_last_complete_checkpoint(tmp_path):
                              "--checkpoint-every", "32", "--out", str(out), *TINY], env=env, cwd=tmp_path,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        t_end = time.monotonic() + 90
+        t_end = time.monotonic() + 900    # a deadline, not a timing: the loop ends at the second checkpoint (a cold
+                                          # numba compile on a busy machine can take minutes before the first)
         while len(_steps(ck)) < 2 and proc.poll() is None and time.monotonic() < t_end:
             time.sleep(0.1)
         assert proc.poll() is None, proc.stderr.read().decode()
+        assert len(_steps(ck)) >= 2, "no two checkpoints within 900 s"
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     finally:
