@@ -242,6 +242,9 @@ def test_interrupt_is_one_line_and_exit_130(tmp_path):
     a warm numba cache runs all twelve in 0.4 s)."""
     script = (
         "import os, signal, sys\n"
+        # a shell without job control (CI's `cmd &`) starts its children with SIGINT ignored, and Python then
+        # installs no KeyboardInterrupt handler: give the command the handler an interactive shell leaves it
+        "signal.signal(signal.SIGINT, signal.default_int_handler)\n"
         "from piezo_env import progress\n"
         "orig = progress.Progress.update\n"
         "def update(self, k=1, note=None):\n"
