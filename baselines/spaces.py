@@ -119,6 +119,10 @@ def published_point(method: str, reference: str) -> dict:
     return out
 
 
+#: the PI operators identified for ``baseline_with``: (twin digest, n_plays) -> model
+_PI_MODELS_N: dict = {}
+
+
 def baseline_with(method: str, **params):
     """The method with ``params`` (a point of its space) instead of its defaults, for every
     reference: a :class:`baselines.methods.Baseline` that ``evaluate`` can run."""
@@ -131,15 +135,14 @@ def baseline_with(method: str, **params):
     ff = b.feedforward
     if "n_plays" in params:
         n = int(params["n_plays"])
-        models: dict = {}
 
         def ff(sim, reference, _n=n):
             from .prandtl import identify_pi, pi_feedforward
 
-            key = sim.params.digest()
-            if key not in models:
-                models[key] = identify_pi(sim, n=_n)
-            return pi_feedforward(models[key], reference.values)
+            key = (sim.params.digest(), _n)
+            if key not in _PI_MODELS_N:          # once per twin and n (a tuner asks for many points)
+                _PI_MODELS_N[key] = identify_pi(sim, n=_n)
+            return pi_feedforward(_PI_MODELS_N[key], reference.values)
 
     return replace(b, gains=rule, feedforward=ff)
 

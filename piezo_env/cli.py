@@ -431,7 +431,9 @@ def cmd_evaluate(a) -> int:
 
     if a.baseline != "all" and a.baseline not in BASELINES:
         raise CliError(f"--baseline {a.baseline!r}: unknown; use one of {', '.join(BASELINES)} or all")
-    check_outputs(a, ("--json", a.json), ("--plots", a.plots, True), inputs=(a.params,))
+    check_outputs(a, ("--json", a.json), ("--plots", a.plots, True), inputs=(a.params, a.tuned))
+    if a.tuned is not None and a.baseline != "all":
+        raise CliError("--tuned: only with --baseline all (the second table, every method tuned with the same budget)")
     if a.baseline != "thesis":
         return _evaluate_baselines(a)
     from baselines.reproduce import format_table, reproduce, write_json
@@ -471,6 +473,13 @@ def _evaluate_baselines(a) -> int:
     from .progress import Progress
 
     params = _load_params(a.params)
+    tuned = None
+    if a.baseline == "all" and not a.no_tuned:
+        from baselines.tuned import SHIPPED
+        from tuners.method_tune import load
+
+        path = a.tuned if a.tuned is not None else (SHIPPED if SHIPPED.exists() else None)
+        tuned = load(path) if path is not None else None
     t0 = time.perf_counter()
     methods = list(BASELINES) if a.baseline == "all" else [a.baseline]
     # one unit per episode: every method at every reference, once per seed
@@ -488,6 +497,16 @@ def _evaluate_baselines(a) -> int:
             print(format_baseline(rep) + "\n")
         print(format_comparison(report))
         names = list(report["methods"])
+        if tuned is not None:
+            from baselines.tuned import evaluate_tuned, format_tuned
+
+            n_tuned = sum(len(m["references"]) for m in tuned["methods"].values())
+            with Progress(n_tuned * len(a.seeds), "evaluate tuned", unit="episode") as bar:
+                report["tuned"] = evaluate_tuned(tuned, params, a.seeds, a.duration,
+                                                 progress=lambda e: bar.update(len(a.seeds), note=f"{e['baseline']} "
+                                                                                                  f"{e['reference']}"))
+            report["tuned"]["file"] = str(path)
+            print("\n" + format_tuned(report["tuned"], report))
     else:
         print(format_baseline(report))
         names = ["thesis", a.baseline]
@@ -609,8 +628,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="reproduce the thesis's chapter 7 on the twin",
                        description="Run the thesis configurations (none, lin, lin_sync) at the stair and 30/60/100 Hz with Table 7-1 gains and compare with Tables 7-2…7-13 (edge path B; errors in nm).")
-    e.add_argument("--baseline", default="thesis", help="controller to evaluate: thesis (the full chapter-7 reproduction, default), plain_pi, simple_linearization (Wu et al.), inverse_preisach (inverse-Preisach feed-forward), master_slave, charge_feedback (Chen et al.), inverse_prandtl / inverse_prandtl_pi (Qin et al.'s inverse Prandtl-Ishlinskii, without / with the outer PI), master_command (no sync unit), koren_ccc (Koren's cross-coupled controller), robust_ccc (the integrator sync C = k/s), yi_dob (Yi et al.'s DOB hysteresis observer, with its 0.5 µm sines at 1/10/100 Hz), shih_fuzzy (adaptive fuzzy sync), or all (every baseline side by side with the thesis's comparison figures 7-23/24, 7-29/30, 7-35/36); docs/BASELINES.md")
+    e.add_argument("--baseline", default="thesis", help="controller to evaluate: thesis (the full chapter-7 reproduction, default), plain_pi, simple_linearization (Wu et al.), inverse_preisach (inverse-Preisach feed-forward), master_slave, charge_feedback (Chen et al.), inverse_prandtl / inverse_prandtl_pi (Qin et al.'s inverse Prandtl-Ishlinskii, without / with the outer PI), master_command (no sync unit), koren_ccc (Koren's cross-coupled controller), robust_ccc (the integrator sync C = k/s), yi_dob (Yi et al.'s DOB hysteresis observer, with its 0.5 µm sines at 1/10/100 Hz), shih_fuzzy (adaptive fuzzy sync), or all (every baseline side by side with the thesis's comparison figures 7-23/24, 7-29/30, 7-35/36, then a second table: every method of --tuned tuned with the same budget, and whether the thesis's method, tuned, is lowest); docs/BASELINES.md")
     e.add_argument("--params", help="twin parameter file (.toml or .json)")
+    e.add_argument("--tuned", help="with --baseline all: a piezo-lab-tuned-methods/1 file (piezo-lab tune --method all) "
+                                   "for the second table, every method tuned with the same budget (default: the shipped "
+                                   "baselines/data/tuned_methods.json)")
+    e.add_argument("--no-tuned", action="store_true", help="with --baseline all: the published-gains table only")
     e.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="noise seeds, comma separated; metrics are averaged (default 0,1,2)")
     e.add_argument("--duration", type=_duration, default=1.0, help="length of each sine run [s] (the first 0.1 s are not scored; default 1.0)")
     e.add_argument("--sync-mode", choices=("stage2", "both"), default="stage2", help="sync reading (default stage2, Fig. 6-9)")

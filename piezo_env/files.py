@@ -25,7 +25,8 @@ from typing import Iterable
 
 from .errors import PiezoLabError
 
-__all__ = ["InputError", "OutputError", "check_output", "check_outputs", "read_json_object", "read_text", "same_file"]
+__all__ = ["InputError", "OutputError", "check_output", "check_outputs", "read_json_object", "read_text", "same_file",
+           "write_json_atomic"]
 
 
 #: the largest text/JSON input file read whole [bytes]: parameter files, gains and gain tables are
@@ -142,3 +143,21 @@ def check_outputs(outputs: Iterable, *, overwrite: bool = False, inputs: Iterabl
                 raise OutputError(f"{option} {path}: is also the file of {o2}; give each output its own file")
         check_output(path, option, overwrite=overwrite, inputs=inputs, directory=directory)
         seen.append((option, str(path)))
+
+
+def write_json_atomic(path, obj) -> Path:
+    """Write ``obj`` as UTF-8 JSON to ``path`` atomically: a temporary file beside it, then a rename,
+    so ``path`` is either its old content or the whole new one (check it with :func:`check_outputs`
+    first). NaN is refused (JSON has none)."""
+    import json
+
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + f".{os.getpid()}.tmp")
+    try:
+        tmp.write_text(json.dumps(obj, indent=2, ensure_ascii=False, allow_nan=False) + "\n", encoding="utf-8")
+        os.replace(tmp, p)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return p

@@ -74,6 +74,10 @@ def cmd_tune(a) -> int:
 
     from .bo import TuneConfig, TuneError, tune
 
+    if a.method is not None:
+        return cmd_tune_method(a)
+    a.out = a.out or "out/table.json"
+    a.sync_mode = a.sync_mode or "stage2"
     check_outputs(a, ("--out", a.out), inputs=(a.params, _sqlite_file(a.storage)))
 
     preset = PRESETS.get(a.preset, {}) if a.preset else {}
@@ -109,6 +113,74 @@ def cmd_tune(a) -> int:
              f"({60 * n_total / max(wall, 1e-9):.0f} trials/min if none were done before)")
     log.info(f"gain table written to {out}")
     return 0
+
+
+#: tune options that have no meaning with --method (the recipe is the same for every method)
+_NOT_WITH_METHOD = (("preset", "--preset"), ("frequencies", "--frequencies"), ("stair_hz", "--stair-hz"),
+                    ("tune_outer", "--tune-outer"), ("sync_mode", "--sync-mode"), ("ensemble", "--ensemble"),
+                    ("delay_uncertainty", "--delay-uncertainty"), ("gain_uncertainty", "--gain-uncertainty"))
+
+
+def cmd_tune_method(a) -> int:
+    """``tune --method NAME|all``: each compared method's space with one recipe (tuners/method_tune.py)."""
+    from piezo_env.cli import check_outputs
+
+    from .bo import TuneError
+    from .method_tune import MethodTuneConfig, resolve_methods, save, tune_methods
+
+    defaults = {"ensemble": 0, "delay_uncertainty": 0, "gain_uncertainty": 0.0}
+    given = [opt for k, opt in _NOT_WITH_METHOD if getattr(a, k) not in (None, defaults.get(k))]
+    if given:
+        raise _cli_error(f"--method: {', '.join(given)} not with --method (every method is tuned at the stair and "
+                         "30/60/100 Hz with one recipe; docs/TUNING.md)")
+    if a.workers != 1:
+        raise _cli_error("--method: one worker (--workers 1); the studies are batched with --batch instead")
+    try:
+        methods = resolve_methods(a.method)
+    except TuneError as e:
+        raise _cli_error(str(e)) from None
+    a.out = a.out or "out/tuned_methods.json"
+    check_outputs(a, ("--out", a.out), inputs=(a.params, _sqlite_file(a.storage)))
+    cfg = MethodTuneConfig(methods=methods, n_trials=a.trials or DEFAULTS["trials"], sampler=a.sampler or "tpe",
+                           seed=a.seed, seeds=a.seeds, duration_s=a.duration, alpha=a.alpha,
+                           w_sync=a.w_sync if a.w_sync is not None else DEFAULTS["w_sync"],
+                           paths=a.paths or DEFAULTS["paths"], min_margin=a.min_margin,
+                           enqueue_published=not a.no_thesis_start, storage=a.storage, study_prefix=a.study_prefix,
+                           params_path=a.params, batch=a.batch or 1)
+    try:
+        cfg.validate()
+        log.info(f"tune --method: {len(methods)} method(s) x {len(cfg.references)} references x {cfg.n_trials} "
+                 f"trials, sampler {cfg.sampler} seed {cfg.seed}, training seeds {cfg.seeds}, storage "
+                 f"{cfg.storage.split('@')[-1]}")
+        result = tune_methods(cfg, progress_bar=not a.no_progress)
+    except TuneError as e:
+        raise _cli_error(str(e)) from None
+    print(format_method_result(result))
+    log.info(f"{sum(cfg.n_trials for _ in methods) * len(cfg.references)} trials in {result['wall_s']:.1f} s wall")
+    log.info(f"tuned points written to {save(result, a.out)}")
+    return 0
+
+
+def format_method_result(result: dict) -> str:
+    """The tuned points: training risk published -> tuned, the metrics and the constraint per method."""
+    s = result["settings"]
+    lines = [f"each method tuned with the same budget: {s['n_trials']} trials per reference, sampler {s['sampler']} "
+             f"seed {s['seed']}, training seeds {s['seeds']} (evaluate reports on held-out seeds); "
+             f"cost {result['objective']}"]
+    for m, rep in result["methods"].items():
+        lines.append(f"{m}: constraint {'1/||T_I||inf >= ' + str(s['min_margin']) if rep['constrained'] else 'none'}"
+                     f" ({rep['constraint']})")
+        lines.append(f"  {'reference':9s} {'risk pub.':>9s} {'tuned':>8s} {'std A':>6s} {'std B':>6s} {'sync':>6s} "
+                     f"{'margin':>6s}  point")
+        for r, row in rep["references"].items():
+            tr = row["train"] or {}
+            pub = row["published_objective"]
+            pt = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row["params"].items())
+            mg = row["margin"]
+            lines.append(f"  {r:9s} {('-' if pub is None else f'{pub:.2f}'):>9s} {row['objective']:8.2f} "
+                         f"{tr.get('std_a_nm', math.nan):6.2f} {tr.get('std_b_nm', math.nan):6.2f} "
+                         f"{tr.get('sync_std_nm', math.nan):6.2f} {('-' if mg is None else f'{mg:.3f}'):>6s}  {pt}")
+    return "\n".join(lines)
 
 
 # --------------------------------------------------------------------------- export
@@ -246,7 +318,7 @@ def register(sub) -> None:
                         "default 0.2; the thesis gains reach 0.236)")
     t.add_argument("--tune-outer", action=argparse.BooleanOptionalAction, default=None, help="also tune the outer PI Kp [V/µm], Ki [V/µm per tick] and the F(z) pole beta_f "
                         "(narrow ranges, see above; default off)")
-    t.add_argument("--sync-mode", choices=("stage2", "both", "off"), default="stage2",
+    t.add_argument("--sync-mode", choices=("stage2", "both", "off"), default=None,
                    help="sync law of the table (default stage2, Fig. 6-9)")
     t.add_argument("--stair-hz", type=float,
                    help="add a breakpoint at this frequency [Hz] (below the others) tuned on the stair, "
@@ -277,7 +349,15 @@ def register(sub) -> None:
     t.add_argument("--gain-uncertainty", type=float, default=0.0, metavar="REL",
                    help="... and with the plant gain scaled by 1 +- this fraction (default 0)")
     t.add_argument("--no-progress", action="store_true", help="no progress output (default: a live bar when stderr is a terminal; else one summary line at the end)")
-    t.add_argument("--out", default="out/table.json", help="gain table to write (default out/table.json)")
+    t.add_argument("--method", metavar="NAME",
+                   help="tune a compared method instead of the gain table: thesis (the thesis's controller, the "
+                        "box of GAIN_BOUNDS), a method of baselines.spaces.PARAMETER_SPACES, a comma-separated list, "
+                        "or all; each at the stair and 30/60/100 Hz with the same sampler, --trials, --seed, "
+                        "--seeds and cost, under the robust-stability constraint where ROBUST_STABILITY says it "
+                        "applies; trial 0 is the published point; no pruning. Output: a piezo-lab-tuned-methods/1 "
+                        "JSON for evaluate --tuned (default out/tuned_methods.json; docs/TUNING.md)")
+    t.add_argument("--out", default=None, help="gain table to write (default out/table.json; with --method "
+                                               "out/tuned_methods.json)")
     t.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out file (a rerun that resumes the studies needs it)")
     t.set_defaults(func=cmd_tune)
