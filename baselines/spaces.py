@@ -1,7 +1,7 @@
 """The tunable parameters of each added compared method, in the form of ``control.gains.GAIN_BOUNDS``.
 
 ``PARAMETER_SPACES[method][name] = (low, high, log scale, unit, description)``: a box a tuner
-can sample (``piezo-lab tune --method NAME`` is for later; nothing here tunes). The gains the
+can sample (``piezo-lab tune --method NAME``, :mod:`tuners.method_tune`, tunes it). The gains the
 thesis's loop shares keep ``GAIN_BOUNDS``'s boxes, so that every method is searched over the same
 outer PI, F(z) and linearization ranges; a method's own parameters get their own. Integer
 parameters are listed in :data:`INTEGER`. :func:`published_point` gives a method's default

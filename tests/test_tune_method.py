@@ -125,7 +125,10 @@ def test_evaluate_all_prints_both_tables(tiny, tmp_path, capsys, monkeypatch):
 
 #: what docs/BASELINES.md ("Tuned with the same budget") states of the shipped file, held-out seeds 0-2, 1 s
 DOCUMENTED_CLAIM = {"b": {"sine30": False, "sine60": False, "sine100": False},
-                    "worse": {"sine30": None, "sine60": None, "sine100": None}}
+                    "worse": {"sine30": False, "sine60": False, "sine100": False}}
+#: ... and which methods are lower than the tuned thesis there (edge path B)
+DOCUMENTED_LOWER_B = {"sine30": {"koren_ccc"}, "sine60": {"shih_fuzzy", "koren_ccc", "robust_ccc"},
+                      "sine100": {"koren_ccc", "shih_fuzzy"}}
 
 
 @pytest.mark.skipif(not tuned_mod.SHIPPED.exists(), reason="no shipped tuned file")
@@ -136,6 +139,13 @@ def test_the_claim_on_the_shipped_file_is_what_the_docs_say():
     for by, want in DOCUMENTED_CLAIM.items():
         c = tuned_mod.claim(rep, by)
         for r, holds in want.items():
-            if holds is not None:
-                assert c[r]["holds"] == holds, (by, r, c[r])
+            assert c[r]["holds"] == holds, (by, r, c[r])
+    c = tuned_mod.claim(rep, "b")
+    for r, names in DOCUMENTED_LOWER_B.items():
+        assert set(c[r]["lower"]) == names, (r, c[r])
+    # the tuned points beat or equal the published ones on the training seeds (trial 0 is the published point)
+    for m, mr in d["methods"].items():
+        for r, row in mr["references"].items():
+            if row["published_feasible"]:
+                assert row["objective"] <= row["published_objective"] + 1e-12, (m, r)
     assert all(math.isfinite(tuned_mod.worse_path(e)) for m in rep["methods"].values() for e in m["results"])
