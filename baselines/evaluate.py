@@ -45,13 +45,8 @@ def evaluate_baseline(name: str, params: TwinParams | None = None, seeds=(0, 1, 
     sim = simulator_for(name, params)
     results = []
     for ref_name in REFERENCES:
-        ref = references.by_name(ref_name, duration_s)
-        g = b.gains(ref_name)
-        ff = b.feedforward(sim, ref) if b.feedforward else None
-        runs = b.run(sim, [ref] * len(seeds), [g] * len(seeds), list(seeds), record=False,
-                     u_ff=None if ff is None else [ff] * len(seeds))
-        entry = {"baseline": name, "reference": ref_name, **seed_average([r.metrics for r in runs]),
-                 "gains": g.as_dict()}
+        metrics, g = run_reference(b, sim, ref_name, seeds, duration_s)
+        entry = {"baseline": name, "reference": ref_name, **metrics, "gains": g.as_dict()}
         pub = PUBLISHED.get(b.published or "", {})
         if pub:
             entry["published_std_nm"] = pub["std_nm"].get(ref_name)
@@ -66,6 +61,17 @@ def evaluate_baseline(name: str, params: TwinParams | None = None, seeds=(0, 1, 
             "results": results,
             "settings": {"seeds": list(seeds), "duration_s": duration_s, "params_digest": sim.params.digest(),
                          "compared_path": "b"}}
+
+
+def run_reference(b, sim, ref_name: str, seeds, duration_s: float):
+    """Run baseline ``b`` (its gains, feed-forward and runner) at one of the thesis's references on
+    ``seeds``: ``(seed-averaged metrics, gains)``."""
+    ref = references.by_name(ref_name, duration_s)
+    g = b.gains(ref_name)
+    ff = b.feedforward(sim, ref) if b.feedforward else None
+    runs = b.run(sim, [ref] * len(seeds), [g] * len(seeds), list(seeds), record=False,
+                 u_ff=None if ff is None else [ff] * len(seeds))
+    return seed_average([r.metrics for r in runs]), g
 
 
 def _extra_results(b, sim, params, seeds, duration_s) -> list:

@@ -14,11 +14,10 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from piezo_env import TwinParams, references
+from piezo_env import TwinParams
 
-from .evaluate import COMPARISON_FIGURES, _f, simulator_for
+from .evaluate import COMPARISON_FIGURES, _f, run_reference, simulator_for
 from .published import PUBLISHED
-from .reproduce import seed_average
 from .thesis import REFERENCES
 
 #: the tuned file shipped with the lab (``evaluate --baseline all`` reads it unless ``--tuned`` says otherwise)
@@ -32,27 +31,18 @@ def evaluate_tuned(tuned: dict, params: TwinParams | None = None, seeds=(0, 1, 2
     """Each method of ``tuned`` (or ``names``) at its tuned point per reference, metrics averaged over ``seeds``."""
     from tuners.method_tune import baseline_at
 
-    from .methods import get
-
     out = {}
     for name, rep in tuned["methods"].items():
         if names is not None and name not in names:
             continue
-        runner = get(name)
         sim = simulator_for(name, params)
         results = []
         for ref_name in REFERENCES:
             row = rep["references"].get(ref_name)
             if row is None:
                 continue
-            b = baseline_at(name, row["params"])
-            ref = references.by_name(ref_name, duration_s)
-            g = b.gains(ref_name)
-            ff = b.feedforward(sim, ref) if b.feedforward else None
-            runs = runner.run(sim, [ref] * len(seeds), [g] * len(seeds), list(seeds), record=False,
-                              u_ff=None if ff is None else [ff] * len(seeds))
-            entry = {"baseline": name, "reference": ref_name, **seed_average([r.metrics for r in runs]),
-                     "params": row["params"]}
+            metrics, _g = run_reference(baseline_at(name, row["params"]), sim, ref_name, seeds, duration_s)
+            entry = {"baseline": name, "reference": ref_name, **metrics, "params": row["params"]}
             results.append(entry)
             if progress:
                 progress(entry)

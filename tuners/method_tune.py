@@ -37,14 +37,15 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from .bo import (PENALTY_NM, FAILED_COST_NM, TuneError, add_trials_bulk, claim_run, cvar, derived_seed,
-                 episode_cost, make_sampler, make_storage, redact)
+from .bo import (DEFAULT_STORAGE, PENALTY_NM, TuneConfig, TuneError, add_trials_bulk, claim_run, cvar,
+                 derived_seed, episode_cost, make_sampler, make_storage, redact)
 
 FORMAT = "piezo-lab-tuned-methods/1"
 #: the references each method is tuned at (the thesis's four)
 REFERENCES = ("stair", "sine30", "sine60", "sine100")
 THESIS = "thesis"
 THESIS_CONSTRAINT = "applies: the thesis's loop, sync mode stage2 (as tune)"
+_TUNE = TuneConfig()
 
 
 def method_names() -> list[str]:
@@ -141,40 +142,31 @@ class MethodTuneConfig:
 
     methods: list = field(default_factory=lambda: [THESIS])
     n_trials: int = 100
-    sampler: str = "tpe"
-    seed: int = 0
-    seeds: list = field(default_factory=lambda: [100, 101, 102, 103])
-    duration_s: float = 0.5
-    warmup_s: float = 0.1
-    alpha: float = 0.25
-    w_sync: float = 0.25
-    paths: str = "max"
-    min_margin: float = 0.2
+    # the recipe fields: tune's own defaults (tuners.bo.TuneConfig), so that one recipe is the lab's
+    sampler: str = _TUNE.sampler
+    seed: int = _TUNE.seed
+    seeds: list = field(default_factory=lambda: list(_TUNE.seeds))
+    duration_s: float = _TUNE.duration_s
+    warmup_s: float = _TUNE.warmup_s
+    alpha: float = _TUNE.alpha
+    w_sync: float = _TUNE.w_sync
+    paths: str = _TUNE.paths
+    min_margin: float = _TUNE.min_margin
     enqueue_published: bool = True
-    storage: str = "sqlite:///out/tune.db"
-    study_prefix: str = "piezo"
+    storage: str = DEFAULT_STORAGE
+    study_prefix: str = _TUNE.study_prefix
     params_path: str | None = None
     batch: int = 1
     references: list = field(default_factory=lambda: list(REFERENCES))
 
     def validate(self) -> "MethodTuneConfig":
-        if self.sampler not in ("tpe", "gp", "cmaes"):
-            raise TuneError(f"--sampler {self.sampler!r}: tpe, gp or cmaes")
-        if not (isinstance(self.n_trials, int) and self.n_trials >= 1):
-            raise TuneError(f"--trials {self.n_trials}: at least 1")
-        if not self.seeds:
-            raise TuneError("--seeds: at least one noise seed")
-        if not (0 < self.alpha <= 1):
-            raise TuneError(f"--alpha {self.alpha}: must be in (0, 1]")
-        if not (self.w_sync >= 0 and math.isfinite(self.w_sync)):
-            raise TuneError(f"--w-sync {self.w_sync}: must be >= 0")
-        if self.paths not in ("max", "mean"):
-            raise TuneError(f"--paths {self.paths!r} with --method: max or mean (rel is relative to the thesis "
-                            "table, which would favour the thesis's own structure)")
-        if not (0 <= self.min_margin < 1):
-            raise TuneError(f"--min-margin {self.min_margin}: must be in [0, 1)")
-        if not (self.duration_s > self.warmup_s + 0.02):
-            raise TuneError(f"--duration {self.duration_s} s: must exceed the warm-up {self.warmup_s} s by > 20 ms")
+        """The checks of ``tune`` on the shared fields (``TuneConfig.validate``), then this command's own."""
+        if self.paths == "rel":
+            raise TuneError("--paths rel with --method: max or mean (rel is relative to the thesis table, which "
+                            "would favour the thesis's own structure)")
+        TuneConfig(n_trials=self.n_trials, sampler=self.sampler, seed=self.seed, seeds=self.seeds,
+                   duration_s=self.duration_s, warmup_s=self.warmup_s, alpha=self.alpha, w_sync=self.w_sync,
+                   paths=self.paths, min_margin=self.min_margin).validate()
         if isinstance(self.batch, bool) or not isinstance(self.batch, int) or not 1 <= self.batch <= 256:
             raise TuneError(f"--batch {self.batch!r}: 1-256 trials per runner call with --method")
         bad = [r for r in self.references if r not in REFERENCES]
