@@ -1,7 +1,7 @@
 """The tunable parameters of each added compared method, in the form of ``control.gains.GAIN_BOUNDS``.
 
 ``PARAMETER_SPACES[method][name] = (low, high, log scale, unit, description)``: a box a tuner
-can sample (``piezo-lab tune --method NAME`` is for later; nothing here tunes). The gains the
+can sample (``piezo-lab tune --method NAME``, :mod:`tuners.method_tune`, tunes it). The gains the
 thesis's loop shares keep ``GAIN_BOUNDS``'s boxes, so that every method is searched over the same
 outer PI, F(z) and linearization ranges; a method's own parameters get their own. Integer
 parameters are listed in :data:`INTEGER`. :func:`published_point` gives a method's default
@@ -119,6 +119,10 @@ def published_point(method: str, reference: str) -> dict:
     return out
 
 
+#: the PI operators identified for ``baseline_with``: (twin digest, n_plays) -> model
+_PI_MODELS_N: dict = {}
+
+
 def baseline_with(method: str, **params):
     """The method with ``params`` (a point of its space) instead of its defaults, for every
     reference: a :class:`baselines.methods.Baseline` that ``evaluate`` can run."""
@@ -131,15 +135,14 @@ def baseline_with(method: str, **params):
     ff = b.feedforward
     if "n_plays" in params:
         n = int(params["n_plays"])
-        models: dict = {}
 
         def ff(sim, reference, _n=n):
             from .prandtl import identify_pi, pi_feedforward
 
-            key = sim.params.digest()
-            if key not in models:
-                models[key] = identify_pi(sim, n=_n)
-            return pi_feedforward(models[key], reference.values)
+            key = (sim.params.digest(), _n)
+            if key not in _PI_MODELS_N:          # once per twin and n (a tuner asks for many points)
+                _PI_MODELS_N[key] = identify_pi(sim, n=_n)
+            return pi_feedforward(_PI_MODELS_N[key], reference.values)
 
     return replace(b, gains=rule, feedforward=ff)
 
