@@ -1,5 +1,5 @@
-"""The compared baselines' whole-episode loop: one compiled loop for ``baselines/ccc.py`` and
-``baselines/fuzzy.py``.
+"""The compared baselines' whole-episode loop: one compiled loop for ``baselines/ccc.py``,
+``baselines/fuzzy.py`` and ``baselines/liu.py``.
 
 The kernel (``piezo_env/loop/kernel.py``) has one tracking loop on y0 and the thesis's sync PI;
 Koren's cross-coupled controller (two tracking loops) and the fuzzy sync unit need another
@@ -9,13 +9,15 @@ controller in the loop. :func:`_run_stage` is the kernel's loop, with the very p
 * ``LAW_THESIS`` (0): the thesis's ``controller_core`` with ``g_thesis`` (reproduces
   ``Simulator.run`` bit for bit, tested in both baselines' tests);
 * ``LAW_KOREN`` (1): :func:`baselines.ccc.koren_core` with the first ``NKG`` entries of ``g_law``;
-* ``LAW_FUZZY`` (2): :func:`baselines.fuzzy.fuzzy_core` with the first ``NFG`` entries of ``g_law``.
+* ``LAW_FUZZY`` (2): :func:`baselines.fuzzy.fuzzy_core` with the first ``NFG`` entries of ``g_law``;
+* ``LAW_LIU`` (4): :func:`baselines.liu.liu_core` with the first ``NHG`` entries of ``g_law`` and
+  this clock's V_e readings (``plant_sense``'s ai0, ai1 through ``daq_convert``).
 
-``g_law`` has ``NLG = max(NKG, NFG)`` entries (a shorter vector zero-padded by :func:`law_gains`)
-and the law's state ``ks`` ``NLS = max(NKS, NFS)`` entries; one loop, so one compile.
+``g_law`` has ``NLG = max(NKG, NFG, NHG)`` entries (a shorter vector zero-padded by :func:`law_gains`)
+and the law's state ``ks`` ``NLS = max(NKS, NFS, NHS)`` entries; one loop, so one compile.
 
-Imports: this module imports both cores; ``ccc.run_batch`` and ``fuzzy.run_batch`` import it
-inside the function, so neither core module imports the other or this one at import time.
+Imports: this module imports the cores; ``ccc.run_batch``, ``fuzzy.run_batch`` and ``liu.run_batch``
+import it inside the function, so no core module imports another or this one at import time.
 """
 
 from __future__ import annotations
@@ -31,15 +33,17 @@ from piezo_env.plant.tick import PlantState, load_state, plant_advance, plant_co
 
 from .ccc import NKG, NKS, koren_core
 from .fuzzy import NFG, NFS, fuzzy_core
+from .liu import NHG, NHS, liu_core
 
-__all__ = ["LAW_THESIS", "LAW_KOREN", "LAW_FUZZY", "NLG", "NLS", "law_gains", "run_stage"]
+__all__ = ["LAW_THESIS", "LAW_KOREN", "LAW_FUZZY", "LAW_LIU", "NLG", "NLS", "law_gains", "run_stage"]
 
 LAW_THESIS, LAW_KOREN, LAW_FUZZY = 0, 1, 2
+LAW_LIU = 4  # (3 is kept for the DOB law)
 #: length of the law gain vector g_law and of the law state ks
-NLG = max(NKG, NFG)
-NLS = max(NKS, NFS)
-# both laws' states are carried in one 9-float tuple in the loop (numba needs one type for it)
-assert NKS == NFS == NLS == 9, "the loop's law-state tuple is 9 floats; widen it with the states"
+NLG = max(NKG, NFG, NHG)
+NLS = max(NKS, NFS, NHS)
+# the laws' states are carried in one 9-float tuple in the loop (numba needs one type for it)
+assert NKS == NFS == NHS == NLS == 9, "the loop's law-state tuple is 9 floats; widen it with the states"
 
 
 def law_gains(vector=None) -> np.ndarray:
@@ -58,8 +62,8 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
                fs, cs, ks, stk, pre, meta, m, out, record, fx):
     """One stage, one whole episode: the loop of ``loop/kernel.run_stage`` with the controller
     ``law`` (``LAW_THESIS``: the thesis's ``controller_core`` with ``g_thesis``; ``LAW_KOREN``:
-    ``koren_core``, ``LAW_FUZZY``: ``fuzzy_core``, each with its leading entries of ``g_law``,
-    ``NLG`` long). ``ks``: the law's state, ``NLS`` long (unused by ``LAW_THESIS``). Constant
+    ``koren_core``, ``LAW_FUZZY``: ``fuzzy_core``, ``LAW_LIU``: ``liu_core`` with the V_e readings, each
+    with its leading entries of ``g_law``, ``NLG`` long). ``ks``: the law's state, ``NLS`` long (unused by ``LAW_THESIS``). Constant
     gains; no charge feedback. Returns the tick it stopped at."""
     pc = plant_constants(p, B, A, fs)
     lsb, daq_range, trav = p[L.P_DAQ_LSB], p[L.P_DAQ_RANGE], p[L.P_TRAVEL]
@@ -73,6 +77,8 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
           g_thesis[8], g_thesis[9])
     gk = (g_law[0], g_law[1], g_law[2], g_law[3], g_law[4], g_law[5], g_law[6], g_law[7], g_law[8])
     gf = (g_law[0], g_law[1], g_law[2], g_law[3], g_law[4], g_law[5], g_law[6], g_law[7], g_law[8], g_law[9], g_law[10])
+    gh = (g_law[0], g_law[1], g_law[2], g_law[3], g_law[4], g_law[5], g_law[6], g_law[7], g_law[8], g_law[9], g_law[10],
+          g_law[11])
     n_m, sa, sa2, mina, maxa = m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA]
     sb, sb2, minb, maxb = m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB]
     ss, ss2, mins, maxs = m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS]
@@ -100,9 +106,13 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
         elif law == 1:
             ctl, kst = koren_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gk, kst, cstk, cpre, cmeta, ckind, ccoef,
                                   ctable, cu_lo, cu_hi, ch)
-        else:
+        elif law == 2:
             ctl, kst = fuzzy_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gf, kst, cstk, cpre, cmeta, ckind, ccoef,
                                   ctable, cu_lo, cu_hi, ch)
+        else:
+            ctl, kst = liu_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gh, kst, cstk, cpre, cmeta, ckind, ccoef, ctable,
+                                cu_lo, cu_hi, ch, daq_convert(ai0, lsb, daq_range)[0],
+                                daq_convert(ai1, lsb, daq_range)[0])
         st, u0, u1, ao_c, amp_h, u_h0, u_h1 = plant_advance(pc, p, fs, st, y0, y1, ctl[0], ctl[1], stk0, pre0, meta0,
                                                             stk1, pre1, meta1, hkind, hcoef0, hcoef1, htable, fx)
         s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = st
@@ -172,14 +182,14 @@ def run_stage(sim, values, uff, noise, g_thesis, g_law, law, mask, ks, record: b
     :param values, uff, noise, mask: the reference [µm], feedforward [n, 2] [V], the noise, the
         metric mask, as ``baselines.ccc.run_batch`` builds them.
     :param g_thesis: the thesis gain vector (used by law 0).
-    :param g_law: the law's gains padded by :func:`law_gains` (used by laws 1, 2).
+    :param g_law: the law's gains padded by :func:`law_gains` (used by laws 1, 2, 4).
     :param ks: a callable cs → the law's initial state (``NLS`` floats) from the stage's initial
         controller state ``cs``.
     :returns: (metric accumulators m, recorded signals out (1 row unless ``record``), the law's
         final state).
     """
-    if law not in (LAW_THESIS, LAW_KOREN, LAW_FUZZY):
-        raise ValueError(f"law = {law!r}: expected 0 (thesis), 1 (Koren) or 2 (fuzzy)")
+    if law not in (LAW_THESIS, LAW_KOREN, LAW_FUZZY, LAW_LIU):
+        raise ValueError(f"law = {law!r}: expected 0 (thesis), 1 (Koren), 2 (fuzzy) or 4 (Liu)")
     g_law = np.ascontiguousarray(g_law, dtype=float)
     if g_law.shape != (NLG,):
         raise ValueError(f"g_law must have {NLG} entries (law_gains pads it), got shape {g_law.shape}")
