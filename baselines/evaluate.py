@@ -156,7 +156,8 @@ def format_comparison(all_report: dict) -> str:
         lines += ["", f"{fig_std} / {fig_rng}: {pub['source']} vs the thesis", head]
         lines.append(f"{'published ' + key[:12]:22s} " + " ".join(f"{_f(pub['std_nm'][r], 2, 9)}" for r in REFERENCES))
         lines.append(f"{'published thesis':22s} " + " ".join(f"{_f(pub_th['std_nm'][r], 2, 9)}" for r in REFERENCES))
-        tw = methods.get(key)
+        tw = methods.get(key) or next((rep for n, rep in methods.items() if n in BASELINES
+                                        and BASELINES[n].published == key), None)
         if tw:
             lines.append(f"{'twin ' + key[:17]:22s} " + " ".join(f"{_f(e['error_std_nm']['b'], 2, 9)}" for e in tw["results"]))
         else:

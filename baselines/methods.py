@@ -36,6 +36,10 @@ name                      what runs on the twin
                           subtracts it; the outer PI, no linearization, no sync (:mod:`baselines.dob`)
 ``shih_fuzzy``            the thesis's structure with the sync PI replaced by a self-tuning
                           fuzzy PI (Shih, ch. 7.5.1; Mudi & Pal's form, :mod:`baselines.fuzzy`)
+``liu_observer``          Liu et al.: a measurement-based hysteresis observer (V_e, y and the
+                          amplifier model, eqs. 4.8-4.9) blended with a Preisach estimator, the
+                          estimate compensated in the command; the outer PI, no sync
+                          (:mod:`baselines.liu`)
 ========================  ==================================================================
 
 The gains of the compared papers are not published for this stage; each baseline uses the
@@ -275,6 +279,13 @@ BASELINES: dict[str, Baseline] = {b.name: b for b in (
              runner=lambda *a, **k: __import__("baselines.fuzzy").fuzzy.run_batch(*a, **k),
              notes=("The thesis's loop with its sync PI replaced by a 7×7 MacVicar-Whelan fuzzy PI on y0 − y1 "
                     "(weighted average) and Mudi & Pal's gain-updating factor α; linear core at α = 1 = D.",)),
+    Baseline("liu_observer", "hybrid hysteresis observer + Preisach estimator (Liu et al.)",
+             "ch. 4.1, 7.6.4, Figs. 7-25…7-30",
+             lambda ref: __import__("baselines.liu").liu.published_gains(ref),
+             runner=lambda *a, **k: __import__("baselines.liu").liu.run_batch(*a, **k), published="hybrid_observer",
+             notes=("ĥ = Prsh(c + u_cmp,k−1) + d̂, d̂ the 100 Hz low-pass of the observer's (û_h − κ·v̂)/10 minus the "
+                    "model (eqs. 4.8-4.9, both stacks); u = c + ĥ/(1 − κ) on each axis; the thesis's outer PI on y0 "
+                    "as the master command, no sync.",)),
 )}
 
 

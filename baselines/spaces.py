@@ -84,6 +84,25 @@ ROBUST_STABILITY["shih_fuzzy"] = (
 _GAIN_NAMES |= {"g_e", "g_de", "g_u", "gamma"}
 
 
+# liu_observer (baselines/liu.py, eqs. L1-L6): the outer PI's box, the blend corner and the compensation gain;
+# the observer's constants (circuit, amplifier, κ) are measured quantities of the stage, not gains to search
+PARAMETER_SPACES["liu_observer"] = {
+    **_OUTER,
+    "f_blend_hz": (1.0, 2000.0, True, "Hz", "corner f_b of the observer/Preisach-estimator blend (eq. L4; default 100: "
+                                           "the observer below, the model's increments above)"),
+    "k_h": (0.0, 1.5, False, "1", "compensation gain of the hysteresis estimate (eq. L5; default 1, the estimate "
+                                  "compensated in full)"),
+}
+ROBUST_STABILITY["liu_observer"] = (
+    "applies: the thesis's loop with sync mode off and the linearization off. With the loss linear (slope κ) the "
+    "observer reads ĥ_obs = 0 and the Preisach estimator's slope at a reversal is 0, so the compensation adds "
+    "nothing to the linear loop of piezo_env.stability, whose actuator ψ_i(z) is exactly the plant that an exact "
+    "estimate leaves (loss slope q00 = κ); what the estimate misses is the residue that ch. 6.4's uncertainty "
+    "covers. Outside the model: a mismatch of κ closes a loop through the blend of gain |Δκ|/(1 − κ), and the "
+    "hysteretic loop u_cmp → h(u) → ĥ of gain k_h·h′/(1 − κ), < 1 where the loss's slope κ + h′ < 1 (eq. L5)")
+_GAIN_NAMES |= {"f_blend_hz", "k_h"}
+
+
 def _check(method: str, params: dict) -> dict:
     try:
         space = PARAMETER_SPACES[method]
