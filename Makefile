@@ -42,7 +42,7 @@ rl: $(STAMP)
 
 # numba's disk cache does not notice edits to inlined helpers in other files: start clean
 clear-numba-cache:
-	find piezo_env -name '*.nbi' -delete -o -name '*.nbc' -delete
+	find piezo_env baselines tuners -name '*.nbi' -delete -o -name '*.nbc' -delete
 
 test: $(STAMP) clear-numba-cache
 	$(BIN)/python -m pytest

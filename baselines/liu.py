@@ -174,6 +174,14 @@ class LiuGains:
     def as_dict(self) -> dict:
         return {"structure": "liu_observer", **asdict(self)}
 
+    def linear_model_gains(self):
+        """The thesis gains whose linear loop ``piezo_env.stability`` certifies for this method: the
+        outer PI and F(z), linearization and sync off (with an exact estimate, (L5) cancels the
+        hysteresis and the loop is that linear model; ``spaces.ROBUST_STABILITY``)."""
+        from piezo_env.control.gains import Gains
+
+        return Gains(kp=self.kp, ki=self.ki, beta_f=self.beta_f, compensation=False, sync_mode="off")
+
 
 @nb.njit(cache=True, inline="always")
 def _axis(m, v_hat, s, u_cmp, ve, y, kappa, lam, kh, on, amp_gain, amp_a, re, ry, stk, pre, meta, kind, coeffs, table,

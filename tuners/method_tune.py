@@ -220,6 +220,9 @@ class MethodObjective:
     def margin(self, gains) -> float:
         from piezo_env.stability import small_gain
 
+        # a method with its own gains type names the thesis gains of its certified linear loop
+        if hasattr(gains, "linear_model_gains"):
+            gains = gains.linear_model_gains()
         return float(small_gain(gains, self.sim.params, with_margins=False)["max_relative_uncertainty"])
 
     def score(self, points: list[dict]) -> list[dict]:
