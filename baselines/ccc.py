@@ -33,7 +33,7 @@ the synchronisation structure differs from the thesis's. The PI integrators accu
 The twin's kernel (``piezo_env/loop/kernel.py``) has one tracking loop (on y0); (K1) needs a
 second one on y1. Rather than a new mode in the central kernel, :func:`run_batch` runs the
 compared baselines' compiled whole-episode loop, ``baselines.compared_loop._run_stage`` (shared
-with ``baselines/fuzzy.py``), with the very plant calls of the kernel (``plant/tick.py``) and the
+with ``baselines/fuzzy.py`` and ``baselines/dob.py``), with the very plant calls of the kernel (``plant/tick.py``) and the
 kernel's metric accumulators. Its thesis law runs ``controller_core`` in that loop: it
 reproduces ``Simulator.run`` bit for bit (tested), which proves the loop; its Koren law runs
 :func:`koren_core`, tested against the plain-Python :func:`koren_step_py`.
@@ -47,13 +47,11 @@ from dataclasses import asdict, dataclass, fields
 import numba as nb
 import numpy as np
 
-from piezo_env import layout as L
 from piezo_env.control.compensator import compensator_output, compensator_step
 from piezo_env.control.controller import CS_PREV0, CS_PREV1
-from piezo_env.control.gains import GainError, Gains
+from piezo_env.control.gains import GainError
 from piezo_env.control.tracking import feedback_filter
 from piezo_env.hysteresis.preisach import preisach_step
-from piezo_env.metrics import summarize
 
 __all__ = ["KorenGains", "koren_core", "koren_step_py", "run_batch", "NKG", "KOREN_STATE"]
 
@@ -193,37 +191,7 @@ def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None) ->
         :class:`~piezo_env.control.gains.Gains` (the thesis's controller in this loop).
     :returns: ``piezo_env.simulator.Result`` per stage (the same metrics and signals).
     """
-    from piezo_env.simulator import GainSchedule, Result
+    from . import compared_loop
 
-    from .compared_loop import LAW_KOREN, LAW_THESIS, law_gains, run_stage
-
-    n = len(references)
-    if not (len(gains) == len(seeds) == n) or n == 0:
-        raise ValueError(f"need as many gains ({len(gains)}) and seeds ({len(seeds)}) as references ({n}), n > 0")
-    if sim.charge_feedback is not None:
-        raise ValueError("the cross-coupled loop does not read the charge (charge_feedback is for the kernel)")
-    results = []
-    for s, (ref, g) in enumerate(zip(references, gains)):
-        if ref.kind != "position":
-            raise ValueError(f"reference {ref.name}: the cross-coupled loop tracks a position reference (µm)")
-        if abs(ref.sample_rate_hz - 1.0 / sim.ts) > 1e-9:
-            raise ValueError(f"reference {ref.name} is sampled at {ref.sample_rate_hz} Hz, the twin at {1 / sim.ts} Hz")
-        nt = ref.n
-        uff = np.zeros((nt, 2))
-        if u_ff is not None and u_ff[s] is not None:
-            ff = np.asarray(u_ff[s], dtype=float)
-            ff = np.column_stack([ff, ff]) if ff.shape == (nt,) else ff
-            if ff.shape != (nt, 2) or not np.all(np.isfinite(ff)):
-                raise ValueError(f"u_ff[{s}] must be {nt} finite voltages [V] or [{nt}, 2]")
-            uff += ff
-        if isinstance(g, KorenGains):
-            law, gt, gl = LAW_KOREN, Gains().vector(), law_gains(g.vector())
-        elif isinstance(g, Gains):
-            law, gt, gl = LAW_THESIS, g.vector(), law_gains()
-        else:
-            raise GainError(f"gains[{s}]: expected KorenGains or Gains, got {type(g).__name__}")
-        m, out, _ks = run_stage(sim, ref.values, uff, sim.noise(nt, seeds[s]), gt, gl, law, ref.mask, initial_state,
-                                record)
-        sig = {name: out[:, i].copy() for i, name in enumerate(L.SIGNALS)} if record else None
-        results.append(Result(summarize(m), sig, ref, GainSchedule([0], [g]), int(seeds[s])))
-    return results
+    return compared_loop.run_batch(sim, references, gains, seeds, record, u_ff, loop="the cross-coupled loop",
+                                   law=compared_loop.LAW_KOREN, law_type=KorenGains, initial_state=initial_state)

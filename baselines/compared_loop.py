@@ -1,23 +1,36 @@
 """The compared baselines' whole-episode loop: one compiled loop for ``baselines/ccc.py``,
-``baselines/fuzzy.py`` and ``baselines/liu.py``.
+``baselines/fuzzy.py``, ``baselines/dob.py`` and ``baselines/liu.py``, and the ``run_batch`` the
+four share.
 
 The kernel (``piezo_env/loop/kernel.py``) has one tracking loop on y0 and the thesis's sync PI;
-Koren's cross-coupled controller (two tracking loops) and the fuzzy sync unit need another
-controller in the loop. :func:`_run_stage` is the kernel's loop, with the very plant calls of
-``plant/tick.py`` and the kernel's metric accumulators, and a controller chosen by ``law``:
+Koren's cross-coupled controller (two tracking loops), the fuzzy sync unit, Yi's disturbance
+observer and Liu's hybrid observer need another controller in the loop. :func:`_run_stage` is the
+kernel's loop, with the very plant calls of ``plant/tick.py`` and the kernel's metric
+accumulators, and a controller chosen by ``law``:
 
 * ``LAW_THESIS`` (0): the thesis's ``controller_core`` with ``g_thesis`` (reproduces
-  ``Simulator.run`` bit for bit, tested in both baselines' tests);
+  ``Simulator.run`` bit for bit, tested in the baselines' tests);
 * ``LAW_KOREN`` (1): :func:`baselines.ccc.koren_core` with the first ``NKG`` entries of ``g_law``;
 * ``LAW_FUZZY`` (2): :func:`baselines.fuzzy.fuzzy_core` with the first ``NFG`` entries of ``g_law``;
+* ``LAW_DOB`` (3): :func:`baselines.dob.dob_core` with the first ``NDG`` entries of ``g_law`` and
+  P0⁻¹ (``inv_b``, ``inv_a``; 1-element dummies for the other laws); both actuators get its c;
 * ``LAW_LIU`` (4): :func:`baselines.liu.liu_core` with the first ``NHG`` entries of ``g_law`` and
   this clock's V_e readings (``plant_sense``'s ai0, ai1 through ``daq_convert``).
 
-``g_law`` has ``NLG = max(NKG, NFG, NHG)`` entries (a shorter vector zero-padded by :func:`law_gains`)
-and the law's state ``ks`` ``NLS = max(NKS, NFS, NHS)`` entries; one loop, so one compile.
+``g_law`` has ``NLG = max(NKG, NFG, NDG, NHG)`` entries (a shorter vector zero-padded by
+:func:`law_gains`) and the law's state ``ks`` ``NLS = max(NKS, NFS, NST, NHS)`` entries (a shorter
+initial state zero-padded by :func:`run_stage`); one loop, so one compile. Koren's, the fuzzy and
+Liu's law's states are carried in the loop as one tuple of their ``NTS`` = 9 floats (numba needs
+one type for it, so all must keep that length) and stored back into ``ks`` at the end; the DOB's
+``dob_core`` updates ``ks`` in place (its first ``NST`` entries) instead.
 
-Imports: this module imports the cores; ``ccc.run_batch``, ``fuzzy.run_batch`` and ``liu.run_batch``
-import it inside the function, so no core module imports another or this one at import time.
+:func:`run_batch` is the three modules' ``run_batch``: the checks of the references, the
+feed-forward, the law per stage (the module's gains type, or a thesis ``Gains``), the noise and
+the metric mask; each module passes its law, its gains type and its initial law state.
+
+Imports: this module imports the four cores; ``ccc.run_batch``, ``fuzzy.run_batch``,
+``dob.run_batch`` and ``liu.run_batch`` import it inside the function, so no core module imports another or this one
+at import time.
 """
 
 from __future__ import annotations
@@ -27,23 +40,30 @@ import numpy as np
 
 from piezo_env import layout as L
 from piezo_env.control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_PREV0, CS_PREV1, CS_SYNC, CS_YF, controller_core
+from piezo_env.control.gains import GainError, Gains
 from piezo_env.control.observer import observe_u_remain
+from piezo_env.metrics import summarize
 from piezo_env.plant.sensing import daq_convert
 from piezo_env.plant.tick import PlantState, load_state, plant_advance, plant_constants, plant_position, plant_sense, store_state
 
 from .ccc import NKG, NKS, koren_core
+from .dob import NDG, NST, dob_core
 from .fuzzy import NFG, NFS, fuzzy_core
 from .liu import NHG, NHS, liu_core
 
-__all__ = ["LAW_THESIS", "LAW_KOREN", "LAW_FUZZY", "LAW_LIU", "NLG", "NLS", "law_gains", "run_stage"]
+__all__ = ["LAW_THESIS", "LAW_KOREN", "LAW_FUZZY", "LAW_DOB", "LAW_LIU", "NLG", "NLS", "law_gains", "run_stage",
+           "run_batch"]
 
-LAW_THESIS, LAW_KOREN, LAW_FUZZY = 0, 1, 2
-LAW_LIU = 4  # (3 is kept for the DOB law)
+LAW_THESIS, LAW_KOREN, LAW_FUZZY, LAW_DOB, LAW_LIU = 0, 1, 2, 3, 4
 #: length of the law gain vector g_law and of the law state ks
-NLG = max(NKG, NFG, NHG)
-NLS = max(NKS, NFS, NHS)
-# the laws' states are carried in one 9-float tuple in the loop (numba needs one type for it)
-assert NKS == NFS == NHS == NLS == 9, "the loop's law-state tuple is 9 floats; widen it with the states"
+NLG = max(NKG, NFG, NDG, NHG)
+NLS = max(NKS, NFS, NST, NHS)
+#: length of the tuple that carries Koren's, the fuzzy and Liu's law's state in the loop
+NTS = 9
+# the tuple laws' states are carried in one 9-float tuple in the loop (numba needs one type for it)
+assert NKS == NFS == NHS == NTS, "the loop's law-state tuple is 9 floats; widen it with the states"
+#: the P0⁻¹ arguments of the laws other than LAW_DOB (unread)
+NO_INVERSE = np.zeros(1)
 
 
 def law_gains(vector=None) -> np.ndarray:
@@ -58,13 +78,14 @@ def law_gains(vector=None) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_thesis, g_law, law, mask,
-               fs, cs, ks, stk, pre, meta, m, out, record, fx):
+def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_thesis, g_law, inv_b, inv_a, law,
+               mask, fs, cs, ks, stk, pre, meta, m, out, record, fx):
     """One stage, one whole episode: the loop of ``loop/kernel.run_stage`` with the controller
     ``law`` (``LAW_THESIS``: the thesis's ``controller_core`` with ``g_thesis``; ``LAW_KOREN``:
-    ``koren_core``, ``LAW_FUZZY``: ``fuzzy_core``, ``LAW_LIU``: ``liu_core`` with the V_e readings, each
-    with its leading entries of ``g_law``, ``NLG`` long). ``ks``: the law's state, ``NLS`` long (unused by ``LAW_THESIS``). Constant
-    gains; no charge feedback. Returns the tick it stopped at."""
+    ``koren_core``, ``LAW_FUZZY``: ``fuzzy_core``, ``LAW_DOB``: ``dob_core`` with P0⁻¹ = ``inv_b``,
+    ``inv_a``, ``LAW_LIU``: ``liu_core`` with the V_e readings, each with its leading entries of
+    ``g_law``, ``NLG`` long). ``ks``: the law's state, ``NLS`` long (unused by ``LAW_THESIS``).
+    Constant gains; no charge feedback. Returns the tick it stopped at."""
     pc = plant_constants(p, B, A, fs)
     lsb, daq_range, trav = p[L.P_DAQ_LSB], p[L.P_DAQ_RANGE], p[L.P_TRAVEL]
     obs_cp, obs_ce, obs_tem = p[L.P_OBS_CP], p[L.P_OBS_CE], p[L.P_OBS_TEM]
@@ -100,15 +121,18 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
         rk = r[k]
         yt0, yt1, y0m, y1m, ai0, ai1, clips = plant_sense(pc, p, fs, st, y0, y1, noise, k, fx)
         ai_clip += clips
-        if law == 0:
+        if law == LAW_THESIS:
             ctl, cst = controller_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gt, cst, cstk, cpre, cmeta, ckind, ccoef,
                                        ctable, cu_lo, cu_hi, ch)
-        elif law == 1:
+        elif law == LAW_KOREN:
             ctl, kst = koren_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gk, kst, cstk, cpre, cmeta, ckind, ccoef,
                                   ctable, cu_lo, cu_hi, ch)
-        elif law == 2:
+        elif law == LAW_FUZZY:
             ctl, kst = fuzzy_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gf, kst, cstk, cpre, cmeta, ckind, ccoef,
                                   ctable, cu_lo, cu_hi, ch)
+        elif law == LAW_DOB:
+            c, u_ctrl, dhat = dob_core(y0m, rk, uff[k, 0], g_law, inv_b, inv_a, ks)
+            ctl = (c, c + (uff[k, 1] - uff[k, 0]), u_ctrl, -dhat, -dhat)
         else:
             ctl, kst = liu_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gh, kst, cstk, cpre, cmeta, ckind, ccoef, ctable,
                                 cu_lo, cu_hi, ch, daq_convert(ai0, lsb, daq_range)[0],
@@ -166,8 +190,9 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
             o[L.SIG_U_REMAIN1] = observe_u_remain(ve1, y1m, obs_ce, obs_tem, obs_cp) / L.REF_GAIN
     store_state(fs, PlantState(s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1))
     cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1] = cst
-    for j in range(NLS):
-        ks[j] = kst[j]
+    if law != LAW_DOB:  # dob_core updated ks in place
+        for j in range(NTS):
+            ks[j] = kst[j]
     m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA] = n_m, sa, sa2, mina, maxa
     m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB] = sb, sb2, minb, maxb
     m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS] = ss, ss2, mins, maxs
@@ -176,32 +201,97 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
     return stop
 
 
-def run_stage(sim, values, uff, noise, g_thesis, g_law, law, mask, ks, record: bool) -> tuple:
+def run_stage(sim, values, uff, noise, g_thesis, g_law, law, mask, ks, record: bool, inverse=None) -> tuple:
     """Run one stage of ``sim`` from its initial state through :func:`_run_stage`.
 
     :param values, uff, noise, mask: the reference [µm], feedforward [n, 2] [V], the noise, the
-        metric mask, as ``baselines.ccc.run_batch`` builds them.
+        metric mask, as :func:`run_batch` builds them.
     :param g_thesis: the thesis gain vector (used by law 0).
-    :param g_law: the law's gains padded by :func:`law_gains` (used by laws 1, 2, 4).
-    :param ks: a callable cs → the law's initial state (``NLS`` floats) from the stage's initial
-        controller state ``cs``.
+    :param g_law: the law's gains padded by :func:`law_gains` (used by laws 1-4).
+    :param ks: a callable cs → the law's initial state (at most ``NLS`` floats, zero-padded) from
+        the stage's initial controller state ``cs``.
+    :param inverse: ``LAW_DOB``'s P0⁻¹, (b, a) (``baselines.dob.inverse_coefficients``); unread
+        by the other laws.
     :returns: (metric accumulators m, recorded signals out (1 row unless ``record``), the law's
-        final state).
+        final state, ``NLS`` floats).
     """
-    if law not in (LAW_THESIS, LAW_KOREN, LAW_FUZZY, LAW_LIU):
-        raise ValueError(f"law = {law!r}: expected 0 (thesis), 1 (Koren), 2 (fuzzy) or 4 (Liu)")
+    if law not in (LAW_THESIS, LAW_KOREN, LAW_FUZZY, LAW_DOB, LAW_LIU):
+        raise ValueError(f"law = {law!r}: expected 0 (thesis), 1 (Koren), 2 (fuzzy), 3 (DOB) or 4 (Liu)")
     g_law = np.ascontiguousarray(g_law, dtype=float)
     if g_law.shape != (NLG,):
         raise ValueError(f"g_law must have {NLG} entries (law_gains pads it), got shape {g_law.shape}")
+    if law == LAW_DOB:
+        if inverse is None:
+            raise ValueError("the DOB law needs its P0⁻¹ (inverse = (b, a))")
+        inv_b, inv_a = (np.ascontiguousarray(x, dtype=float) for x in inverse)
+    else:
+        inv_b, inv_a = NO_INVERSE, NO_INVERSE
     values = np.ascontiguousarray(values, dtype=float)
     nt = values.shape[0]
     fs, cs, stk, pre, meta, m = (a[0] for a in sim.initial_state(1))
-    st = np.ascontiguousarray(ks(cs), dtype=float)
-    if st.shape != (NLS,):
-        raise ValueError(f"the law state must have {NLS} entries, got shape {st.shape}")
+    st0 = np.asarray(ks(cs), dtype=float)
+    if st0.ndim != 1 or st0.size > NLS:
+        raise ValueError(f"the law state has at most {NLS} entries, got shape {st0.shape}")
+    st = np.zeros(NLS)
+    st[:st0.size] = st0
     out = np.zeros((nt if record else 1, L.NSIG))
     fx = bool(sim.P[L.P_FX] != 0.0)
     _run_stage(sim.P, sim.B, sim.A, sim.hkind, sim.plant_coeffs, sim.htable, sim.controller_coeffs, np.zeros((1, 1)),
-               values, uff, noise, g_thesis, g_law, law,
+               values, uff, noise, g_thesis, g_law, inv_b, inv_a, law,
                np.ascontiguousarray(mask, dtype=np.uint8), fs, cs, st, stk, pre, meta, m, out, record, fx)
     return m, out, st
+
+
+def run_batch(sim, references, gains, seeds, record: bool, u_ff, *, loop: str, law: int, law_type: type,
+              initial_state, inverse=None, final_state=None) -> list:
+    """The ``run_batch`` of ``baselines/ccc.py``, ``fuzzy.py``, ``dob.py`` and ``liu.py``: the arguments of
+    ``Simulator.run_batch``, each stage through :func:`run_stage`.
+
+    A stage whose gains are a ``law_type`` runs ``law`` with ``g_law = law_gains(gains.vector())``;
+    a constant thesis :class:`~piezo_env.control.gains.Gains` runs ``LAW_THESIS`` (the thesis's
+    controller in this loop). The feed-forward ``u_ff[s]`` is None, n voltages (both actuators) or
+    [n, 2].
+
+    :param loop: the loop's name in the error messages (e.g. ``"the cross-coupled loop"``).
+    :param initial_state: cs → the law's initial state (:func:`run_stage`'s ``ks``).
+    :param inverse: gains → the law's P0⁻¹ (b, a), for ``LAW_DOB``.
+    :param final_state: None, or a callable that receives each stage's final law state (``NLS`` floats).
+    :returns: ``piezo_env.simulator.Result`` per stage.
+    """
+    from piezo_env.simulator import GainSchedule, Result
+
+    n = len(references)
+    if not (len(gains) == len(seeds) == n) or n == 0:
+        raise ValueError(f"need as many gains ({len(gains)}) and seeds ({len(seeds)}) as references ({n}), n > 0")
+    if sim.charge_feedback is not None:
+        raise ValueError(f"{loop} does not read the charge (charge_feedback is for the kernel)")
+    results = []
+    for s, (ref, g) in enumerate(zip(references, gains)):
+        if ref.kind != "position":
+            raise ValueError(f"reference {ref.name}: {loop} tracks a position reference (µm)")
+        if abs(ref.sample_rate_hz - 1.0 / sim.ts) > 1e-9:
+            raise ValueError(f"reference {ref.name} is sampled at {ref.sample_rate_hz} Hz, the twin at {1 / sim.ts} Hz")
+        nt = ref.n
+        uff = np.zeros((nt, 2))
+        if u_ff is not None and u_ff[s] is not None:
+            ff = np.asarray(u_ff[s], dtype=float)
+            ff = np.column_stack([ff, ff]) if ff.shape == (nt,) else ff
+            if ff.shape != (nt, 2) or not np.all(np.isfinite(ff)):
+                raise ValueError(f"u_ff[{s}] must be {nt} finite voltages [V] or [{nt}, 2]")
+            uff += ff
+        inv = None
+        if isinstance(g, law_type):
+            stage_law, gt, gl = law, Gains().vector(), law_gains(g.vector())
+            if inverse is not None:
+                inv = inverse(g)
+        elif isinstance(g, Gains):
+            stage_law, gt, gl = LAW_THESIS, g.vector(), law_gains()
+        else:
+            raise GainError(f"gains[{s}]: expected {law_type.__name__} or Gains, got {type(g).__name__}")
+        m, out, ks = run_stage(sim, ref.values, uff, sim.noise(nt, seeds[s]), gt, gl, stage_law, ref.mask,
+                               initial_state, record, inv)
+        if final_state is not None:
+            final_state(ks)
+        sig = {name: out[:, i].copy() for i, name in enumerate(L.SIGNALS)} if record else None
+        results.append(Result(summarize(m), sig, ref, GainSchedule([0], [g]), int(seeds[s])))
+    return results

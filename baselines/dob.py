@@ -39,10 +39,11 @@ Defaults (the thesis gives none): n = 2 (Q rolls off faster than P0⁻¹'s 960 H
 f_Q = 300 Hz, the band over which G was identified (the chirp's pre-filter corner, eq. 5.19), i.e.
 where the nominal model is trusted; above the 100 Hz reference and below the ~950 Hz resonance.
 
-Like :mod:`baselines.ccc`, this module runs its own compiled whole-episode loop with the kernel's
-plant calls (``plant/tick.py``) and metric accumulators; ``law = 0`` runs the thesis's
-``controller_core`` in it (bit-equal to ``Simulator.run``, tested), ``law = 1`` :func:`dob_core`,
-tested against the plain-Python :func:`dob_step_py`.
+Like :mod:`baselines.ccc`, :func:`run_batch` runs the compared baselines' compiled whole-episode
+loop, ``baselines.compared_loop._run_stage`` (the kernel's plant calls, ``plant/tick.py``, and metric
+accumulators); its thesis law runs ``controller_core`` in it (bit-equal to ``Simulator.run``,
+tested), its DOB law (``LAW_DOB``) :func:`dob_core`, tested against the plain-Python
+:func:`dob_step_py`.
 
 Yi et al. compare on a single-actuator stage with 0.5 µm sines at 1, 10 and 100 Hz (Fig. 7-18; the
 thesis's method on the same signals, Fig. 7-19): :func:`yi_references`. The thesis prints only the
@@ -58,13 +59,7 @@ from dataclasses import asdict, dataclass, fields
 import numba as nb
 import numpy as np
 
-from piezo_env import layout as L
-from piezo_env.control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_PREV0, CS_PREV1, CS_SYNC, CS_YF, controller_core
 from piezo_env.control.gains import GainError, Gains
-from piezo_env.control.observer import observe_u_remain
-from piezo_env.metrics import summarize
-from piezo_env.plant.sensing import daq_convert
-from piezo_env.plant.tick import PlantState, load_state, plant_advance, plant_constants, plant_position, plant_sense, store_state
 
 __all__ = ["DobGains", "dob_core", "dob_step_py", "nominal_model", "q_response", "run_batch", "yi_references",
            "YI_FREQS_HZ", "YI_AMPLITUDE_UM", "NQ_MAX", "NINV"]
@@ -261,160 +256,31 @@ def new_state_py() -> dict:
     return {"integ": 0.0, "yf": 0.0, "c_prev": 0.0, "y_hist": [], "v_hist": [], "q": [0.0] * NQ_MAX}
 
 
-@nb.njit(cache=True)
-def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_thesis, g_dob, inv_b, inv_a, law,
-               mask, fs, cs, ds, stk, pre, meta, m, out, record, fx):
-    """One stage, one whole episode: the loop of ``loop/kernel.run_stage`` (as ``baselines.ccc``)
-    with the controller ``law`` (0: the thesis's ``controller_core``; 1: :func:`dob_core`, both
-    actuators get c). Constant gains; no charge feedback. Returns the tick it stopped at."""
-    pc = plant_constants(p, B, A, fs)
-    lsb, daq_range, trav = p[L.P_DAQ_LSB], p[L.P_DAQ_RANGE], p[L.P_TRAVEL]
-    obs_cp, obs_ce, obs_tem = p[L.P_OBS_CP], p[L.P_OBS_CE], p[L.P_OBS_TEM]
-    cu_lo, cu_hi, ch = p[L.P_CU_LO], p[L.P_CU_HI], p[L.P_CH]
-    ckind = int(p[L.P_CKIND])
-    s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = load_state(fs)
-    cst = (cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1])
-    gt = (g_thesis[0], g_thesis[1], g_thesis[2], g_thesis[3], g_thesis[4], g_thesis[5], g_thesis[6], g_thesis[7],
-          g_thesis[8], g_thesis[9])
-    n_m, sa, sa2, mina, maxa = m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA]
-    sb, sb2, minb, maxb = m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB]
-    ss, ss2, mins, maxs = m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS]
-    u0sq, u1sq, ao_clip, amp_hit, ai_clip = m[L.M_U0SQ], m[L.M_U1SQ], m[L.M_AO_CLIP], m[L.M_AMP_HIT], m[L.M_AI_CLIP]
-    travel, ticks = m[L.M_TRAVEL], m[L.M_TICKS]
-    stk0, pre0, meta0, hcoef0 = stk[0], pre[0], meta[0], hcoef[0]
-    stk1, pre1, meta1, hcoef1 = stk[1], pre[1], meta[1], hcoef[1]
-    cstk, cpre, cmeta = stk[2:4], pre[2:4], meta[2:4]
-    n = r.shape[0]
-    stop = n
-    for k in range(n):
-        st = PlantState(s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1)
-        y0, y1 = plant_position(st)
-        if not (np.isfinite(y0) and np.isfinite(y1)) or abs(y0) > L.DIVERGE_UM or abs(y1) > L.DIVERGE_UM:
-            m[L.M_STATUS] = L.STATUS_DIVERGED
-            m[L.M_STOP_TICK] = k
-            stop = k
-            break
-        rk = r[k]
-        yt0, yt1, y0m, y1m, ai0, ai1, clips = plant_sense(pc, p, fs, st, y0, y1, noise, k, fx)
-        ai_clip += clips
-        if law == 0:
-            ctl, cst = controller_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gt, cst, cstk, cpre, cmeta, ckind, ccoef,
-                                       ctable, cu_lo, cu_hi, ch)
-        else:
-            c, u_ctrl, dhat = dob_core(y0m, rk, uff[k, 0], g_dob, inv_b, inv_a, ds)
-            ctl = (c, c + (uff[k, 1] - uff[k, 0]), u_ctrl, -dhat, -dhat)
-        st, u0, u1, ao_c, amp_h, u_h0, u_h1 = plant_advance(pc, p, fs, st, y0, y1, ctl[0], ctl[1], stk0, pre0, meta0,
-                                                            stk1, pre1, meta1, hkind, hcoef0, hcoef1, htable, fx)
-        s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = st
-        ao_clip += ao_c
-        amp_hit += 0.0 + amp_h
-        ticks += 1.0
-        if abs(yt0) > trav or abs(yt1) > trav:
-            travel += 1.0
-        if mask[k]:
-            ea = rk - y0m
-            eb = rk - y1m
-            es = y0m - y1m
-            n_m += 1.0
-            sa += ea
-            sa2 += ea * ea
-            mina = min(mina, ea)
-            maxa = max(maxa, ea)
-            sb += eb
-            sb2 += eb * eb
-            minb = min(minb, eb)
-            maxb = max(maxb, eb)
-            ss += es
-            ss2 += es * es
-            mins = min(mins, es)
-            maxs = max(maxs, es)
-            u0sq += u0 * u0
-            u1sq += u1 * u1
-        if record:
-            ve0 = daq_convert(ai0, lsb, daq_range)[0]
-            ve1 = daq_convert(ai1, lsb, daq_range)[0]
-            o = out[k]
-            o[L.SIG_R] = rk
-            o[L.SIG_Y0] = yt0
-            o[L.SIG_Y1] = yt1
-            o[L.SIG_Y0_MEAS] = y0m
-            o[L.SIG_Y1_MEAS] = y1m
-            o[L.SIG_U_CTRL] = ctl[2]
-            o[L.SIG_U0] = ctl[0]
-            o[L.SIG_U1] = ctl[1]
-            o[L.SIG_U_CMP0] = ctl[3]
-            o[L.SIG_U_CMP1] = ctl[4]
-            o[L.SIG_V_AMP0] = v_amp0
-            o[L.SIG_V_AMP1] = v_amp1
-            o[L.SIG_U_H0] = u_h0
-            o[L.SIG_U_H1] = u_h1
-            o[L.SIG_U_P0] = u_p0
-            o[L.SIG_U_P1] = u_p1
-            o[L.SIG_V_E0] = ve0
-            o[L.SIG_V_E1] = ve1
-            o[L.SIG_U_REMAIN0] = observe_u_remain(ve0, y0m, obs_ce, obs_tem, obs_cp) / L.REF_GAIN
-            o[L.SIG_U_REMAIN1] = observe_u_remain(ve1, y1m, obs_ce, obs_tem, obs_cp) / L.REF_GAIN
-    store_state(fs, PlantState(s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1))
-    cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1] = cst
-    m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA] = n_m, sa, sa2, mina, maxa
-    m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB] = sb, sb2, minb, maxb
-    m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS] = ss, ss2, mins, maxs
-    m[L.M_U0SQ], m[L.M_U1SQ], m[L.M_AO_CLIP], m[L.M_AMP_HIT], m[L.M_AI_CLIP] = u0sq, u1sq, ao_clip, amp_hit, ai_clip
-    m[L.M_TRAVEL], m[L.M_TICKS] = travel, ticks
-    return stop
+def initial_state(cs) -> np.ndarray:
+    """The DOB's rest state: zeros (``NST`` floats; the thesis's controller state ``cs`` is unread)."""
+    return np.zeros(NST)
 
 
 def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None) -> list:
-    """Run stages through :func:`_run_stage`, with the arguments of ``Simulator.run_batch``.
+    """Run stages through ``baselines.compared_loop._run_stage``, with the arguments of ``Simulator.run_batch``.
 
-    :param gains: per stage a :class:`DobGains` (law 1) or a constant thesis
-        :class:`~piezo_env.control.gains.Gains` (law 0: the thesis's controller in this loop).
+    :param gains: per stage a :class:`DobGains` (the DOB law) or a constant thesis
+        :class:`~piezo_env.control.gains.Gains` (the thesis's controller in this loop).
     :returns: ``piezo_env.simulator.Result`` per stage.
     """
-    from piezo_env.simulator import GainSchedule, Result
+    from . import compared_loop
 
-    n = len(references)
-    if not (len(gains) == len(seeds) == n) or n == 0:
-        raise ValueError(f"need as many gains ({len(gains)}) and seeds ({len(seeds)}) as references ({n}), n > 0")
-    if sim.charge_feedback is not None:
-        raise ValueError("the DOB loop does not read the charge (charge_feedback is for the kernel)")
-    fx = bool(sim.P[L.P_FX] != 0.0)
     inv_cache: dict = {}
-    results = []
-    for s, (ref, g) in enumerate(zip(references, gains)):
-        if ref.kind != "position":
-            raise ValueError(f"reference {ref.name}: the DOB loop tracks a position reference (µm)")
-        if abs(ref.sample_rate_hz - 1.0 / sim.ts) > 1e-9:
-            raise ValueError(f"reference {ref.name} is sampled at {ref.sample_rate_hz} Hz, the twin at {1 / sim.ts} Hz")
-        nt = ref.n
-        uff = np.zeros((nt, 2))
-        if u_ff is not None and u_ff[s] is not None:
-            ff = np.asarray(u_ff[s], dtype=float)
-            ff = np.column_stack([ff, ff]) if ff.shape == (nt,) else ff
-            if ff.shape != (nt, 2) or not np.all(np.isfinite(ff)):
-                raise ValueError(f"u_ff[{s}] must be {nt} finite voltages [V] or [{nt}, 2]")
-            uff += ff
-        if isinstance(g, DobGains):
-            law, gt, gd = 1, Gains().vector(), g.vector()
-            if g.nominal not in inv_cache:
-                inv_cache[g.nominal] = inverse_coefficients(sim.params, g.nominal)
-            ib, ia = inv_cache[g.nominal]
-            ib = ib / g.nominal_scale
-        elif isinstance(g, Gains):
-            law, gt, gd = 0, g.vector(), DobGains().vector()
-            ib, ia = np.zeros(NINV), np.r_[1.0, np.zeros(NINV - 1)]
-        else:
-            raise GainError(f"gains[{s}]: expected DobGains or Gains, got {type(g).__name__}")
-        fs, cs, stk, pre, meta, m = (a[0] for a in sim.initial_state(1))
-        ds = np.zeros(NST)
-        out = np.zeros((nt if record else 1, L.NSIG))
-        _run_stage(sim.P, sim.B, sim.A, sim.hkind, sim.plant_coeffs, sim.htable, sim.controller_coeffs,
-                   np.zeros((1, 1)), np.ascontiguousarray(ref.values, dtype=float), uff, sim.noise(nt, seeds[s]), gt, gd,
-                   ib, ia, law, np.ascontiguousarray(ref.mask, dtype=np.uint8), fs, cs, ds, stk, pre, meta, m, out,
-                   record, fx)
-        sig = {name: out[:, i].copy() for i, name in enumerate(L.SIGNALS)} if record else None
-        results.append(Result(summarize(m), sig, ref, GainSchedule([0], [g]), int(seeds[s])))
-    return results
+
+    def inverse(g: DobGains) -> tuple:
+        if g.nominal not in inv_cache:
+            inv_cache[g.nominal] = inverse_coefficients(sim.params, g.nominal)
+        ib, ia = inv_cache[g.nominal]
+        return ib / g.nominal_scale, ia
+
+    return compared_loop.run_batch(sim, references, gains, seeds, record, u_ff, loop="the DOB loop",
+                                   law=compared_loop.LAW_DOB, law_type=DobGains, initial_state=initial_state,
+                                   inverse=inverse)
 
 
 def yi_references(duration_s: float = 1.0) -> list:

@@ -50,9 +50,9 @@ rule base as the lab's author recalls it; the lab holds no copy of the paper to 
 against (docs/BASELINES.md says so).
 
 The loop: the kernel (``piezo_env/loop/kernel.py``) has no hook for another sync unit, so
-:func:`run_batch` runs the compiled whole-episode loop it shares with ``baselines/ccc.py``
-(``baselines.compared_loop._run_stage``, the kernel's plant calls); its thesis law runs
-``controller_core`` in it (reproduces ``Simulator.run`` bit for bit, tested), its fuzzy law
+:func:`run_batch` runs the compiled whole-episode loop it shares with ``baselines/ccc.py`` and
+``baselines/dob.py`` (``baselines.compared_loop._run_stage``, the kernel's plant calls); its thesis
+law runs ``controller_core`` in it (reproduces ``Simulator.run`` bit for bit, tested), its fuzzy law
 :func:`fuzzy_core` (equals the plain-Python :func:`fuzzy_step_py` to 1e-12, tested).
 """
 
@@ -64,13 +64,11 @@ from dataclasses import asdict, dataclass, fields
 import numba as nb
 import numpy as np
 
-from piezo_env import layout as L
 from piezo_env.control.compensator import compensator_output, compensator_step
 from piezo_env.control.controller import CS_PREV0, CS_PREV1
-from piezo_env.control.gains import GainError, Gains
+from piezo_env.control.gains import GainError
 from piezo_env.control.tracking import feedback_filter
 from piezo_env.hysteresis.preisach import preisach_step
-from piezo_env.metrics import summarize
 
 __all__ = ["FuzzyGains", "fuzzy_sync", "fuzzy_sync_py", "fuzzy_core", "fuzzy_step_py", "run_batch", "RULES_DU",
            "RULES_ALPHA", "FUZZY_STATE"]
@@ -278,42 +276,12 @@ def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None, fi
     :param final_state: if a list, receives each stage's final fuzzy state (:data:`FUZZY_STATE`).
     :returns: ``piezo_env.simulator.Result`` per stage.
     """
-    from piezo_env.simulator import GainSchedule, Result
+    from . import compared_loop
 
-    from .compared_loop import LAW_FUZZY, LAW_THESIS, law_gains, run_stage
-
-    n = len(references)
-    if not (len(gains) == len(seeds) == n) or n == 0:
-        raise ValueError(f"need as many gains ({len(gains)}) and seeds ({len(seeds)}) as references ({n}), n > 0")
-    if sim.charge_feedback is not None:
-        raise ValueError("the fuzzy sync loop does not read the charge (charge_feedback is for the kernel)")
-    results = []
-    for s, (ref, g) in enumerate(zip(references, gains)):
-        if ref.kind != "position":
-            raise ValueError(f"reference {ref.name}: the fuzzy sync loop tracks a position reference (µm)")
-        if abs(ref.sample_rate_hz - 1.0 / sim.ts) > 1e-9:
-            raise ValueError(f"reference {ref.name} is sampled at {ref.sample_rate_hz} Hz, the twin at {1 / sim.ts} Hz")
-        nt = ref.n
-        uff = np.zeros((nt, 2))
-        if u_ff is not None and u_ff[s] is not None:
-            ff = np.asarray(u_ff[s], dtype=float)
-            ff = np.column_stack([ff, ff]) if ff.shape == (nt,) else ff
-            if ff.shape != (nt, 2) or not np.all(np.isfinite(ff)):
-                raise ValueError(f"u_ff[{s}] must be {nt} finite voltages [V] or [{nt}, 2]")
-            uff += ff
-        if isinstance(g, FuzzyGains):
-            law, gt, gl = LAW_FUZZY, Gains().vector(), law_gains(g.vector())
-        elif isinstance(g, Gains):
-            law, gt, gl = LAW_THESIS, g.vector(), law_gains()
-        else:
-            raise GainError(f"gains[{s}]: expected FuzzyGains or Gains, got {type(g).__name__}")
-        m, out, ks = run_stage(sim, ref.values, uff, sim.noise(nt, seeds[s]), gt, gl, law, ref.mask, initial_state,
-                               record)
-        if final_state is not None:
-            final_state.append(dict(zip(FUZZY_STATE, ks.tolist())))
-        sig = {name: out[:, i].copy() for i, name in enumerate(L.SIGNALS)} if record else None
-        results.append(Result(summarize(m), sig, ref, GainSchedule([0], [g]), int(seeds[s])))
-    return results
+    keep = None if final_state is None else (lambda ks: final_state.append(dict(zip(FUZZY_STATE, ks.tolist()))))
+    return compared_loop.run_batch(sim, references, gains, seeds, record, u_ff, loop="the fuzzy sync loop",
+                                   law=compared_loop.LAW_FUZZY, law_type=FuzzyGains, initial_state=initial_state,
+                                   final_state=keep)
 
 
 def published_gains(reference: str) -> FuzzyGains:
