@@ -13,17 +13,12 @@ import pytest
 from baselines import fuzzy
 from baselines.methods import BASELINES, get
 from piezo_env import Gains, Simulator, references
-from piezo_env.control.controller import CS_PREV0, CS_PREV1, NCS, controller_reset
-from piezo_env.loop.reference import TurningPointPreisach, poly_everett
+from piezo_env.control.controller import CS_PREV0, CS_PREV1
 
 
 @pytest.fixture(scope="module")
 def sim():
     return Simulator()
-
-
-def _random_walk(rng, n, step):
-    return np.cumsum(rng.normal(0.0, step, n))
 
 
 # ---------------------------------------------------------------- the fuzzy unit (F1)-(F4)
@@ -100,32 +95,12 @@ def test_adaptation_rate_moves_alpha_towards_the_second_rule_base():
 
 # ---------------------------------------------------------------- the controller tick and the loop
 
-def test_fuzzy_core_equals_its_plain_python_reference(sim):
-    rng = np.random.default_rng(4)
+def test_fuzzy_core_equals_its_plain_python_reference(check_core_tick):
     fg = fuzzy.FuzzyGains(0.9, 0.215, 0.8, 13.6, 13.5, 0.963, 40.0, 300.0, 1e-3, 0.3, True)
-    gv = tuple(fg.vector())
-    coeffs = sim.controller_coeffs
-    stk, pre, meta = np.zeros((2, 128)), np.zeros((2, 128)), np.zeros((2, 2), np.int64)
-    cs = np.zeros(NCS)
-    controller_reset(cs, stk, pre, meta, 0, coeffs, np.zeros((1, 1)), sim.u_lo, sim.u_hi, 1.0)
-    models = []
-    for i in range(2):
-        op = TurningPointPreisach(poly_everett(coeffs[i]), sim.u_lo, sim.u_hi)
-        op.step(0.0)
-        models.append(op.step)
-    st = tuple(fuzzy.initial_state(cs))
+    cs, ref_state = check_core_tick(fuzzy.fuzzy_core, fuzzy.fuzzy_step_py, fg, fuzzy.initial_state,
+                                    fuzzy.FUZZY_STATE, 0.003)
+    st = fuzzy.initial_state(cs)
     assert st[4] == 1.0 and st[7] == cs[CS_PREV0] and st[8] == cs[CS_PREV1]
-    ref_state = dict(zip(fuzzy.FUZZY_STATE, st))
-    r = 1.2 + 1.2 * np.sin(np.arange(3000) * 0.02)
-    y0 = r + _random_walk(rng, r.size, 0.01)
-    y1 = y0 + _random_walk(rng, r.size, 0.003)
-    ff = rng.normal(0.0, 0.05, (r.size, 2))
-    for k in range(r.size):
-        o, st = fuzzy.fuzzy_core(y0[k], y1[k], r[k], ff[k, 0], ff[k, 1], gv, st, stk, pre, meta, 0, coeffs,
-                                 np.zeros((1, 1)), sim.u_lo, sim.u_hi, 1.0)
-        o_py = fuzzy.fuzzy_step_py(y0[k], y1[k], r[k], ff[k, 0], ff[k, 1], fg, ref_state, models)
-        assert np.allclose(o, o_py, rtol=1e-12, atol=1e-12), k
-    assert np.allclose(st, [ref_state[n] for n in fuzzy.FUZZY_STATE], rtol=1e-12, atol=1e-12)
     assert 0.0 < ref_state["alpha"] < 1.0 and ref_state["u_s"] != 0.0
 
 

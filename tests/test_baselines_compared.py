@@ -17,8 +17,7 @@ from baselines.methods import BASELINES, ROBUST_CCC_K_PER_S, TS, get, prandtl_mo
 from baselines.robust import integrator_argument, integrator_response, measured_integrator_response
 from baselines.thesis import thesis_gains
 from piezo_env import Gains, Simulator, references
-from piezo_env.control.controller import CS_PREV0, CS_PREV1, NCS, controller_reset
-from piezo_env.loop.reference import TurningPointPreisach, poly_everett
+from piezo_env.control.controller import CS_PREV0, CS_PREV1
 
 
 @pytest.fixture(scope="module")
@@ -143,31 +142,10 @@ def test_ccc_loop_with_the_thesis_law_equals_the_kernel_bit_for_bit(sim):
             assert np.array_equal(a.signals[k], b.signals[k]), k
 
 
-def test_koren_core_equals_its_plain_python_reference(sim):
-    rng = np.random.default_rng(4)
+def test_koren_core_equals_its_plain_python_reference(check_core_tick):
     kg = ccc.KorenGains(0.9, 0.215, 0.8, 13.6, 13.5, 0.963, 0.3, 0.05, True)
-    gv = tuple(kg.vector())
-    coeffs = sim.controller_coeffs
-    stk, pre, meta = np.zeros((2, 128)), np.zeros((2, 128)), np.zeros((2, 2), np.int64)
-    cs = np.zeros(NCS)
-    controller_reset(cs, stk, pre, meta, 0, coeffs, np.zeros((1, 1)), sim.u_lo, sim.u_hi, 1.0)
-    models = []
-    for i in range(2):
-        op = TurningPointPreisach(poly_everett(coeffs[i]), sim.u_lo, sim.u_hi)
-        op.step(0.0)
-        models.append(op.step)
-    st = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, cs[CS_PREV0], cs[CS_PREV1])
-    ref_state = dict(zip(ccc.KOREN_STATE, st))
-    r = 1.2 + 1.2 * np.sin(np.arange(3000) * 0.02)
-    y0 = r + _random_walk(rng, r.size, 0.01)
-    y1 = y0 + _random_walk(rng, r.size, 0.01)
-    ff = rng.normal(0.0, 0.05, (r.size, 2))
-    for k in range(r.size):
-        o, st = ccc.koren_core(y0[k], y1[k], r[k], ff[k, 0], ff[k, 1], gv, st, stk, pre, meta, 0, coeffs,
-                               np.zeros((1, 1)), sim.u_lo, sim.u_hi, 1.0)
-        o_py = ccc.koren_step_py(y0[k], y1[k], r[k], ff[k, 0], ff[k, 1], kg, ref_state, models)
-        assert np.allclose(o, o_py, rtol=1e-12, atol=1e-12), k
-    assert np.allclose(st, [ref_state[n] for n in ccc.KOREN_STATE], rtol=1e-12, atol=1e-12)
+    check_core_tick(ccc.koren_core, ccc.koren_step_py, kg,
+                    lambda cs: (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, cs[CS_PREV0], cs[CS_PREV1]), ccc.KOREN_STATE, 0.01)
 
 
 def test_koren_distribution_equals_the_kernels_symmetric_sync_without_axis_loops(sim):
