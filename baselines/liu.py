@@ -261,41 +261,10 @@ def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None) ->
     :param gains: per stage a :class:`LiuGains` (Liu's law) or a constant thesis ``Gains``.
     :returns: ``piezo_env.simulator.Result`` per stage.
     """
-    from piezo_env.control.gains import Gains
-    from piezo_env.simulator import GainSchedule, Result
+    from . import compared_loop
 
-    from .compared_loop import LAW_LIU, LAW_THESIS, law_gains, run_stage
-
-    n = len(references)
-    if not (len(gains) == len(seeds) == n) or n == 0:
-        raise ValueError(f"need as many gains ({len(gains)}) and seeds ({len(seeds)}) as references ({n}), n > 0")
-    if sim.charge_feedback is not None:
-        raise ValueError("Liu's loop reads V_e itself (its observer); charge_feedback is for the kernel")
-    results = []
-    for s, (ref, g) in enumerate(zip(references, gains)):
-        if ref.kind != "position":
-            raise ValueError(f"reference {ref.name}: Liu's loop tracks a position reference (µm)")
-        if abs(ref.sample_rate_hz - 1.0 / sim.ts) > 1e-9:
-            raise ValueError(f"reference {ref.name} is sampled at {ref.sample_rate_hz} Hz, the twin at {1 / sim.ts} Hz")
-        nt = ref.n
-        uff = np.zeros((nt, 2))
-        if u_ff is not None and u_ff[s] is not None:
-            ff = np.asarray(u_ff[s], dtype=float)
-            ff = np.column_stack([ff, ff]) if ff.shape == (nt,) else ff
-            if ff.shape != (nt, 2) or not np.all(np.isfinite(ff)):
-                raise ValueError(f"u_ff[{s}] must be {nt} finite voltages [V] or [{nt}, 2]")
-            uff += ff
-        if isinstance(g, LiuGains):
-            law, gt, gl = LAW_LIU, Gains().vector(), law_gains(g.vector())
-        elif isinstance(g, Gains):
-            law, gt, gl = LAW_THESIS, g.vector(), law_gains()
-        else:
-            raise GainError(f"gains[{s}]: expected LiuGains or Gains, got {type(g).__name__}")
-        m, out, _ks = run_stage(sim, ref.values, uff, sim.noise(nt, seeds[s]), gt, gl, law, ref.mask, initial_state,
-                                record)
-        sig = {name: out[:, i].copy() for i, name in enumerate(L.SIGNALS)} if record else None
-        results.append(Result(summarize(m), sig, ref, GainSchedule([0], [g]), int(seeds[s])))
-    return results
+    return compared_loop.run_batch(sim, references, gains, seeds, record, u_ff, loop="Liu's loop",
+                                   law=compared_loop.LAW_LIU, law_type=LiuGains, initial_state=initial_state)
 
 
 def nominal_constants(params=None) -> dict:

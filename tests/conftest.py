@@ -2,8 +2,8 @@
 
 ``check_core_tick``: a compared baseline's compiled controller tick (``baselines.ccc.koren_core``,
 ``baselines.fuzzy.fuzzy_core``) against its plain-Python reference, tick by tick, with the
-controller's two Preisach models at rest on both sides. It uses the requesting module's ``sim``
-fixture.
+controller's two Preisach models at rest on both sides (:func:`controller_at_rest`, also used
+alone). It uses the requesting module's ``sim`` fixture.
 """
 
 from __future__ import annotations
@@ -17,6 +17,21 @@ from piezo_env.loop.reference import TurningPointPreisach, poly_everett
 
 def _random_walk(rng, n, step):
     return np.cumsum(rng.normal(0.0, step, n))
+
+
+def controller_at_rest(sim):
+    """The thesis controller's state after ``controller_reset`` at 0 V, and the plain-Python twins
+    of its two Preisach models at rest: (coeffs, stk, pre, meta, cs, [model0.step, model1.step])."""
+    coeffs = sim.controller_coeffs
+    stk, pre, meta = np.zeros((2, 128)), np.zeros((2, 128)), np.zeros((2, 2), np.int64)
+    cs = np.zeros(NCS)
+    controller_reset(cs, stk, pre, meta, 0, coeffs, np.zeros((1, 1)), sim.u_lo, sim.u_hi, 1.0)
+    models = []
+    for i in range(2):
+        op = TurningPointPreisach(poly_everett(coeffs[i]), sim.u_lo, sim.u_hi)
+        op.step(0.0)
+        models.append(op.step)
+    return coeffs, stk, pre, meta, cs, models
 
 
 @pytest.fixture
@@ -33,15 +48,7 @@ def check_core_tick(sim):
     def check(core, step_py, gains, initial_state, state_names, y1_step):
         rng = np.random.default_rng(4)
         gv = tuple(gains.vector())
-        coeffs = sim.controller_coeffs
-        stk, pre, meta = np.zeros((2, 128)), np.zeros((2, 128)), np.zeros((2, 2), np.int64)
-        cs = np.zeros(NCS)
-        controller_reset(cs, stk, pre, meta, 0, coeffs, np.zeros((1, 1)), sim.u_lo, sim.u_hi, 1.0)
-        models = []
-        for i in range(2):
-            op = TurningPointPreisach(poly_everett(coeffs[i]), sim.u_lo, sim.u_hi)
-            op.step(0.0)
-            models.append(op.step)
+        coeffs, stk, pre, meta, cs, models = controller_at_rest(sim)
         st = tuple(initial_state(cs))
         ref_state = dict(zip(state_names, st))
         r = 1.2 + 1.2 * np.sin(np.arange(3000) * 0.02)

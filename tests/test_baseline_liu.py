@@ -15,8 +15,9 @@ from baselines.methods import BASELINES, get
 from piezo_env import Simulator, references
 from piezo_env.control.controller import CS_PREV0, CS_PREV1, NCS, controller_reset
 from piezo_env.control.gains import GainError
-from piezo_env.loop.reference import TurningPointPreisach, poly_everett
 from piezo_env.params import TwinParams
+
+from conftest import controller_at_rest
 
 #: a twin without noise, with 52-bit converters (rounding) and a 1e-6 nm laser quantum: the
 #: observer's inputs are then the circuit's own values to ~1e-12
@@ -42,15 +43,7 @@ def test_liu_core_equals_its_plain_python_reference(sim, f_blend, k_h):
     rng = np.random.default_rng(35)
     lg = replace(liu.published_gains("sine30"), f_blend_hz=f_blend, k_h=k_h, c_e_uF=80.0, t_em=5.2)
     gv = tuple(lg.vector())
-    coeffs = sim.controller_coeffs
-    stk, pre, meta = np.zeros((2, 128)), np.zeros((2, 128)), np.zeros((2, 2), np.int64)
-    cs = np.zeros(NCS)
-    controller_reset(cs, stk, pre, meta, 0, coeffs, np.zeros((1, 1)), sim.u_lo, sim.u_hi, 1.0)
-    models = []
-    for i in range(2):
-        op = TurningPointPreisach(poly_everett(coeffs[i]), sim.u_lo, sim.u_hi)
-        op.step(0.0)
-        models.append(op.step)
+    coeffs, stk, pre, meta, cs, models = controller_at_rest(sim)
     st = tuple(liu.initial_state(cs))
     assert st[4] == -cs[CS_PREV0] and st[5] == -cs[CS_PREV1] and len(st) == liu.NHS == 9
     ref_state = liu.initial_state_py(cs)
