@@ -103,6 +103,22 @@ ROBUST_STABILITY["liu_observer"] = (
 _GAIN_NAMES |= {"f_blend_hz", "k_h"}
 
 
+# the lab's own earlier baselines (baselines/methods.py): the gains they run, in the same boxes
+PARAMETER_SPACES["plain_pi"] = dict(_OUTER)
+PARAMETER_SPACES["simple_linearization"] = {**_OUTER, **_LIN}
+PARAMETER_SPACES["master_slave"] = {
+    **_OUTER, **_LIN,
+    "sync_kp": (0.0, 1.2, False, "V/µm", "the slave's PI on y0 − y1, proportional (default 0.3, docs/BASELINES.md)"),
+    "sync_ki": (0.0, 0.4, False, "V/µm per tick", "the slave's PI, integral (default 0.3)"),
+}
+ROBUST_STABILITY["plain_pi"] = "applies: the thesis's outer loop with sync and linearization off"
+ROBUST_STABILITY["simple_linearization"] = "applies: the thesis's loop, sync mode off"
+ROBUST_STABILITY["master_slave"] = (
+    "not applicable as it stands: the slave axis gets no master command and tracks y0 through its own PI, a "
+    "loop structure (sync mode master_slave) that the model of piezo_env.stability does not have")
+_GAIN_NAMES |= {"sync_kp", "sync_ki"}
+
+
 def _check(method: str, params: dict) -> dict:
     try:
         space = PARAMETER_SPACES[method]
