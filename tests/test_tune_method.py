@@ -149,3 +149,9 @@ def test_the_claim_on_the_shipped_file_is_what_the_docs_say():
             if row["published_feasible"]:
                 assert row["objective"] <= row["published_objective"] + 1e-12, (m, r)
     assert all(math.isfinite(tuned_mod.worse_path(e)) for m in rep["methods"].values() for e in m["results"])
+    # every tuned point stays stable on the twin on the held-out seeds: no divergence, and no DAQ clip,
+    # amplifier limit or travel limit in any of the 12 methods x 4 references
+    for m in rep["methods"].values():
+        for e in m["results"]:
+            assert not e["diverged"], (e["baseline"], e["reference"])
+            assert not any(e["counts"].values()), (e["baseline"], e["reference"], e["counts"])
