@@ -117,6 +117,10 @@ ROBUST_STABILITY["master_slave"] = (
     "not applicable as it stands: the slave axis gets no master command and tracks y0 through its own PI, a "
     "loop structure (sync mode master_slave) that the model of piezo_env.stability does not have")
 _GAIN_NAMES |= {"sync_kp", "sync_ki"}
+PARAMETER_SPACES["charge_feedback"] = dict(_OUTER)
+ROBUST_STABILITY["charge_feedback"] = (
+    "not applicable as it stands: the outer PI closes on the charge estimate K·V_e + C, not on the laser, a "
+    "feedback path (through the charge circuit of eq. 4.6) that the model of piezo_env.stability does not have")
 
 
 def _check(method: str, params: dict) -> dict:
