@@ -15,7 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from .control.controller import NCS, controller_reset
-from .control.gains import KI, KP, NG, SYNC_MODE, SYNC_OFF, Gains, GainError
+from .control.gains import KI, KP, NG, SYNC_MODE, SYNC_OFF, GainSchedule, Gains, GainError
 from .hysteresis.everett import KIND_POLY, KIND_TABLE, tabulate
 from .hysteresis.preisach import MAXD, preisach_reset, preisach_step
 from . import layout as L
@@ -29,26 +29,6 @@ from .plant.sensing import daq_lsb
 from .references import Reference
 from .hysteresis.preisach import relax_coefficient
 
-
-
-@dataclass
-class GainSchedule:
-    """Gains that change during an episode: ``starts[j]`` is the first tick of ``gains[j]``."""
-
-    starts: Sequence[int]
-    gains: Sequence[Gains]
-
-    def arrays(self, n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
-        st = np.asarray(self.starts, dtype=np.int64)
-        if st.size == 0 or st[0] != 0 or np.any(np.diff(st) <= 0) or st[-1] >= max(n_ticks, 1):
-            raise GainError(f"schedule starts {list(st)}: must begin at 0, increase, and stay below {n_ticks}")
-        if len(self.gains) != st.size:
-            raise GainError(f"schedule has {st.size} starts but {len(self.gains)} gain sets")
-        return st, np.stack([g.vector() for g in self.gains])
-
-    @classmethod
-    def constant(cls, gains: Gains) -> "GainSchedule":
-        return cls([0], [gains])
 
 
 @dataclass

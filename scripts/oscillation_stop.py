@@ -2,7 +2,7 @@
 
 For each foreign seed and extra delay (``foreign:SEED:extra_delay=D``), reference (30/60 Hz
 sines, 1 s) and gain set (the shipped BO and RL-PPO tables, the thesis's Table 7-1), two runs
-through the real-time loop on :class:`~piezo_env.foreign.ForeignBackend` with the same noise:
+through the real-time loop on :class:`~piezo_env.hardware.ForeignBackend` with the same noise:
 
 * *unguarded*: the oscillation detector, the growth detector and the range trip off (the
   range is still clamped, the slew still limited), the watchdog off: what the stage does;
@@ -29,7 +29,8 @@ import numpy as np
 from scipy import signal as ss
 
 from piezo_env import references
-from piezo_env.foreign import ForeignBackend, parse_stage_spec
+from piezo_env.foreign import parse_stage_spec
+from piezo_env.hardware import ForeignBackend
 from piezo_env.hardware.realtime import run
 from piezo_env.hardware.safety import SafetyConfig
 from tuners.gaintable import DATA_DIR, GainTable

@@ -20,7 +20,8 @@ from scipy.signal import lfilter
 
 from piezo_env import references
 from piezo_env.errors import PiezoLabError
-from piezo_env.foreign import (EFFECT_NAMES, EFFECTS, ForeignBackend, ForeignPlant, ForeignStageError, draw_stage,
+from piezo_env.hardware import ForeignBackend
+from piezo_env.foreign import (EFFECT_NAMES, EFFECTS, ForeignPlant, ForeignStageError, draw_stage,
                                identification_set, make_foreign_recording, parse_stage_spec, run_closed_loop,
                                run_open_loop)
 from piezo_env.foreign import hysteresis as H
@@ -464,6 +465,15 @@ def test_closed_loop_kernel_equals_realtime_on_the_backend():
     text = json.dumps(d)
     for hidden in ("ve_convention", "loss_slope", "orientation", "c_e", st.ve_convention):
         assert hidden not in text
+
+
+def test_make_backend_builds_the_foreign_backend_from_a_spec():
+    from piezo_env.hardware import ConfigurationError, make_backend
+
+    b = make_backend("foreign", stage="foreign:1", seed=2)
+    assert isinstance(b, ForeignBackend) and b.describe()["stage"] == draw_stage(1).spec and b.plant.seed == 2
+    with pytest.raises(ConfigurationError, match="foreign:x"):
+        make_backend("foreign", stage="foreign:x")
 
 
 def test_closed_loop_saturation_and_divergence():

@@ -18,7 +18,8 @@ from scipy import signal as ss
 from piezo_env import Simulator, references
 from piezo_env.control.gains import Gains
 from piezo_env.control.oscillation import OscillationDetector, highpass_biquad
-from piezo_env.foreign import ForeignBackend, parse_stage_spec
+from piezo_env.foreign import parse_stage_spec
+from piezo_env.hardware import ForeignBackend
 from piezo_env.hardware.realtime import FLAG_RAMP, run
 from piezo_env.hardware.safety import SafetyConfig, StopReason
 from piezo_env.hardware.sim_backend import SimBackend

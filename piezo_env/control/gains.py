@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
+from typing import Sequence
 
 import numpy as np
 from ..errors import PiezoLabError
@@ -131,3 +132,23 @@ class Gains:
 def corner_hz(beta: float, ts: float) -> float:
     """Corner frequency of (1−β)/(1−βz⁻¹): ln(1/β)/(2π Ts) Hz (ch. 6.3.2)."""
     return math.inf if beta == 0 else math.log(1.0 / beta) / (2.0 * math.pi * ts)
+
+
+@dataclass
+class GainSchedule:
+    """Gains that change during an episode: ``starts[j]`` is the first tick of ``gains[j]``."""
+
+    starts: Sequence[int]
+    gains: Sequence[Gains]
+
+    def arrays(self, n_ticks: int) -> tuple[np.ndarray, np.ndarray]:
+        st = np.asarray(self.starts, dtype=np.int64)
+        if st.size == 0 or st[0] != 0 or np.any(np.diff(st) <= 0) or st[-1] >= max(n_ticks, 1):
+            raise GainError(f"schedule starts {list(st)}: must begin at 0, increase, and stay below {n_ticks}")
+        if len(self.gains) != st.size:
+            raise GainError(f"schedule has {st.size} starts but {len(self.gains)} gain sets")
+        return st, np.stack([g.vector() for g in self.gains])
+
+    @classmethod
+    def constant(cls, gains: Gains) -> "GainSchedule":
+        return cls([0], [gains])

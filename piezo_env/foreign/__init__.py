@@ -2,7 +2,8 @@
 
 Same thesis topology (DAQ → amplifier → hysteresis as a voltage loss → charge circuit →
 cross-coupled mechanics → sensors), every part written anew and every number drawn
-around the thesis's (docs/FOREIGN.md). Nothing here imports the twin's plant code.
+around the thesis's (docs/FOREIGN.md). Nothing here imports the twin's plant code, nor the hardware
+room: the stage as a backend is :class:`piezo_env.hardware.ForeignBackend`.
 
 >>> from piezo_env.foreign import draw_stage, run_open_loop
 >>> stage = draw_stage(7)
@@ -18,15 +19,11 @@ from .closed_loop import ClosedLoopResult, ControllerModel, default_controller_m
 
 __all__ = ["ForeignStage", "ForeignStageError", "draw_stage", "parse_stage_spec", "EFFECTS", "EFFECT_NAMES",
            "FAMILIES", "VE_CONVENTIONS", "ForeignPlant", "run_open_loop", "run_closed_loop", "ClosedLoopResult",
-           "ControllerModel", "default_controller_model", "ForeignBackend", "make_foreign_recording",
+           "ControllerModel", "default_controller_model", "make_foreign_recording",
            "identification_set"]
 
 
-def __getattr__(name):  # the backend and the recordings load the hardware / recording modules on demand
-    if name == "ForeignBackend":
-        from .backend import ForeignBackend
-
-        return ForeignBackend
+def __getattr__(name):  # the recordings load the recording module on demand
     if name in ("make_foreign_recording", "identification_set"):
         from . import synth
 

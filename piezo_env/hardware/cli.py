@@ -93,7 +93,7 @@ def _make_backend(a, sim, n_ticks):
 
         return SimBackend(sim, seed=a.seed, n_ticks=n_ticks, realtime=a.realtime)
     if a.backend == "foreign":
-        from piezo_env.foreign import ForeignBackend
+        from .foreign_backend import ForeignBackend
 
         return ForeignBackend(a.stage, seed=a.seed)
     if a.backend == "emulator":

@@ -577,7 +577,7 @@ def run(backend: Backend, reference, gains=None, *, sim=None, safety: SafetyConf
     feedback): the reference is the command of both actuators, or with ``drive_axis`` (0 or 1)
     of that actuator only, the other at 0 V (the identification runs of ch. 4.3 and 5.2).
 
-    :param gains: Gains or ``piezo_env.simulator.GainSchedule`` (each segment checked).
+    :param gains: Gains or ``piezo_env.control.gains.GainSchedule`` (each segment checked).
     :param seed: a new noise seed for a simulated backend (see :meth:`Backend.reset`).
     :param chunk_ticks: ticks between two recording appends (the loop is paused for the
         write; on hardware this costs about a millisecond per 1000 rows, counted as late).

@@ -110,7 +110,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..control.gains import Gains
+from ..control.gains import GainSchedule, Gains
 from ..hysteresis.preisach import MAXD
 from .. import layout as L
 
@@ -279,8 +279,6 @@ class ReferenceRun:
 
 def _schedule(gains, n_ticks_total: int):
     """List of (first tick, Gains), validated like the simulator does."""
-    from ..simulator import GainSchedule
-
     sched = gains if isinstance(gains, GainSchedule) else GainSchedule.constant(gains)
     sched.arrays(n_ticks_total)  # same validation errors as Simulator.run
     return [(int(s), g) for s, g in zip(sched.starts, sched.gains)]
@@ -585,7 +583,7 @@ def reference_run(sim, reference, gains, seed=0, n_ticks=None, u_ff=None) -> dic
         coefficients, Everett table and :meth:`~piezo_env.simulator.Simulator.noise`).
     :param reference: a :class:`~piezo_env.references.Reference`.
     :param gains: :class:`~piezo_env.control.gains.Gains` or a
-        :class:`~piezo_env.simulator.GainSchedule`.
+        :class:`~piezo_env.control.gains.GainSchedule`.
     :param seed: noise seed (same meaning as in :meth:`Simulator.run`).
     :param u_ff: per-tick feed-forward [V], float[n_t] or float[n_t, 2] (as :meth:`Simulator.run`).
     """

@@ -1,9 +1,10 @@
-"""A foreign stage behind the backend interface (in-process, unclocked), like ``SimBackend`` for the twin.
+"""A foreign stage (:mod:`piezo_env.foreign`) behind the backend interface (in-process, unclocked), like ``SimBackend`` for the twin.
 
 ``piezo_env.hardware.realtime.run(ForeignBackend(stage, seed), reference, gains, ...)`` runs
 the thesis controller on a foreign stage exactly as it would run on hardware; with the
 safety layer's slew limiter off and wide limits it equals
-:func:`piezo_env.foreign.closed_loop.run_closed_loop` (tests/test_foreign.py).
+:func:`piezo_env.foreign.closed_loop.run_closed_loop` (tests/test_foreign.py). It lives here, beside
+``SimBackend``, because the hardware room imports the stage room and not the other way round.
 
 The samples are those a controller receives (V_e read before the write, Fig. 2-15), so
 the real-time loop's recording is ``next_row`` whatever the stage's own logging
@@ -12,9 +13,9 @@ convention (docs/FOREIGN.md, "The V_e row convention").
 
 from __future__ import annotations
 
-from ..hardware.backend import SAMPLE_RATE_HZ, Backend, ChannelConfig, ConfigurationError, SampleRateError
-from .plant import ForeignPlant
-from .stage import ForeignStage, ForeignStageError, parse_stage_spec
+from ..foreign.plant import ForeignPlant
+from ..foreign.stage import ForeignStage, ForeignStageError, parse_stage_spec
+from .backend import SAMPLE_RATE_HZ, Backend, ChannelConfig, ConfigurationError, SampleRateError
 
 __all__ = ["ForeignBackend"]
 
