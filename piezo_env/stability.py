@@ -84,7 +84,8 @@ M and the loop transfer functions are computed independently by 2×2 algebra, an
 :func:`simulate_linear` steps the same loop tick by tick in the kernel's order.
 
 API: :func:`linear_loop` (the model), :func:`small_gain` (the constraint tuners call: ≈ 3 ms
-without margins, ≈ 20 ms with them),
+without margins, ≈ 20 ms with them), :class:`FastMargin` (its margin for many gain sets at once,
+≈ 0.5 ms each, the RL's penalty),
 :func:`margins` (classical margins of any sampled loop), :func:`simulate_linear`,
 :func:`printed_m`, :func:`thesis_table`. ``python -m piezo_env.stability`` prints the table
 of docs/STABILITY.md.
@@ -107,7 +108,7 @@ from .errors import PiezoLabError
 
 __all__ = ["StabilityError", "LinearLoop", "linear_loop", "small_gain", "margins", "closed_loop_poles",
            "simulate_linear", "growth_rate", "printed_m", "ss_freqresp", "literal_params", "thesis_table",
-           "THESIS_HINF", "PSI_THESIS", "uncertain_margin", "loop_curves", "margin_texts"]
+           "THESIS_HINF", "PSI_THESIS", "uncertain_margin", "loop_curves", "margin_texts", "FastMargin"]
 
 #: the thesis's published result (ch. 6.4) and its ψ = W (ch. 6.4, 7.1)
 THESIS_HINF = 0.847
@@ -646,6 +647,58 @@ def small_gain(gains, params: TwinParams | None = None, psi=None, w: float = PSI
             ms["open_loop_unstable_poles"] = int(np.sum(np.abs(ps) > 1 + 1e-9))
             out["sync"] = ms
     return out
+
+
+class FastMargin:
+    """Batched robust margin 1/‖T_I‖∞ of many gain sets [1], for the RL reward's margin penalty.
+
+    The same quantity as :func:`small_gain`'s ``max_relative_uncertainty`` (and
+    ``tuners.gaintable.compute_margins``): T_I = (I + K H)⁻¹ K H with the plant's H = z^{−d} Ĝ Ψ
+    computed once (it does not depend on the gains) and K from (Kp, Ki, β_f, Dp, Di); σ̄ by the
+    closed form of a 2×2 matrix, the peak over a fixed grid (``n_log`` log-spaced points from
+    1 mHz plus ``n_lin`` linear ones up to Nyquist). It skips small_gain's nominal-stability
+    test (closed-loop poles) and its peak refinement, so it is cheaper (~0.5 ms per gain set
+    against ~4 ms) and never below the exact value on a stable loop (a sampled peak is ≤ the
+    true peak): measured here, at most 0.0022 above it for margins > 0.1 (300 random gain sets
+    of the BO box, ``out/rl2/fastmargin_check.py``); a nominally unstable loop can read as
+    feasible (1 of 204 in that sample), which the simulation's divergence penalty and the
+    RL export's exact test (``tuners.rl.export_table``) catch. ``tests/test_stability.py`` checks
+    it against :func:`small_gain`. Used by ``tuners.rl`` (``ActionMap``, the held-out evaluation).
+
+    :param params: twin parameters (None: the defaults), as :func:`linear_loop`.
+    :param sync_mode: the sync law of :class:`Gains` (it sets the loop's s0, s1 and whether D acts).
+    :param n_log, n_lin: grid points (log-spaced from 1 mHz, linear up to Nyquist).
+    """
+
+    def __init__(self, params=None, sync_mode: str = "stage2", n_log: int = 200, n_lin: int = 600):
+        loop = linear_loop(Gains(sync_mode=sync_mode), params)
+        fn = 0.5 / loop.ts
+        f = np.unique(np.r_[np.logspace(-3.0, math.log10(fn), n_log), np.linspace(fn / n_lin, fn, n_lin)])
+        r = loop.responses(f)
+        self.H = loop.plant_H(r)                    # [nf, 2, 2], gain-independent
+        self.zi = np.exp(-2j * np.pi * f * loop.ts)
+        self.integ = 1.0 / (1.0 - self.zi)
+        self.s0, self.s1, self.mode = loop.s0, loop.s1, loop.mode
+
+    def __call__(self, kp, ki, beta_f, dp, di) -> np.ndarray:
+        """Margins float[n] for gain arrays [n] (Kp, Dp V/µm; Ki, Di V/µm per tick; β_f 1)."""
+        kp, ki, bf, dp, di = (np.atleast_1d(np.asarray(x, float))[:, None] for x in (kp, ki, beta_f, dp, di))
+        cf = (kp + ki * self.integ) * (1.0 - bf) / (1.0 - bf * self.zi)
+        D = (dp + di * self.integ) if self.mode != "off" else np.zeros_like(cf)
+        H = self.H
+        k00, k01, k10, k11 = cf + self.s0 * D, -self.s0 * D, cf - self.s1 * D, self.s1 * D
+        l00, l01 = k00 * H[:, 0, 0] + k01 * H[:, 1, 0], k00 * H[:, 0, 1] + k01 * H[:, 1, 1]
+        l10, l11 = k10 * H[:, 0, 0] + k11 * H[:, 1, 0], k10 * H[:, 0, 1] + k11 * H[:, 1, 1]
+        a00, a11 = 1.0 + l00, 1.0 + l11
+        det = a00 * a11 - l01 * l10
+        t00, t01 = (a11 * l00 - l01 * l10) / det, (a11 * l01 - l01 * l11) / det
+        t10, t11 = (a00 * l10 - l10 * l00) / det, (a00 * l11 - l10 * l01) / det
+        fro = sum(t.real ** 2 + t.imag ** 2 for t in (t00, t01, t10, t11))
+        dt = np.abs(t00 * t11 - t01 * t10)
+        sig = np.sqrt(0.5 * (fro + np.sqrt(np.maximum(fro * fro - 4.0 * dt * dt, 0.0))))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = 1.0 / np.max(sig, axis=1)
+        return np.where(np.isfinite(out), out, 0.0)
 
 
 def margin_texts(m: dict) -> tuple[str, str]:

@@ -210,29 +210,6 @@ def test_shipped_rl_table_reproduces_its_documented_errors():
 
 # ---- robust-margin penalty, residual prior, export projection (docs/RL.md "constrained RL") ----
 
-def test_fast_margin_matches_small_gain():
-    """FastMargin (batched, fixed grid) against the exact small_gain margin on gain sets of the BO box:
-    never below it on a stable loop and within 0.005 of it where the margin is > 0.1."""
-    from piezo_env.control.gains import Gains
-    from piezo_env.stability import small_gain
-    from tuners.rl import FastMargin
-
-    rng = np.random.default_rng(1)
-    n = 40
-    kp, ki, bf = rng.uniform(0.4, 1.5, n), rng.uniform(0.15, 0.35, n), rng.uniform(0.6, 0.9, n)
-    dp, di = rng.uniform(0, 0.3, n), rng.uniform(0, 0.4, n)
-    fast = FastMargin()(kp, ki, bf, dp, di)
-    exact = np.array([small_gain(Gains(kp=a, ki=b, beta_f=c, sync_kp=d, sync_ki=e), with_margins=False)
-                      ["max_relative_uncertainty"] for a, b, c, d, e in zip(kp, ki, bf, dp, di)])
-    stable = exact > 0
-    assert stable.sum() >= 10 and (exact > 0.1).sum() >= 5
-    assert np.all(fast[stable] >= exact[stable] - 1e-12)
-    sel = exact > 0.1
-    assert np.max(fast[sel] - exact[sel]) < 0.005
-    # the thesis gains: 0.236 (docs/STABILITY.md)
-    assert FastMargin()([0.9], [0.215], [0.8], [0.21], [0.02])[0] == pytest.approx(0.236, abs=0.002)
-
-
 def test_action_map_prior_and_penalty():
     """prior='thesis': a zero policy action gives the Table 7-1 gains (PCHIP in ln f) at the observed
     frequency; the penalty is 0 for the thesis's margin 0.236 and positive for a low-margin Ki."""

@@ -164,6 +164,27 @@ def test_certificate_implies_stability_for_actuator_gains_in_the_box():
         assert pert["stable"], (d0, d1)
 
 
+@pytest.mark.parametrize("mode", ["stage2", "both", "off"])
+def test_fast_margin_matches_small_gain(mode):
+    """FastMargin (batched, fixed grid) against the exact small_gain margin on gain sets of the BO box,
+    for each sync law: never below it on a stable loop and within 0.005 of it where the margin is > 0.1."""
+    rng = np.random.default_rng(1)
+    n = 40
+    kp, ki, bf = rng.uniform(0.4, 1.5, n), rng.uniform(0.15, 0.35, n), rng.uniform(0.6, 0.9, n)
+    dp, di = rng.uniform(0, 0.3, n), rng.uniform(0, 0.4, n)
+    fast = st.FastMargin(sync_mode=mode)(kp, ki, bf, dp, di)
+    exact = np.array([st.small_gain(Gains(kp=a, ki=b, beta_f=c, sync_kp=d, sync_ki=e, sync_mode=mode),
+                                    with_margins=False)["max_relative_uncertainty"]
+                      for a, b, c, d, e in zip(kp, ki, bf, dp, di)])
+    stable = exact > 0
+    assert stable.sum() >= 10 and (exact > 0.1).sum() >= 5
+    assert np.all(fast[stable] >= exact[stable] - 1e-12)
+    sel = exact > 0.1
+    assert np.max(fast[sel] - exact[sel]) < 0.005
+    if mode == "stage2":    # the thesis gains: 0.236 (docs/STABILITY.md)
+        assert st.FastMargin()([0.9], [0.215], [0.8], [0.21], [0.02])[0] == pytest.approx(0.236, abs=0.002)
+
+
 def test_printed_m_grows_toward_dc_and_the_correct_m_does_not():
     """The printed m_ij of eq. 6.14 (sync PI integrator outside the loop): σ̄ ≈ 400 at 0.1 Hz
     with the plant halved (ψ = W = 0.33), ×10 per decade; the correct M stays bounded."""

@@ -12,8 +12,8 @@ compare`` does (1 s sines, first 0.1 s unscored). Settings and measured results:
 
 Robust stability (``action_map``, ``piezo-lab train --min-margin``): :class:`ActionMap` adds a
 penalty to the learner's reward when the robust margin 1/‖T_I‖∞ of the gains (batched,
-:class:`FastMargin`) is below the constraint, and can make the action a residual around the
-thesis's Table 7-1 schedule (``--prior thesis``); :func:`export_table` checks every row with
+:class:`piezo_env.stability.FastMargin`) is below the constraint, and can make the action a
+residual around the thesis's Table 7-1 schedule (``--prior thesis``); :func:`export_table` checks every row with
 the exact ``compute_margins`` and projects rows below the constraint toward the thesis gains.
 
 The policy's weights are exported as a plain ``state_dict`` (``torch.save``). An SB3 model
@@ -27,11 +27,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 from piezo_env.control.gains import GAIN_BOUNDS, OUTER_GAINS
 from piezo_env.errors import PiezoLabError
+
+if TYPE_CHECKING:   # the margin lives with the stability analysis; imported where used (scipy stays lazy)
+    from piezo_env.stability import FastMargin
 
 DEFAULT_ENV = "piezo_env/PiezoStageBandit-v0"
 #: the env ids of this lab (piezo_env.envs.VARIANTS), the only ones a provenance may name
@@ -69,57 +72,6 @@ PRIORS = {"thesis": "thesis_table_7_1.json"}
 RESIDUAL_MAPS = ("add", "stretch")
 
 
-class FastMargin:
-    """Batched robust margin 1/‖T_I‖∞ of many gain sets, for the reward's margin penalty.
-
-    The same quantity as ``small_gain(...)["max_relative_uncertainty"]`` (``piezo_env.stability``,
-    ``tuners.gaintable.compute_margins``): T_I = (I + K H)⁻¹ K H with the plant's H = z^{−d} Ĝ Ψ
-    computed once (it does not depend on the gains) and K from (Kp, Ki, β_f, Dp, Di); σ̄ by the
-    closed form of a 2×2 matrix, the peak over a fixed grid (``n_log`` log-spaced points from
-    1 mHz plus ``n_lin`` linear ones up to Nyquist). It skips small_gain's nominal-stability
-    test (closed-loop poles) and its peak refinement, so it is cheaper (~0.5 ms per gain set
-    against ~4 ms) and never below the exact value on a stable loop (a sampled peak is ≤ the
-    true peak): measured here, at most 0.0022 above it for margins > 0.1 (300 random gain sets
-    of the BO box, ``out/rl2/fastmargin_check.py``); a nominally unstable loop can read as
-    feasible (1 of 204 in that sample), which the simulation's divergence penalty and the
-    export's exact test (:func:`export_table`) catch. ``tests/test_rl.py`` checks it against
-    ``small_gain``.
-    """
-
-    def __init__(self, params=None, sync_mode: str = "stage2", n_log: int = 200, n_lin: int = 600):
-        from piezo_env.control.gains import Gains
-        from piezo_env.stability import linear_loop
-
-        loop = linear_loop(Gains(sync_mode=sync_mode), params)
-        fn = 0.5 / loop.ts
-        f = np.unique(np.r_[np.logspace(-3.0, math.log10(fn), n_log), np.linspace(fn / n_lin, fn, n_lin)])
-        r = loop.responses(f)
-        self.H = loop.plant_H(r)                    # [nf, 2, 2], gain-independent
-        self.zi = np.exp(-2j * np.pi * f * loop.ts)
-        self.integ = 1.0 / (1.0 - self.zi)
-        self.s0, self.s1, self.mode = loop.s0, loop.s1, loop.mode
-
-    def __call__(self, kp, ki, beta_f, dp, di) -> np.ndarray:
-        """Margins float[n] for gain arrays [n] (Kp, Dp V/µm; Ki, Di V/µm per tick; β_f 1)."""
-        kp, ki, bf, dp, di = (np.atleast_1d(np.asarray(x, float))[:, None] for x in (kp, ki, beta_f, dp, di))
-        cf = (kp + ki * self.integ) * (1.0 - bf) / (1.0 - bf * self.zi)
-        D = (dp + di * self.integ) if self.mode != "off" else np.zeros_like(cf)
-        H = self.H
-        k00, k01, k10, k11 = cf + self.s0 * D, -self.s0 * D, cf - self.s1 * D, self.s1 * D
-        l00, l01 = k00 * H[:, 0, 0] + k01 * H[:, 1, 0], k00 * H[:, 0, 1] + k01 * H[:, 1, 1]
-        l10, l11 = k10 * H[:, 0, 0] + k11 * H[:, 1, 0], k10 * H[:, 0, 1] + k11 * H[:, 1, 1]
-        a00, a11 = 1.0 + l00, 1.0 + l11
-        det = a00 * a11 - l01 * l10
-        t00, t01 = (a11 * l00 - l01 * l10) / det, (a11 * l01 - l01 * l11) / det
-        t10, t11 = (a00 * l10 - l10 * l00) / det, (a00 * l11 - l10 * l01) / det
-        fro = sum(t.real ** 2 + t.imag ** 2 for t in (t00, t01, t10, t11))
-        dt = np.abs(t00 * t11 - t01 * t10)
-        sig = np.sqrt(0.5 * (fro + np.sqrt(np.maximum(fro * fro - 4.0 * dt * dt, 0.0))))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            out = 1.0 / np.max(sig, axis=1)
-        return np.where(np.isfinite(out), out, 0.0)
-
-
 def _env_config(env_id: str, env_kwargs: dict | None):
     """The env's ``EnvConfig`` (action map, base gains) for ``env_kwargs``, without building a simulator."""
     env = make_env(env_id, env_kwargs)
@@ -144,7 +96,7 @@ class ActionMap:
       env action is the policy's.
     * **Margin penalty** (``min_margin > 0``): the reward is lowered by
       ``margin_penalty · max(0, 1 − m / (min_margin + margin_slack))`` with m the
-      :class:`FastMargin` of the env action's gains (the margin depends on Kp, Ki, β_f, Dp, Di
+      :class:`~piezo_env.stability.FastMargin` of the env action's gains (the margin depends on Kp, Ki, β_f, Dp, Di
       only). ``margin_slack`` keeps the soft optimum above ``min_margin`` itself.
     * **Valley coordinate of the outer integrator** (``ki_gamma=(lo, hi)``): the policy's Ki
       slot holds γ = Ki·β_f/(1 − β_f) [V/µm per tick] in [lo, hi] instead of Ki; the env gets
@@ -177,6 +129,7 @@ class ActionMap:
         self.base = cfg.base_vector()
         names = ("kp", "ki", "beta_f", "sync_kp", "sync_ki")
         from piezo_env.envs.core import GAIN_SPECS
+        from piezo_env.stability import FastMargin
 
         self._m_idx = [GAIN_SPECS[n][0] for n in names]
         self.fast = FastMargin(params, cfg.base_gains.sync_mode) if self.min_margin > 0 else None
@@ -282,7 +235,7 @@ class ActionMap:
         return self.penalty_of_margins(self.margins(env_action))
 
     def penalty_of_margins(self, m: np.ndarray) -> np.ndarray:
-        """The reward penalty of :class:`FastMargin` margins ``m`` [n]."""
+        """The reward penalty of :class:`~piezo_env.stability.FastMargin` margins ``m`` [n]."""
         return self.penalty_w * np.maximum(0.0, 1.0 - m / (self.min_margin + self.slack))
 
     @property
@@ -301,7 +254,7 @@ class ActionMap:
 
 
 def action_margins(cfg, fast: FastMargin, env_action: np.ndarray) -> np.ndarray:
-    """:class:`FastMargin` margins [n] of the gains of env actions [n, n_act] (the env's ``cfg`` maps
+    """:class:`~piezo_env.stability.FastMargin` margins [n] of the gains of env actions [n, n_act] (the env's ``cfg`` maps
     them onto its base gains)."""
     from piezo_env.envs.core import GAIN_SPECS
 
@@ -328,7 +281,7 @@ def _action_map(env_id: str, env_kwargs: dict | None, kwargs: dict | None) -> Ac
 def _ActionMapWrapper(venv, amap: ActionMap):
     """``VecEnvWrapper``: the env gets ``amap.env_action(obs, a)``; the learner's reward is lowered by
     ``amap.penalty``. It sits above the VecMonitor, so the logged episode rewards are the env's own.
-    With the margin penalty each env's info gets the :class:`FastMargin` of the gains it was given
+    With the margin penalty each env's info gets the :class:`~piezo_env.stability.FastMargin` of the gains it was given
     (``fast_margin``) and the constraint (``min_margin``), for the training metrics."""
     from stable_baselines3.common.vec_env import VecEnvWrapper
 
@@ -374,7 +327,7 @@ def make_env(env_id: str = DEFAULT_ENV, env_kwargs: dict | None = None):
 def _training_kwargs(env_id: str, env_kwargs: dict | None) -> dict:
     """``env_kwargs`` for a learner's env: the lab's envs without ``info["robust_margin"]`` unless
     asked for (the exact margin costs ~4 ms for each new gain set, i.e. every step of a learner;
-    the margin penalty uses :class:`FastMargin` instead)."""
+    the margin penalty uses :class:`~piezo_env.stability.FastMargin` instead)."""
     from piezo_env.envs import VARIANTS
 
     kw = dict(env_kwargs or {})
@@ -769,7 +722,7 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
 
 def _evaluator(env_id: str, env_kwargs: dict | None, amap: ActionMap | None, n_episodes: int, seed: int):
     """``model -> heldout_evaluation(...)`` of the model's deterministic policy through ``amap``, with
-    the :class:`FastMargin` of its gains (the action map's, or one built at the first call)."""
+    the :class:`~piezo_env.stability.FastMargin` of its gains (the action map's, or one built at the first call)."""
     cfg = _env_config(env_id, env_kwargs)
     fast = [amap.fast if amap is not None and amap.fast is not None else None]
 
@@ -780,6 +733,8 @@ def _evaluator(env_id: str, env_kwargs: dict | None, amap: ActionMap | None, n_e
                 from piezo_env.params import TwinParams
 
                 tp = TwinParams.load(tp)
+            from piezo_env.stability import FastMargin
+
             fast[0] = FastMargin(tp, cfg.base_gains.sync_mode)
         return action_margins(cfg, fast[0], a)
 
@@ -1124,7 +1079,7 @@ def heldout_evaluation(predict: Callable, env_id: str = DEFAULT_ENV, env_kwargs:
     bit), each run to the end of its first episode.
 
     :param predict: batched policy, observations [n, n_obs] -> env actions [n, n_act] (deterministic).
-    :param margins: env actions [n, n_act] -> :class:`FastMargin` margins [n] of their gains, or None.
+    :param margins: env actions [n, n_act] -> :class:`~piezo_env.stability.FastMargin` margins [n] of their gains, or None.
     :returns: ``mean_reward`` (the mean episode return, the env's reward: for the bandit exactly
         :func:`validation_reward` of the policy's gains), ``median_error_std_nm`` {"a", "b"} and
         ``median_sync_std_nm`` [nm] of each episode's last decision period (NaN-free medians),

@@ -8,7 +8,7 @@ TensorBoard), periodic checkpoints, and the held-out evaluation that keeps the b
   ``piezo/median_sync_std_nm`` [nm, of each episode's last decision period: the bandit's whole
   0.5 s reference], ``piezo/episodes``, and with the margin penalty (``min_margin > 0``)
   ``piezo/mean_fast_margin`` and ``piezo/below_min_margin`` (share of the sampled gain sets below
-  the constraint; :class:`tuners.rl.FastMargin`, [1]). SB3's own ``rollout/``, ``time/`` and
+  the constraint; :class:`piezo_env.stability.FastMargin`, [1]). SB3's own ``rollout/``, ``time/`` and
   ``train/`` values are written at the same points.
 * :class:`PeriodicCheckpoint`: a checkpoint (:mod:`tuners.rl_checkpoint`) at the first rollout
   start at or after each multiple of ``every`` env steps, and one when training ends.
