@@ -498,17 +498,3 @@ def test_shipped_ppo_weights_reproduce_the_table():
     assert back.breakpoints_hz == t.breakpoints_hz and back.provenance["projected"] == {}
     for g0, g1 in zip(t.gains, back.gains):
         assert np.allclose(g0.vector(), g1.vector(), rtol=1e-6)
-
-
-def test_bo_objective_score_is_the_bos_objective():
-    """bo_objective_score uses the shipped BO run's settings and gives back the objective that run stored for its
-    best 30 Hz trial; the thesis scores 1 + w_sync (it is its own reference)."""
-    from tuners.rl import BO_OBJECTIVE, bo_objective_score
-
-    bo = GainTable.load(DATA / "bo_table.json")
-    st = bo.provenance["settings"]
-    assert {k: st[k] for k in BO_OBJECTIVE} == BO_OBJECTIVE
-    r = bo_objective_score(bo.gains_at, frequencies_hz=(30.0,), stair_hz=None)
-    assert r["per_frequency"][30.0] == pytest.approx(bo.provenance["best"]["30"]["objective"], rel=1e-9)
-    th = bo_objective_score(GainTable.from_thesis().gains_at, frequencies_hz=(60.0,), stair_hz=None)
-    assert th["mean"] == pytest.approx(1.0 + BO_OBJECTIVE["w_sync"], rel=1e-12)

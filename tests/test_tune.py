@@ -355,6 +355,19 @@ def test_killed_worker_resumes(tmp_path):
     assert retried[0].params == running.params                 # re-queued with the same gains
 
 
+# ---------------------------------------------------------------- the BO objective as a score
+def test_bo_objective_score_is_the_bos_objective():
+    """bo_objective_score uses the shipped BO run's settings and gives back the objective that run stored for its
+    best 30 Hz trial; the thesis scores 1 + w_sync (it is its own reference)."""
+    table = GainTable.load(ROOT / "tuners" / "data" / "bo_table.json")
+    st = table.provenance["settings"]
+    assert {k: st[k] for k in bo.BO_OBJECTIVE} == bo.BO_OBJECTIVE
+    r = bo.bo_objective_score(table.gains_at, frequencies_hz=(30.0,), stair_hz=None)
+    assert r["per_frequency"][30.0] == pytest.approx(table.provenance["best"]["30"]["objective"], rel=1e-9)
+    th = bo.bo_objective_score(GainTable.from_thesis().gains_at, frequencies_hz=(60.0,), stair_hz=None)
+    assert th["mean"] == pytest.approx(1.0 + bo.BO_OBJECTIVE["w_sync"], rel=1e-12)
+
+
 # ---------------------------------------------------------------- compare
 def test_compare_thesis_matches_reproduce_and_targets():
     from baselines.reproduce import reproduce

@@ -488,6 +488,37 @@ class Objective:
         return value
 
 
+#: the shipped BO table's objective settings (tuners/data/bo_table.json provenance): what :func:`bo_objective_score` uses
+BO_OBJECTIVE = {"seeds": [100, 101, 102, 103], "duration_s": 0.5, "warmup_s": 0.1, "alpha": 0.25, "w_sync": 0.1,
+                "paths": "rel"}
+
+
+def bo_objective_score(gains_at: Callable[[float], object], frequencies_hz: Sequence[float] = (30.0, 60.0, 100.0),
+                       stair_hz: float | None = 1.0, params_path: str | None = None) -> dict:
+    """The BO's own tuning objective (:class:`Objective` with :data:`BO_OBJECTIVE`: CVaR_0.25 over noise
+    seeds 100-103 of max(std_A/std_A⁰, std_B/std_B⁰) + 0.1·sync/sync⁰, relative to the thesis on the same
+    seeds, 0.5 s sines; the stair on ``references.stair``) for the gains ``gains_at`` gives at the stair
+    (``gains_at(0)``) and at ``frequencies_hz``. Lower is better; 1 + 0.1 = the thesis.
+
+    The score that picks among RL training seeds the way the BO picks among its trials (same objective,
+    frequencies and noise seeds; not the comparison's noise seeds 0-2): any schedule (RL, BO, thesis)
+    scored by the BO's own :class:`Objective`, which is why it lives here.
+
+    :returns: ``{"per_frequency": {f: risk}, "mean": mean risk}`` (the stair under key 0.0).
+    """
+    from piezo_env import Simulator
+
+    cfg = TuneConfig(frequencies_hz=[float(f) for f in frequencies_hz], stair_hz=stair_hz, tune_outer=True,
+                     params_path=params_path, **BO_OBJECTIVE).validate()
+    sim = Simulator(_params(params_path))
+    out = {}
+    for f in cfg.breakpoints():
+        obj = Objective(cfg, f, sim=sim)
+        key = 0.0 if cfg.is_stair(f) else float(f)
+        out[key] = float(obj.evaluate(gains_at(key))[0])
+    return {"per_frequency": out, "mean": float(np.mean(list(out.values())))}
+
+
 # --------------------------------------------------------------------------- studies
 def make_storage(url: str, heartbeat_s: int | None = 10):
     """RDBStorage with a heartbeat and re-queueing of stale trials (SQLite: a long lock timeout)."""
