@@ -54,12 +54,12 @@ figures (no numbers); its text: at 1 Hz the DOB's error is "much higher", at 10 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import numba as nb
 import numpy as np
 
-from piezo_env.control.gains import GainError, Gains
+from piezo_env.control.gains import GainError, Gains, check_gain_fields
 
 __all__ = ["DobGains", "dob_core", "dob_step_py", "nominal_model", "q_response", "run_batch", "yi_references",
            "YI_FREQS_HZ", "YI_AMPLITUDE_UM", "NQ_MAX", "NINV"]
@@ -103,21 +103,12 @@ class DobGains:
     observer: bool = True
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.name == "observer":
-                if not isinstance(v, (bool, np.bool_)):
-                    raise GainError(f"observer = {v!r}: expected true or false")
-            elif f.name == "nominal":
-                if v not in ("full", "dynamic", "static"):
-                    raise GainError(f"nominal = {v!r}: 'full' (ψ(1)·G, eq. D2) or 'static' (its DC gain)")
-            elif f.name == "q_order":
-                if isinstance(v, bool) or int(v) != v or not 1 <= v <= NQ_MAX:
-                    raise GainError(f"q_order = {v!r}: an integer 1…{NQ_MAX}")
-            elif isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
-                raise GainError(f"gain {f.name} = {v!r}: expected a finite number")
-        if not 0.0 <= self.beta_f < 1.0:
-            raise GainError(f"gain beta_f = {self.beta_f}: a filter pole must satisfy 0 <= β < 1 (eq. 6.10)")
+        check_gain_fields(self, flags=("observer",), poles=("beta_f",), skip=("nominal", "q_order"))
+        if self.nominal not in ("full", "dynamic", "static"):
+            raise GainError(f"nominal = {self.nominal!r}: 'full' (ψ(1)·G, eq. D2) or 'static' (its DC gain)")
+        v = self.q_order
+        if isinstance(v, bool) or int(v) != v or not 1 <= v <= NQ_MAX:
+            raise GainError(f"q_order = {v!r}: an integer 1…{NQ_MAX}")
         if not self.nominal_scale > 0.0:
             raise GainError(f"nominal_scale = {self.nominal_scale}: must be positive")
         if not 0.0 < self.q_hz < 2500.0:

@@ -59,14 +59,14 @@ law runs ``controller_core`` in it (reproduces ``Simulator.run`` bit for bit, te
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import numba as nb
 import numpy as np
 
 from piezo_env.control.compensator import compensator_output, compensator_step
 from piezo_env.control.controller import CS_PREV0, CS_PREV1
-from piezo_env.control.gains import GainError
+from piezo_env.control.gains import GainError, check_gain_fields
 from piezo_env.control.tracking import feedback_filter
 from piezo_env.hysteresis.preisach import preisach_step
 
@@ -127,17 +127,7 @@ class FuzzyGains:
     compensation: bool = True
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.name == "compensation":
-                if not isinstance(v, (bool, np.bool_)):
-                    raise GainError(f"compensation = {v!r}: expected true or false")
-                continue
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
-                raise GainError(f"gain {f.name} = {v!r}: expected a finite number")
-        for name in ("beta_f", "beta_f1"):
-            if not 0.0 <= getattr(self, name) < 1.0:
-                raise GainError(f"gain {name} = {getattr(self, name)}: a filter pole must satisfy 0 <= β < 1 (eq. 6.10)")
+        check_gain_fields(self, flags=("compensation",), poles=("beta_f", "beta_f1"))
         if not 0.0 <= self.gamma <= 1.0:
             raise GainError(f"gamma = {self.gamma}: the adaptation rate must satisfy 0 <= γ <= 1 (F3)")
         for name in ("g_e", "g_de", "g_u"):

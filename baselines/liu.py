@@ -67,14 +67,14 @@ that clock; its state folds the observer's known terms of the last tick into one
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 
 import numba as nb
 import numpy as np
 
 from piezo_env import layout as L
 from piezo_env.control.controller import CS_PREV0, CS_PREV1
-from piezo_env.control.gains import GainError
+from piezo_env.control.gains import GainError, check_gain_fields
 from piezo_env.control.tracking import feedback_filter
 from piezo_env.hysteresis.preisach import preisach_step
 from piezo_env.metrics import summarize
@@ -128,16 +128,7 @@ class LiuGains:
     compensation: bool = True
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if f.name == "compensation":
-                if not isinstance(v, (bool, np.bool_)):
-                    raise GainError(f"compensation = {v!r}: expected true or false")
-                continue
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
-                raise GainError(f"gain {f.name} = {v!r}: expected a finite number")
-        if not 0.0 <= self.beta_f < 1.0:
-            raise GainError(f"gain beta_f = {self.beta_f}: a filter pole must satisfy 0 <= β < 1 (eq. 6.10)")
+        check_gain_fields(self, flags=("compensation",), poles=("beta_f",))
         for name in ("kappa0", "kappa1"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise GainError(f"{name} = {getattr(self, name)}: the reversible loss slope must satisfy 0 <= κ < 1 "

@@ -79,6 +79,41 @@ def test_bad_gains_are_rejected_by_name(kw, needle):
         Gains(**kw)
 
 
+def _gain_classes():
+    from baselines.ccc import KorenGains
+    from baselines.dob import DobGains
+    from baselines.fuzzy import FuzzyGains
+    from baselines.liu import LiuGains
+
+    return {"Gains": Gains, "KorenGains": KorenGains, "FuzzyGains": FuzzyGains, "LiuGains": LiuGains,
+            "DobGains": DobGains}
+
+
+@pytest.mark.parametrize("cls_name", ["Gains", "KorenGains", "FuzzyGains", "LiuGains", "DobGains"])
+def test_every_gain_class_checks_numbers_poles_and_flags_alike(cls_name):
+    """check_gain_fields serves the gain classes of the twin and the baselines: a non-number, a
+    non-finite number and a filter pole outside [0, 1) raise GainError naming the field (Gains keeps
+    its finer texts), the on/off flag must be a boolean, and the defaults pass."""
+    cls = _gain_classes()[cls_name]
+    cls()
+    fine = cls_name == "Gains"
+    with pytest.raises(GainError, match=r"^gain ki = 'a': expected a number$" if fine else
+                       r"^gain ki = 'a': expected a finite number$"):
+        cls(ki="a")
+    with pytest.raises(GainError, match=r"^gain kp = nan: must be finite$" if fine else
+                       r"^gain kp = nan: expected a finite number$"):
+        cls(kp=math.nan)
+    with pytest.raises(GainError, match=r"^gain kp = True: expected a"):
+        cls(kp=True)
+    for v in (1.0, -0.1):
+        with pytest.raises(GainError, match=rf"^gain beta_f = {v}: a filter pole must satisfy 0 <= β < 1 \(eq. 6.10\)$"):
+            cls(beta_f=v)
+    flag = "observer" if cls_name == "DobGains" else "compensation"
+    with pytest.raises(GainError, match=rf"^{flag} = 'no': expected true or false"):
+        cls(**{flag: "no"})
+    assert cls(kp=np.float32(0.5), ki=np.int64(0)).kp == np.float32(0.5)
+
+
 def test_gain_dict_rejects_unknown_keys():
     with pytest.raises(GainError, match="k_a"):
         Gains.from_dict({"k_a": 3.0})
