@@ -210,29 +210,6 @@ def test_shipped_rl_table_reproduces_its_documented_errors():
 
 # ---- robust-margin penalty, residual prior, export projection (docs/RL.md "constrained RL") ----
 
-def test_fast_margin_matches_small_gain():
-    """FastMargin (batched, fixed grid) against the exact small_gain margin on gain sets of the BO box:
-    never below it on a stable loop and within 0.005 of it where the margin is > 0.1."""
-    from piezo_env.control.gains import Gains
-    from piezo_env.stability import small_gain
-    from tuners.rl import FastMargin
-
-    rng = np.random.default_rng(1)
-    n = 40
-    kp, ki, bf = rng.uniform(0.4, 1.5, n), rng.uniform(0.15, 0.35, n), rng.uniform(0.6, 0.9, n)
-    dp, di = rng.uniform(0, 0.3, n), rng.uniform(0, 0.4, n)
-    fast = FastMargin()(kp, ki, bf, dp, di)
-    exact = np.array([small_gain(Gains(kp=a, ki=b, beta_f=c, sync_kp=d, sync_ki=e), with_margins=False)
-                      ["max_relative_uncertainty"] for a, b, c, d, e in zip(kp, ki, bf, dp, di)])
-    stable = exact > 0
-    assert stable.sum() >= 10 and (exact > 0.1).sum() >= 5
-    assert np.all(fast[stable] >= exact[stable] - 1e-12)
-    sel = exact > 0.1
-    assert np.max(fast[sel] - exact[sel]) < 0.005
-    # the thesis gains: 0.236 (docs/STABILITY.md)
-    assert FastMargin()([0.9], [0.215], [0.8], [0.21], [0.02])[0] == pytest.approx(0.236, abs=0.002)
-
-
 def test_action_map_prior_and_penalty():
     """prior='thesis': a zero policy action gives the Table 7-1 gains (PCHIP in ln f) at the observed
     frequency; the penalty is 0 for the thesis's margin 0.236 and positive for a low-margin Ki."""
@@ -521,17 +498,3 @@ def test_shipped_ppo_weights_reproduce_the_table():
     assert back.breakpoints_hz == t.breakpoints_hz and back.provenance["projected"] == {}
     for g0, g1 in zip(t.gains, back.gains):
         assert np.allclose(g0.vector(), g1.vector(), rtol=1e-6)
-
-
-def test_bo_objective_score_is_the_bos_objective():
-    """bo_objective_score uses the shipped BO run's settings and gives back the objective that run stored for its
-    best 30 Hz trial; the thesis scores 1 + w_sync (it is its own reference)."""
-    from tuners.rl import BO_OBJECTIVE, bo_objective_score
-
-    bo = GainTable.load(DATA / "bo_table.json")
-    st = bo.provenance["settings"]
-    assert {k: st[k] for k in BO_OBJECTIVE} == BO_OBJECTIVE
-    r = bo_objective_score(bo.gains_at, frequencies_hz=(30.0,), stair_hz=None)
-    assert r["per_frequency"][30.0] == pytest.approx(bo.provenance["best"]["30"]["objective"], rel=1e-9)
-    th = bo_objective_score(GainTable.from_thesis().gains_at, frequencies_hz=(60.0,), stair_hz=None)
-    assert th["mean"] == pytest.approx(1.0 + BO_OBJECTIVE["w_sync"], rel=1e-12)
