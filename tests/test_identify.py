@@ -14,7 +14,7 @@ from piezo_env import Gains, Simulator, TwinParams, references
 from piezo_env.hysteresis.everett import KIND_POLY, everett_py
 from piezo_env.identify import (IdentificationError, InputDataError, RankDeficientError, TemError, estimate_t_em,
                                 fit_preisach, identify, twin_equivalent_gamma)
-from piezo_env.identify.preisach_fit import _basis, _unscale, replay_loss
+from piezo_env.identify.preisach_fit import _basis, unscale_everett, replay_loss
 from piezo_env.plant.mechanics import dc_gains, plant_coefficients
 
 OPEN = Gains(compensation=False, sync_mode="off")
@@ -119,7 +119,7 @@ def test_unscaling_is_exact():
     rng = np.random.default_rng(0)
     r = rng.normal(size=10)
     c, h = 1.1, 1.7
-    q = _unscale(r, c, h)
+    q = unscale_everett(r, c, h)
     for a, b in ((2.5, 0.3), (0.7, -2.0), (1.0, 1.0)):
         scaled = float(_basis(np.array([(a - c) / h]), np.array([(b - c) / h]))[0] @ r)
         assert everett_py(KIND_POLY, q, np.zeros((1, 1)), 0.0, 1.0, a, b) == pytest.approx(scaled, abs=1e-12)

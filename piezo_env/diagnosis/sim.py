@@ -181,12 +181,12 @@ def scaled_to_volts(r: np.ndarray, u_lo: float, u_hi: float) -> np.ndarray:
     """Everett coefficients in the scaled coordinates of :func:`preisach_basis` → volts (q_ij).
 
     The scaled basis is ``(a_α − a_β) a_α^i a_β^j`` with ``a = (u − c)/h``;
-    ``identify.preisach_fit._unscale`` re-expands it exactly.
+    ``identify.preisach_fit.unscale_everett`` re-expands it exactly.
     """
-    from ..identify.preisach_fit import _unscale
+    from ..identify.preisach_fit import unscale_everett
 
     c, h = 0.5 * (u_hi + u_lo), 0.5 * (u_hi - u_lo)
-    return _unscale(np.asarray(r, dtype=float), c, h)
+    return unscale_everett(np.asarray(r, dtype=float), c, h)
 
 
 def volts_to_scaled(q: np.ndarray, u_lo: float, u_hi: float) -> np.ndarray:

@@ -62,7 +62,7 @@ from ..hysteresis.everett import KIND_POLY, N_POLY, POLY_EXPONENTS, everett_py
 from ..hysteresis.preisach import preisach_run
 from .common import InputDataError, RankDeficientError, as_signal, voltage_loss
 
-__all__ = ["PreisachFit", "fit_preisach", "turning_points", "reversal_rows", "envelope_rows", "replay_loss", "ROWS"]
+__all__ = ["PreisachFit", "fit_preisach", "turning_points", "reversal_rows", "envelope_rows", "replay_loss", "ROWS", "unscale_everett"]
 
 _RCOND = 1e-9
 
@@ -198,7 +198,7 @@ def _basis(a, b) -> np.ndarray:
     return np.column_stack([d * a**i * b**j for (i, j) in POLY_EXPONENTS])
 
 
-def _unscale(r: np.ndarray, c: float, h: float) -> np.ndarray:
+def unscale_everett(r: np.ndarray, c: float, h: float) -> np.ndarray:
     """Coefficients in volts from those in the scaled variable ``a = (u − c)/h``.
 
     ``(a_α − a_β) Σ r_ij a_α^i a_β^j`` with ``a = (u − c)/h`` equals
@@ -318,7 +318,7 @@ def fit_preisach(u=None, y_um=None, v_e=None, *, u_h=None, t_em: float = 4.95, c
             f"coefficient; use more reversal levels")
     r, *_ = np.linalg.lstsq(M, target, rcond=None)
     res = target - M @ r
-    q = _unscale(r, c, h)
+    q = unscale_everett(r, c, h)
     model = replay_loss(u_in, q, u_lo, u_hi) + uh[0]
     span = float(uh.max() - uh.min())
     if not span > 0:

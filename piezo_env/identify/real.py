@@ -42,7 +42,7 @@ import numpy as np
 from ..hysteresis.everett import KIND_POLY, N_POLY
 from ..hysteresis.preisach import preisach_run
 from .common import InputDataError, as_signal
-from .preisach_fit import _basis, _unscale, reversal_rows
+from .preisach_fit import _basis, unscale_everett, reversal_rows
 
 _RCOND = 1e-8
 
@@ -243,7 +243,7 @@ def _fit(u, y, t, lag: int, train_fraction, min_reversal, noise, start="global_m
     Uu, sv, Vt = np.linalg.svd(M, full_matrices=False)
     rank = int(np.sum(sv > _RCOND * sv[0]))
     r = Vt[:rank].T @ ((Uu[:, :rank].T @ target) / sv[:rank])   # minimum-norm least squares
-    q = _unscale(r, c, h)
+    q = unscale_everett(r, c, h)
     # replay from the first global maximum: the state a rise from the plane's lower edge leaves
     pad = 0.05 * span_u
     u_lo, u_hi = lo - pad, hi + pad
@@ -296,12 +296,12 @@ def _fit_replay(u, y, t, lag: int, train_fraction, min_reversal, noise) -> LoopF
     for j in range(N_POLY):
         e = np.zeros(N_POLY)
         e[j] = 1.0
-        cols.append(preisach_run(x, KIND_POLY, _unscale(e, c, h), np.zeros((1, 1)), u_lo, u_hi, 1.0)[1:])
+        cols.append(preisach_run(x, KIND_POLY, unscale_everett(e, c, h), np.zeros((1, 1)), u_lo, u_hi, 1.0)[1:])
     B = np.column_stack(cols + [np.ones(u.size)])
     Uu, sv, Vt = np.linalg.svd(B[:split], full_matrices=False)
     rank = int(np.sum(sv > _RCOND * sv[0]))
     coef = Vt[:rank].T @ ((Uu[:, :rank].T @ y[:split]) / sv[:rank])
-    q = _unscale(coef[:N_POLY], c, h)
+    q = unscale_everett(coef[:N_POLY], c, h)
     model = B @ coef
     span = float(y.max() - y.min())
     err = y - model
