@@ -107,7 +107,8 @@ class DobGains:
         if self.nominal not in ("full", "dynamic", "static"):
             raise GainError(f"nominal = {self.nominal!r}: 'full' (ψ(1)·G, eq. D2) or 'static' (its DC gain)")
         v = self.q_order
-        if isinstance(v, bool) or int(v) != v or not 1 <= v <= NQ_MAX:
+        whole = isinstance(v, (int, np.integer)) or (isinstance(v, (float, np.floating)) and float(v).is_integer())
+        if isinstance(v, bool) or not whole or not 1 <= v <= NQ_MAX:
             raise GainError(f"q_order = {v!r}: an integer 1…{NQ_MAX}")
         if not self.nominal_scale > 0.0:
             raise GainError(f"nominal_scale = {self.nominal_scale}: must be positive")

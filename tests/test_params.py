@@ -112,6 +112,17 @@ def test_every_gain_class_checks_numbers_poles_and_flags_alike(cls_name):
     with pytest.raises(GainError, match=rf"^{flag} = 'no': expected true or false"):
         cls(**{flag: "no"})
     assert cls(kp=np.float32(0.5), ki=np.int64(0)).kp == np.float32(0.5)
+    with pytest.raises(GainError, match=r"^gain kp: an integer of 401 digits is too large$"):
+        cls(kp=10**400)  # beyond float range: named, not an OverflowError from math
+
+
+@pytest.mark.parametrize("q_order", [math.nan, math.inf, "x", 2.5, 0, 5, 10**400, True])
+def test_dob_q_order_must_be_a_whole_number_in_range(q_order):
+    from baselines.dob import NQ_MAX, DobGains
+
+    with pytest.raises(GainError, match=rf"^q_order = .*: an integer 1…{NQ_MAX}$"):
+        DobGains(q_order=q_order)
+    assert DobGains(q_order=2.0).q_order == 2.0 and DobGains(q_order=np.int64(3)).q_order == 3
 
 
 def test_gain_dict_rejects_unknown_keys():

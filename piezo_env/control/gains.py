@@ -72,7 +72,13 @@ def check_gain_fields(obj, *, poles: tuple = (), flags: tuple = (), skip: tuple 
         elif name in skip:
             continue
         elif not split:
-            if isinstance(v, bool) or not isinstance(v, _NUMBER_TYPES) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, _NUMBER_TYPES):
+                raise GainError(f"gain {name} = {v!r}: expected a finite number")
+            try:
+                finite = math.isfinite(v)
+            except OverflowError:  # an int beyond float range
+                raise GainError(f"gain {name}: an integer of {len(str(v))} digits is too large") from None
+            if not finite:
                 raise GainError(f"gain {name} = {v!r}: expected a finite number")
         else:
             if isinstance(v, bool) or not isinstance(v, _NUMBER_TYPES):
