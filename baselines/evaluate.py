@@ -10,12 +10,13 @@ each method's published number beside the twin's.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 from piezo_env import Simulator, TwinParams, references
+from piezo_env.evaluation import evaluate
 
 from .methods import BASELINES, calibrate_charge_feedback, get
 from .published import PUBLISHED
-from .reproduce import seed_average
 from .thesis import REFERENCES
 
 #: the thesis's comparison figures: (published key, std figure, range figure)
@@ -69,9 +70,8 @@ def run_reference(b, sim, ref_name: str, seeds, duration_s: float):
     ref = references.by_name(ref_name, duration_s)
     g = b.gains(ref_name)
     ff = b.feedforward(sim, ref) if b.feedforward else None
-    runs = b.run(sim, [ref] * len(seeds), [g] * len(seeds), list(seeds), record=False,
-                 u_ff=None if ff is None else [ff] * len(seeds))
-    return seed_average([r.metrics for r in runs]), g
+    [[sr]] = evaluate(partial(b.run, sim), [ref], [g], seeds, u_ff=[ff])
+    return sr.metrics, g
 
 
 def _extra_results(b, sim, params, seeds, duration_s) -> list:
@@ -80,16 +80,12 @@ def _extra_results(b, sim, params, seeds, duration_s) -> list:
     from .policy import thesis_gains_at
 
     th_sim = Simulator(params)
-    out = []
-    for ref in b.extra_references(duration_s):
-        g = b.gains(ref.name)
-        runs = b.run(sim, [ref] * len(seeds), [g] * len(seeds), list(seeds))
-        gt = thesis_gains_at(ref.freq_hz)
-        th = th_sim.run_batch([ref] * len(seeds), [gt] * len(seeds), list(seeds))
-        entry = {"baseline": b.name, "reference": ref.name, **seed_average([r.metrics for r in runs]),
-                 "gains": g.as_dict(), "thesis": seed_average([r.metrics for r in th])}
-        out.append(entry)  # not reported to ``progress``: its bar counts the thesis's four references
-    return out
+    refs = list(b.extra_references(duration_s))
+    own = evaluate(partial(b.run, sim), refs, [b.gains(r.name) for r in refs], seeds)
+    thesis = evaluate(th_sim, refs, [thesis_gains_at(r.freq_hz) for r in refs], seeds)
+    # not reported to ``progress``: its bar counts the thesis's four references
+    return [{"baseline": b.name, "reference": ref.name, **sr.metrics, "gains": sr.gains.as_dict(),
+             "thesis": th.metrics} for ref, [sr], [th] in zip(refs, own, thesis)]
 
 
 def evaluate_all(params: TwinParams | None = None, seeds=(0, 1, 2), duration_s: float = 1.0, names=None,

@@ -12,28 +12,27 @@ import json
 import math
 from pathlib import Path
 
-import numpy as np
-
 from piezo_env import Simulator, TwinParams, references
+from piezo_env.evaluation import evaluate
 
 from .thesis import CONFIGS, REFERENCES, THESIS_RESULTS, thesis_gains
 
 
 def reproduce(params: TwinParams | None = None, seeds=(0, 1, 2), duration_s: float = 1.0,
               sync_mode: str = "stage2", progress=None) -> dict:
-    """Run all configurations × references; metrics are averaged over ``seeds``.
+    """Run all configurations × references; metrics are averaged over ``seeds``
+    (``piezo_env.evaluation.evaluate``: one kernel batch per reference, configurations × seeds).
 
     :returns: ``{"results": [...], "thesis": THESIS_RESULTS, "settings": {...}}``.
     """
     sim = Simulator(params)
     results = []
-    for ref_name in REFERENCES:
-        ref = references.by_name(ref_name, duration_s)
-        for cfg in CONFIGS:
-            g = thesis_gains(ref_name, cfg, sync_mode)
-            runs = sim.run_batch([ref] * len(seeds), [g] * len(seeds), list(seeds), record=False)
-            entry = {"config": cfg, "reference": ref_name, **seed_average([r.metrics for r in runs]),
-                     "seeds": list(seeds), "gains": g.as_dict()}
+    refs = [references.by_name(r, duration_s) for r in REFERENCES]
+    gains = [[thesis_gains(r, cfg, sync_mode) for cfg in CONFIGS] for r in REFERENCES]
+    for ref_name, batch in zip(REFERENCES, evaluate(sim, refs, gains, seeds)):
+        for cfg, sr in zip(CONFIGS, batch):
+            entry = {"config": cfg, "reference": ref_name, **sr.metrics, "seeds": list(seeds),
+                     "gains": sr.gains.as_dict()}
             pub = THESIS_RESULTS.get(cfg, {}).get(ref_name)
             if pub and pub["std_nm"]:
                 entry["thesis_std_nm"] = pub["std_nm"]
@@ -45,21 +44,6 @@ def reproduce(params: TwinParams | None = None, seeds=(0, 1, 2), duration_s: flo
     return {"results": results, "thesis": THESIS_RESULTS, "checks": checks,
             "settings": {"seeds": list(seeds), "duration_s": duration_s, "sync_mode": sync_mode,
                          "params_digest": sim.params.digest(), "compared_path": "b"}}
-
-
-def seed_average(ms: list[dict]) -> dict:
-    """Metrics of runs that differ only in the noise seed: std/RMS averaged, ranges the
-    union, counts summed, diverged if any run diverged."""
-    return {
-        "error_std_nm": {p: float(np.mean([m["error_std_nm"][p] for m in ms])) for p in "ab"},
-        "error_rms_nm": {p: float(np.mean([m["error_rms_nm"][p] for m in ms])) for p in "ab"},
-        "error_range_nm": {p: [float(min(m["error_range_nm"][p][0] for m in ms)),
-                               float(max(m["error_range_nm"][p][1] for m in ms))] for p in "ab"},
-        "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in ms])),
-        "effort_rms_v": {k: float(np.mean([m["effort_rms_v"][k] for m in ms])) for k in ("u0", "u1")},
-        "counts": {k: int(sum(m["counts"][k] for m in ms)) for k in ms[0]["counts"]},
-        "diverged": any(m["diverged"] for m in ms),
-    }
 
 
 def acceptance(results: list[dict]) -> dict:

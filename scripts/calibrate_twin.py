@@ -66,6 +66,7 @@ if str(ROOT) not in sys.path:
 
 from baselines.thesis import CONFIGS, REFERENCES, thesis_gains  # noqa: E402
 from piezo_env import Gains, Simulator, TwinParams, references  # noqa: E402
+from piezo_env.evaluation import evaluate  # noqa: E402
 
 #: published edge-path error std of the final configuration (Tables 7-10…7-13), nm
 THESIS_STD = {"stair": 3.0, "sine30": 5.0, "sine60": 7.1, "sine100": 11.2}
@@ -234,25 +235,26 @@ def nyquist_tail_nm(y_um: np.ndarray, ref, window: int = 50) -> float:
 
 
 def run_experiments(sim: Simulator, duration_s: float, seeds, refs=REFERENCES, configs=CONFIGS) -> dict:
-    """The 12 runs (configs × references), metrics averaged over seeds, worst case for flags."""
+    """The 12 runs (configs × references), metrics averaged over seeds, worst case for flags
+    (``piezo_env.evaluation.evaluate``: one kernel batch per reference, configs × seeds)."""
+    refs = list(refs)
+    ref_objs = [make_reference(rn, duration_s) for rn in refs]
+    gains = [[thesis_gains(rn, cfg) for cfg in configs] for rn in refs]
     out = {}
-    for rn in refs:
-        ref = make_reference(rn, duration_s)
-        for cfg in configs:
-            g = thesis_gains(rn, cfg)
-            rs = sim.run_batch([ref] * len(seeds), [g] * len(seeds), list(seeds), record=True)
-            ms = [r.metrics for r in rs]
+    for rn, ref, batch in zip(refs, ref_objs, evaluate(sim, ref_objs, gains, seeds, record=True)):
+        for cfg, sr in zip(configs, batch):
+            m, rs = sr.metrics, sr.runs
+            b = [r.metrics["error_std_nm"]["b"] for r in rs]
             out[(cfg, rn)] = {
-                "a": float(np.mean([m["error_std_nm"]["a"] for m in ms])),
-                "b": float(np.mean([m["error_std_nm"]["b"] for m in ms])),
-                "b_max": float(np.max([m["error_std_nm"]["b"] for m in ms])),
-                "b_min": float(np.min([m["error_std_nm"]["b"] for m in ms])),
-                "sync": float(np.mean([m["sync_std_nm"] for m in ms])),
-                "range_b": [float(min(m["error_range_nm"]["b"][0] for m in ms)),
-                            float(max(m["error_range_nm"]["b"][1] for m in ms))],
-                "diverged": any(m["diverged"] for m in ms),
-                "amp_hits": int(sum(m["counts"]["amplifier_limit"] for m in ms)),
-                "daq_clip": int(sum(m["counts"]["daq_out_clip"] for m in ms)),
+                "a": m["error_std_nm"]["a"],
+                "b": m["error_std_nm"]["b"],
+                "b_max": float(np.max(b)),
+                "b_min": float(np.min(b)),
+                "sync": m["sync_std_nm"],
+                "range_b": m["error_range_nm"]["b"],
+                "diverged": m["diverged"],
+                "amp_hits": m["counts"]["amplifier_limit"],
+                "daq_clip": m["counts"]["daq_out_clip"],
                 "nyq_nm": max(max(nyquist_amplitude_nm(r.signals["y0"], ref.mask),
                                   nyquist_amplitude_nm(r.signals["y1"], ref.mask)) for r in rs),
                 "nyq_tail_nm": max(max(nyquist_tail_nm(r.signals["y0"], ref),

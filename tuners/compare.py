@@ -51,31 +51,30 @@ def reference_list(between_hz: Sequence[float] = BETWEEN_HZ, duration_s: float =
 
 def evaluate(tables: dict, between_hz: Sequence[float] = BETWEEN_HZ, seeds=(0, 1, 2), duration_s: float = 1.0,
              params=None, progress=None) -> dict:
-    """Run every table at every reference; one kernel batch per reference (tables × seeds).
+    """Run every table at every reference; one kernel batch per reference (tables × seeds,
+    ``piezo_env.evaluation.evaluate``), metrics the seed means.
 
     :returns: ``{"results": [{"reference", "freq_hz", "table", "std_a_nm", "std_b_nm", "sync_std_nm",
         "diverged", "margin", "gains"}...], "targets": {...}, "settings": {...}}``.
     """
     from piezo_env import Simulator
+    from piezo_env import evaluation
     from piezo_env.stability import small_gain
 
     sim = Simulator(params)
     names = list(tables)
     seeds = list(seeds)
     results = []
-    for ref in reference_list(between_hz, duration_s):
-        gains = {n: tables[n].gains_at(ref.freq_hz) for n in names}
-        runs = sim.run_batch([ref] * (len(names) * len(seeds)), [gains[n] for n in names for _ in seeds],
-                             seeds * len(names), record=False)
-        for i, n in enumerate(names):
-            ms = [r.metrics for r in runs[i * len(seeds):(i + 1) * len(seeds)]]
-            sg = small_gain(gains[n], sim.params, with_margins=False)
+    refs = reference_list(between_hz, duration_s)
+    gains = [[tables[n].gains_at(r.freq_hz) for n in names] for r in refs]
+    for ref, batch in zip(refs, evaluation.evaluate(sim, refs, gains, seeds)):
+        for n, sr in zip(names, batch):
+            m = sr.metrics
+            sg = small_gain(sr.gains, sim.params, with_margins=False)
             row = {"reference": ref.name, "freq_hz": ref.freq_hz, "table": n,
-                   "std_a_nm": float(np.mean([m["error_std_nm"]["a"] for m in ms])),
-                   "std_b_nm": float(np.mean([m["error_std_nm"]["b"] for m in ms])),
-                   "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in ms])),
-                   "diverged": any(m["diverged"] for m in ms),
-                   "margin": float(sg["max_relative_uncertainty"]), "gains": gains[n].as_dict()}
+                   "std_a_nm": m["error_std_nm"]["a"], "std_b_nm": m["error_std_nm"]["b"],
+                   "sync_std_nm": m["sync_std_nm"], "diverged": m["diverged"],
+                   "margin": float(sg["max_relative_uncertainty"]), "gains": sr.gains.as_dict()}
             results.append(row)
             if progress:
                 progress(row)

@@ -1071,21 +1071,21 @@ def export_table(predict: Callable, breakpoints_hz: Sequence[float] = DEFAULT_BR
 
 def evaluate_gains(gains_at: Callable[[float], object], freqs_hz: Sequence[float], seeds: Sequence[int] = (0, 1, 2),
                    duration_s: float = 1.0, params=None) -> dict:
-    """Error std per laser path and sync std [nm], averaged over noise ``seeds``, for a sine at each frequency.
+    """Error std per laser path and sync std [nm], averaged over noise ``seeds``, for a sine at each frequency
+    (``piezo_env.evaluation.evaluate``, one kernel batch per frequency).
 
     :param gains_at: ``freq_hz -> Gains`` (e.g. ``GainTable.gains_at`` or ``baselines.policy.thesis_gains_at``).
     """
     from piezo_env import Simulator, references
+    from piezo_env.evaluation import evaluate
 
-    sim = Simulator(params)
+    freqs = [float(f) for f in freqs_hz]
+    refs = [references.sine(f, duration_s) for f in freqs]
     out = {}
-    for f in freqs_hz:
-        ref = references.sine(float(f), duration_s)
-        g = gains_at(float(f))
-        ms = [r.metrics for r in sim.run_batch([ref] * len(seeds), [g] * len(seeds), list(seeds))]
-        out[float(f)] = {"error_std_nm": {p: float(np.mean([m["error_std_nm"][p] for m in ms])) for p in "ab"},
-                         "sync_std_nm": float(np.mean([m["sync_std_nm"] for m in ms])),
-                         "diverged": any(m["diverged"] for m in ms), "gains": g.as_dict()}
+    for f, [sr] in zip(freqs, evaluate(Simulator(params), refs, [gains_at(f) for f in freqs], seeds)):
+        m = sr.metrics
+        out[f] = {"error_std_nm": m["error_std_nm"], "sync_std_nm": m["sync_std_nm"], "diverged": m["diverged"],
+                  "gains": sr.gains.as_dict()}
     return out
 
 
