@@ -44,8 +44,10 @@ Usage (the calibration of docs/CALIBRATION.md; each search takes 1–1.5 min on 
 
 ``--ctrl hysteretic`` (default) gives the controller's Preisach model the hysteretic part
 of the plant's Everett function only (q00 = 0: the reversible, diagonal relays carry no
-hysteresis area ΔS⁺, ch. 6.1.2); ``--ctrl plant`` uses the plant's own coefficients
-(``Simulator(params)``'s default). Runs one process (no multiprocessing).
+hysteresis area ΔS⁺, ch. 6.1.2; ``Simulator(params)``'s default); ``--ctrl plant`` uses the
+plant's own coefficients, q00 included (the Simulator's default before this calibration; the
+"other controller model" of ``--stable-other``, ``--show-other`` and the sensitivity's second
+count). Runs one process (no multiprocessing).
 """
 
 from __future__ import annotations
@@ -181,13 +183,20 @@ def params_from_point(x: dict, base: TwinParams | None = None) -> TwinParams:
                         mechanics__g10_ratio=x["g10"], hysteresis__scale_1=x["scale_1"])
 
 
+#: the controller's Preisach models of ``--ctrl``
+CTRL_MODELS = ("hysteretic", "plant")
+
+
 def make_simulator(p: TwinParams, ctrl: str) -> Simulator:
-    """Simulator with the controller's Preisach model: ``plant`` (own coefficients) or
-    ``hysteretic`` (the plant's coefficients with the reversible slope q00 removed)."""
-    if ctrl == "plant":
-        return Simulator(p)
+    """Simulator with the controller's Preisach model ``ctrl``: ``hysteretic`` (the plant's
+    coefficients with the reversible slope q00 removed, the ``Simulator``'s default) or ``plant``
+    (the plant's own coefficients, q00 kept: the ``Simulator``'s default before this calibration).
+    Actuator 1's model is scaled by ``hysteresis.scale_1``, as the plant's loss is."""
+    if ctrl not in CTRL_MODELS:
+        raise ValueError(f"ctrl = {ctrl!r}: one of {CTRL_MODELS}")
     q = np.array(p["hysteresis.coeffs"], dtype=float)
-    q[0] = 0.0
+    if ctrl == "hysteretic":
+        q[0] = 0.0
     return Simulator(p, controller_coeffs=np.stack([q, q * p["hysteresis.scale_1"]]))
 
 
@@ -353,8 +362,7 @@ def evaluate_point(x: dict, args, seeds, duration_s: float) -> dict:
     res = run_experiments(sim, duration_s, seeds)
     cost, parts = score(res, widths, args)
     if args.stable_other and cost < 1000.0:
-        # the same twin must also run stably with the other controller model (the
-        # Simulator's default is the plant's own coefficients)
+        # the same twin must also run stably with the other controller model
         other = "plant" if args.ctrl == "hysteretic" else "hysteretic"
         n_bad = count_unstable(run_experiments(make_simulator(p, other), duration_s, seeds), args)
         parts["unstable_other"] = n_bad
@@ -512,7 +520,7 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("mode", choices=("search", "eval", "sensitivity"),
                     help="search the box, evaluate one point, or step each variable of a point")
-    ap.add_argument("--ctrl", choices=("hysteretic", "plant"), default="hysteretic",
+    ap.add_argument("--ctrl", choices=CTRL_MODELS, default="hysteretic",
                     help="controller Preisach model: hysteretic part only (q00 = 0) or the plant's own")
     ap.add_argument("--point", default=None,
                     help="JSON dict of search variables overriding the current defaults (eval: the point; "
