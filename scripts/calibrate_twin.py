@@ -44,8 +44,10 @@ Usage (the calibration of docs/CALIBRATION.md; each search takes 1–1.5 min on 
 
 ``--ctrl hysteretic`` (default) gives the controller's Preisach model the hysteretic part
 of the plant's Everett function only (q00 = 0: the reversible, diagonal relays carry no
-hysteresis area ΔS⁺, ch. 6.1.2); ``--ctrl plant`` uses the plant's own coefficients
-(``Simulator(params)``'s default). Runs one process (no multiprocessing).
+hysteresis area ΔS⁺, ch. 6.1.2; ``Simulator(params)``'s default); ``--ctrl plant`` uses the
+plant's own coefficients, q00 included (the Simulator's default before this calibration; the
+"other controller model" of ``--stable-other``, ``--show-other`` and the sensitivity's second
+count). Runs one process (no multiprocessing).
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ if str(ROOT) not in sys.path:
 
 from baselines.thesis import CONFIGS, REFERENCES, thesis_gains  # noqa: E402
 from piezo_env import Gains, Simulator, TwinParams, references  # noqa: E402
+from piezo_env.evaluation import evaluate  # noqa: E402
 
 #: published edge-path error std of the final configuration (Tables 7-10…7-13), nm
 THESIS_STD = {"stair": 3.0, "sine30": 5.0, "sine60": 7.1, "sine100": 11.2}
@@ -180,13 +183,20 @@ def params_from_point(x: dict, base: TwinParams | None = None) -> TwinParams:
                         mechanics__g10_ratio=x["g10"], hysteresis__scale_1=x["scale_1"])
 
 
+#: the controller's Preisach models of ``--ctrl``
+CTRL_MODELS = ("hysteretic", "plant")
+
+
 def make_simulator(p: TwinParams, ctrl: str) -> Simulator:
-    """Simulator with the controller's Preisach model: ``plant`` (own coefficients) or
-    ``hysteretic`` (the plant's coefficients with the reversible slope q00 removed)."""
-    if ctrl == "plant":
-        return Simulator(p)
+    """Simulator with the controller's Preisach model ``ctrl``: ``hysteretic`` (the plant's
+    coefficients with the reversible slope q00 removed, the ``Simulator``'s default) or ``plant``
+    (the plant's own coefficients, q00 kept: the ``Simulator``'s default before this calibration).
+    Actuator 1's model is scaled by ``hysteresis.scale_1``, as the plant's loss is."""
+    if ctrl not in CTRL_MODELS:
+        raise ValueError(f"ctrl = {ctrl!r}: one of {CTRL_MODELS}")
     q = np.array(p["hysteresis.coeffs"], dtype=float)
-    q[0] = 0.0
+    if ctrl == "hysteretic":
+        q[0] = 0.0
     return Simulator(p, controller_coeffs=np.stack([q, q * p["hysteresis.scale_1"]]))
 
 
@@ -234,25 +244,26 @@ def nyquist_tail_nm(y_um: np.ndarray, ref, window: int = 50) -> float:
 
 
 def run_experiments(sim: Simulator, duration_s: float, seeds, refs=REFERENCES, configs=CONFIGS) -> dict:
-    """The 12 runs (configs × references), metrics averaged over seeds, worst case for flags."""
+    """The 12 runs (configs × references), metrics averaged over seeds, worst case for flags
+    (``piezo_env.evaluation.evaluate``: one kernel batch per reference, configs × seeds)."""
+    refs = list(refs)
+    ref_objs = [make_reference(rn, duration_s) for rn in refs]
+    gains = [[thesis_gains(rn, cfg) for cfg in configs] for rn in refs]
     out = {}
-    for rn in refs:
-        ref = make_reference(rn, duration_s)
-        for cfg in configs:
-            g = thesis_gains(rn, cfg)
-            rs = sim.run_batch([ref] * len(seeds), [g] * len(seeds), list(seeds), record=True)
-            ms = [r.metrics for r in rs]
+    for rn, ref, batch in zip(refs, ref_objs, evaluate(sim, ref_objs, gains, seeds, record=True)):
+        for cfg, sr in zip(configs, batch):
+            m, rs = sr.metrics, sr.runs
+            b = [r.metrics["error_std_nm"]["b"] for r in rs]
             out[(cfg, rn)] = {
-                "a": float(np.mean([m["error_std_nm"]["a"] for m in ms])),
-                "b": float(np.mean([m["error_std_nm"]["b"] for m in ms])),
-                "b_max": float(np.max([m["error_std_nm"]["b"] for m in ms])),
-                "b_min": float(np.min([m["error_std_nm"]["b"] for m in ms])),
-                "sync": float(np.mean([m["sync_std_nm"] for m in ms])),
-                "range_b": [float(min(m["error_range_nm"]["b"][0] for m in ms)),
-                            float(max(m["error_range_nm"]["b"][1] for m in ms))],
-                "diverged": any(m["diverged"] for m in ms),
-                "amp_hits": int(sum(m["counts"]["amplifier_limit"] for m in ms)),
-                "daq_clip": int(sum(m["counts"]["daq_out_clip"] for m in ms)),
+                "a": m["error_std_nm"]["a"],
+                "b": m["error_std_nm"]["b"],
+                "b_max": float(np.max(b)),
+                "b_min": float(np.min(b)),
+                "sync": m["sync_std_nm"],
+                "range_b": m["error_range_nm"]["b"],
+                "diverged": m["diverged"],
+                "amp_hits": m["counts"]["amplifier_limit"],
+                "daq_clip": m["counts"]["daq_out_clip"],
                 "nyq_nm": max(max(nyquist_amplitude_nm(r.signals["y0"], ref.mask),
                                   nyquist_amplitude_nm(r.signals["y1"], ref.mask)) for r in rs),
                 "nyq_tail_nm": max(max(nyquist_tail_nm(r.signals["y0"], ref),
@@ -351,8 +362,7 @@ def evaluate_point(x: dict, args, seeds, duration_s: float) -> dict:
     res = run_experiments(sim, duration_s, seeds)
     cost, parts = score(res, widths, args)
     if args.stable_other and cost < 1000.0:
-        # the same twin must also run stably with the other controller model (the
-        # Simulator's default is the plant's own coefficients)
+        # the same twin must also run stably with the other controller model
         other = "plant" if args.ctrl == "hysteretic" else "hysteretic"
         n_bad = count_unstable(run_experiments(make_simulator(p, other), duration_s, seeds), args)
         parts["unstable_other"] = n_bad
@@ -510,7 +520,7 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("mode", choices=("search", "eval", "sensitivity"),
                     help="search the box, evaluate one point, or step each variable of a point")
-    ap.add_argument("--ctrl", choices=("hysteretic", "plant"), default="hysteretic",
+    ap.add_argument("--ctrl", choices=CTRL_MODELS, default="hysteretic",
                     help="controller Preisach model: hysteretic part only (q00 = 0) or the plant's own")
     ap.add_argument("--point", default=None,
                     help="JSON dict of search variables overriding the current defaults (eval: the point; "
