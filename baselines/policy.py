@@ -27,7 +27,7 @@ import numpy as np
 
 from piezo_env.control.gains import Gains
 
-from .thesis import BETA_F, OUTER_PI, SYNC_PI, TABLE_7_1
+from .thesis import BETA_F, OUTER_PI, SYNC_PI, TABLE_7_1, nearest_row_hz
 
 _ROWS = sorted(TABLE_7_1)
 
@@ -47,8 +47,7 @@ def thesis_row(freq_hz: float, mode: str = "nearest") -> tuple[float, float, flo
     if freq_hz == 0:
         return TABLE_7_1[30.0]
     if mode == "nearest":
-        f = min(_ROWS, key=lambda r: abs(math.log(r / freq_hz)))
-        return TABLE_7_1[f]
+        return TABLE_7_1[nearest_row_hz(freq_hz)]
     if mode == "interpolate":
         x = math.log(min(max(freq_hz, _ROWS[0]), _ROWS[-1]))
         xs = [math.log(r) for r in _ROWS]

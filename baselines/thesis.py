@@ -14,6 +14,8 @@ Choices where the thesis contradicts itself (docs/MODEL.md, "Contradictions"):
 
 from __future__ import annotations
 
+import math
+
 from piezo_env.control.gains import Gains
 
 #: Table 7-1: reference frequency [Hz] -> (β1 of F1, K_A0, K_A1)
@@ -54,6 +56,17 @@ def table_row(reference: str) -> tuple[float, float, float]:
     if f not in TABLE_7_1:
         raise ValueError(f"Table 7-1 has rows for {sorted(TABLE_7_1)} Hz, not {f:g} Hz")
     return TABLE_7_1[f]
+
+
+def nearest_row_hz(freq_hz: float) -> float:
+    """The Table 7-1 row [Hz] nearest to ``freq_hz`` [Hz > 0] in log frequency (30, 60 or 100)."""
+    return min(TABLE_7_1, key=lambda r: abs(math.log(r / freq_hz)))
+
+
+def nearest_reference(freq_hz: float) -> str:
+    """The thesis reference whose Table 7-1 row is nearest to ``freq_hz`` [Hz > 0] in log frequency:
+    ``"sine30"``, ``"sine60"`` or ``"sine100"`` (the gains ``simulate`` and ``run`` pick for a sine)."""
+    return f"sine{nearest_row_hz(freq_hz):g}"
 
 
 def thesis_gains(reference: str, config: str = "lin_sync", sync_mode: str = "stage2") -> Gains:

@@ -136,7 +136,7 @@ def test_comparison_table_names_the_thesis_figures(report):
 def test_evaluate_help_names_every_baseline():
     """`piezo-lab evaluate --help` lists every name `--baseline` accepts (the registry, not a copy)."""
     from baselines.methods import BASELINES
-    from piezo_env.cli import build_parser
+    from piezo_env.cli.app import build_parser
 
     sub = next(a for a in build_parser()._actions if a.dest == "cmd").choices["evaluate"]
     text = next(a for a in sub._actions if a.dest == "baseline").help

@@ -153,7 +153,7 @@ def test_help_names_no_issue_numbers():
     """Users do not have the issue tracker: help texts name what a target measures instead."""
     import re
 
-    from piezo_env.cli import build_parser
+    from piezo_env.cli.app import build_parser
 
     ap = build_parser()
     sub = next(a for a in ap._actions if isinstance(a, __import__("argparse")._SubParsersAction))

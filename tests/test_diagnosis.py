@@ -149,7 +149,7 @@ def test_bad_input_named_errors():
 def test_cli_missing_file_is_a_cli_error(tmp_path):
     import argparse
 
-    from piezo_env.cli import CliError
+    from piezo_env.cli.kit import CliError
     from piezo_env.diagnosis.cli import register
 
     ap = argparse.ArgumentParser()
@@ -336,7 +336,7 @@ def test_identify_twin_from_a_foreign_stage_recovers_its_extra_delay():
 def test_cli_new_options_named_errors(tmp_path):
     import argparse
 
-    from piezo_env.cli import CliError
+    from piezo_env.cli.kit import CliError
     from piezo_env.diagnosis.cli import register
     from piezo_env.recording import write_recording
 

@@ -1,4 +1,4 @@
-"""The progress convention, -v/-q and the exit codes of the CLI (piezo_env/progress.py, logs.py, cli.py)."""
+"""The progress convention, -v/-q and the exit codes of the CLI (piezo_env/progress.py, logs.py, cli/app.py)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 
 from piezo_env import progress
-from piezo_env.cli import EXIT_1, EXIT_CODES, build_parser, exit_code_tables, main
+from piezo_env.cli import main
+from piezo_env.cli.app import EXIT_1, EXIT_CODES, build_parser, exit_code_tables
 from piezo_env.logs import configure
 from piezo_env.progress import Progress
 

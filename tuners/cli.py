@@ -1,4 +1,4 @@
-"""``piezo-lab tune``, ``piezo-lab export``, ``piezo-lab compare`` (registered by piezo_env/cli.py).
+"""``piezo-lab tune``, ``piezo-lab export``, ``piezo-lab compare`` (registered by piezo_env/cli/app.py).
 
 Light at import: optuna, matplotlib and the kernel are imported inside the commands.
 """
@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+from piezo_env.cli.kit import CliError, check_outputs, duration, frequencies, positive_int, seed
 from piezo_env.logs import get_logger
 
 log = get_logger("tuners.cli")
@@ -30,31 +31,6 @@ DEFAULTS = {"frequencies": [30.0, 60.0, 100.0], "trials": 100, "sampler": "tpe",
             "paths": "max", "w_sync": 0.25, "stair_hz": None}
 
 
-def _cli_error(msg):
-    from piezo_env.cli import CliError
-
-    return CliError(msg)
-
-
-def _freqs(text: str) -> list[float]:
-    """argparse type of frequencies [Hz]: comma-separated, each in (0, 2500) Hz (below the 5 kHz loop's Nyquist)."""
-    try:
-        out = [float(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected frequencies in Hz separated by commas, e.g. 30,60,100") from None
-    if not out or any(not (math.isfinite(f) and 0 < f < 2500) for f in out):
-        raise argparse.ArgumentTypeError(f"{text!r}: frequencies must be in (0, 2500) Hz")
-    return out
-
-
-def _breakpoints(text: str) -> list[float]:
-    """argparse type of a gain table's breakpoints [Hz]: :func:`_freqs`, strictly increasing."""
-    out = _freqs(text)
-    if any(b <= a for a, b in zip(out, out[1:])):
-        raise argparse.ArgumentTypeError(f"{text!r}: breakpoints must increase strictly")
-    return out
-
-
 def _ints(text: str) -> list[int]:
     try:
         out = [int(s) for s in text.split(",") if s.strip()]
@@ -65,13 +41,8 @@ def _ints(text: str) -> list[int]:
     return out
 
 
-from piezo_env.cli import _duration, _seed, positive_int as _pos_int  # noqa: E402  (argparse types, light import)
-
-
 # --------------------------------------------------------------------------- tune
 def cmd_tune(a) -> int:
-    from piezo_env.cli import check_outputs
-
     from .bo import TuneConfig, TuneError, tune
 
     if a.method is not None:
@@ -98,7 +69,7 @@ def cmd_tune(a) -> int:
                  f"studies {cfg.study_name(cfg.frequencies_hz[0])} ...")
         table, wall = tune(cfg, workers=a.workers, progress_bar=not a.no_progress)
     except TuneError as e:
-        raise _cli_error(str(e)) from None
+        raise CliError(str(e)) from None
     out = table.save(a.out)
     n_total = sum(sum(s["trials"].values()) for s in table.provenance["study"].values())
     print(f"{'freq [Hz]':>9s} {'risk':>9s} {'std A':>6s} {'std B':>6s} {'sync':>6s} {'margin':>6s}  "
@@ -123,22 +94,20 @@ _NOT_WITH_METHOD = (("preset", "--preset"), ("frequencies", "--frequencies"), ("
 
 def cmd_tune_method(a) -> int:
     """``tune --method NAME|all``: each compared method's space with one recipe (tuners/method_tune.py)."""
-    from piezo_env.cli import check_outputs
-
     from .bo import TuneError
     from .method_tune import MethodTuneConfig, resolve_methods, save, tune_methods
 
     defaults = {"ensemble": 0, "delay_uncertainty": 0, "gain_uncertainty": 0.0}
     given = [opt for k, opt in _NOT_WITH_METHOD if getattr(a, k) not in (None, defaults.get(k))]
     if given:
-        raise _cli_error(f"--method: {', '.join(given)} not with --method (every method is tuned at the stair and "
+        raise CliError(f"--method: {', '.join(given)} not with --method (every method is tuned at the stair and "
                          "30/60/100 Hz with one recipe; docs/TUNING.md)")
     if a.workers != 1:
-        raise _cli_error("--method: one worker (--workers 1); the studies are batched with --batch instead")
+        raise CliError("--method: one worker (--workers 1); the studies are batched with --batch instead")
     try:
         methods = resolve_methods(a.method)
     except TuneError as e:
-        raise _cli_error(str(e)) from None
+        raise CliError(str(e)) from None
     a.out = a.out or "out/tuned_methods.json"
     check_outputs(a, ("--out", a.out), inputs=(a.params, _sqlite_file(a.storage)))
     cfg = MethodTuneConfig(methods=methods, n_trials=a.trials or DEFAULTS["trials"], sampler=a.sampler or "tpe",
@@ -154,7 +123,7 @@ def cmd_tune_method(a) -> int:
                  f"{cfg.storage.split('@')[-1]}")
         result = tune_methods(cfg, progress_bar=not a.no_progress)
     except TuneError as e:
-        raise _cli_error(str(e)) from None
+        raise CliError(str(e)) from None
     print(format_method_result(result))
     log.info(f"{sum(cfg.n_trials for _ in methods) * len(cfg.references)} trials in {result['wall_s']:.1f} s wall")
     log.info(f"tuned points written to {save(result, a.out)}")
@@ -190,8 +159,6 @@ def _sqlite_file(url):
 
 
 def cmd_export(a) -> int:
-    from piezo_env.cli import check_outputs
-
     from .gaintable import GainTableError, fit_ka
 
     check_outputs(a, ("--out", a.out), inputs=(None if a.table == "thesis" else a.table,))
@@ -224,13 +191,12 @@ def cmd_export(a) -> int:
                     else table.to_csv() if a.format == "csv" else table.to_c_header(prefix=a.prefix))
             sys.stdout.write(text if text.endswith("\n") else text + "\n")
     except GainTableError as e:
-        raise _cli_error(str(e)) from None
+        raise CliError(str(e)) from None
     return 0
 
 
 # --------------------------------------------------------------------------- compare
 def cmd_compare(a) -> int:
-    from piezo_env.cli import check_outputs
     from piezo_env.progress import Progress
 
     from .compare import evaluate, format_table, load_table, plot, reference_list, write_json
@@ -251,7 +217,7 @@ def cmd_compare(a) -> int:
                 name += "'"
             tables[name] = t
     except GainTableError as e:
-        raise _cli_error(str(e)) from None
+        raise CliError(str(e)) from None
     t0 = time.perf_counter()
     # one unit per table at each reference (a kernel batch of every table x seed runs each reference)
     n_refs = len(reference_list(a.frequencies, a.duration))
@@ -293,19 +259,19 @@ def register(sub) -> None:
     t.add_argument("--preset", choices=sorted(PRESETS),
                    help="defaults for --frequencies/--trials/--sampler: " +
                         "; ".join(f"{k}: {v['help']}" for k, v in PRESETS.items()))
-    t.add_argument("--frequencies", type=_freqs, help="breakpoints [Hz], comma-separated (default 30,60,100)")
-    t.add_argument("--trials", type=_pos_int, help="finished trials per frequency (complete + pruned; default 100)")
+    t.add_argument("--frequencies", type=frequencies, help="breakpoints [Hz], comma-separated (default 30,60,100)")
+    t.add_argument("--trials", type=positive_int, help="finished trials per frequency (complete + pruned; default 100)")
     t.add_argument("--sampler", choices=("tpe", "gp", "cmaes"),
                    help="tpe (default) and gp use Optuna's constraints API; cmaes gets a penalty instead")
     t.add_argument("--storage", default=DEFAULT_STORAGE,
                    help=f"Optuna storage URL (default {DEFAULT_STORAGE}; e.g. postgresql://user:pw@host:5432/db)")
-    t.add_argument("--workers", type=_pos_int, default=1,
+    t.add_argument("--workers", type=positive_int, default=1,
                    help="worker processes on the same studies (default 1: in this process)")
-    t.add_argument("--seed", type=_seed, default=0, help="sampler seed, 0 <= seed < 2**63 (reproducible with one worker; default 0)")
+    t.add_argument("--seed", type=seed, default=0, help="sampler seed, 0 <= seed < 2**63 (reproducible with one worker; default 0)")
     t.add_argument("--seeds", type=_ints, default=[100, 101, 102, 103],
                    help="noise seeds of the repetitions per trial, one kernel batch (default 100,101,102,103; "
                         "compare uses 0,1,2, so tuning and evaluation noise differ)")
-    t.add_argument("--duration", type=_duration, default=0.5, help="simulated sine per trial [s] (default 0.5; first 0.1 s unscored)")
+    t.add_argument("--duration", type=duration, default=0.5, help="simulated sine per trial [s] (default 0.5; first 0.1 s unscored)")
     t.add_argument("--alpha", type=float, default=0.25,
                    help="CVaR level: mean of the worst alpha fraction of seeds (default 0.25 = worst of 4; 1 = mean)")
     t.add_argument("--w-sync", type=float, help="weight of the sync error std y0-y1 in the cost (default 0.25)")
@@ -384,10 +350,10 @@ def register(sub) -> None:
                                    "(>= 30 % lower error std on both paths at 30/60/100 Hz, no worse at the stair; "
                                    "an RL table within 15 % of a BO table).")
     c.add_argument("tables", nargs="+", help="gain table JSON files, or 'thesis' (put the baseline first)")
-    c.add_argument("--frequencies", type=_freqs, default=[20.0, 45.0, 80.0, 150.0],
+    c.add_argument("--frequencies", type=frequencies, default=[20.0, 45.0, 80.0, 150.0],
                    help="extra sine frequencies [Hz] between breakpoints (default 20,45,80,150)")
     c.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="noise seeds, results averaged (default 0,1,2)")
-    c.add_argument("--duration", type=_duration, default=1.0, help="sine duration [s] (default 1.0; first 0.1 s unscored)")
+    c.add_argument("--duration", type=duration, default=1.0, help="sine duration [s] (default 1.0; first 0.1 s unscored)")
     c.add_argument("--params", help="twin parameter file (default: the embedded twin)")
     c.add_argument("--json", help="write the results as JSON")
     c.add_argument("--overwrite", action="store_true", help="replace an existing --json file")

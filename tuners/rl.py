@@ -734,7 +734,7 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
     t0 = time.perf_counter()
     saver = None
     if checkpoint_every:
-        resolved = {k: v for k, v in kw.items() if _jsonable(v)}
+        resolved = {k: v for k, v in kw.items() if _json_serialisable(v)}
 
         def fields() -> dict:
             return {"settings": settings, "target_timesteps": int(timesteps), "algo_kwargs_resolved": resolved,
@@ -759,7 +759,7 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
             model.logger.close()
     wall = time.perf_counter() - t0
     return TrainResult(model, algo, seed, int(timesteps), wall, env_id, dict(env_kwargs or {}), n_envs, mode, history,
-                       {k: v for k, v in kw.items() if _jsonable(v)}, amap, start_timesteps=start,
+                       {k: v for k, v in kw.items() if _json_serialisable(v)}, amap, start_timesteps=start,
                        resumed_from=resumed_from, train_wall_s=prev_wall + wall,
                        checkpoints=saver.saved if saver is not None else [],
                        evaluations=evaluator.results if evaluator is not None else [],
@@ -843,7 +843,8 @@ def load_policy(weights, provenance: dict):
     return model_predictor(model, amap), amap
 
 
-def _jsonable(v) -> bool:
+def _json_serialisable(v) -> bool:
+    """Does ``json.dumps`` take ``v`` as it is? (a test; :func:`piezo_env.cli.kit.jsonable` converts)"""
     import json
 
     try:

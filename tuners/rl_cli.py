@@ -1,4 +1,4 @@
-"""``piezo-lab train``: reinforcement learning of the gains (registered by piezo_env/cli.py).
+"""``piezo-lab train``: reinforcement learning of the gains (registered by piezo_env/cli/app.py).
 
 Light at import: torch and Stable-Baselines3 are imported inside the command.
 """
@@ -13,9 +13,7 @@ import time
 
 from piezo_env.control.gains import GAIN_BOUNDS
 from piezo_env.logs import get_logger
-from piezo_env.cli import _positive as _pos_float, _seed  # the argparse types the other commands use
-
-from .cli import _breakpoints as _freqs, _pos_int
+from piezo_env.cli.kit import CliError, breakpoints, check_outputs, positive, positive_int, seed
 
 log = get_logger(__name__)
 
@@ -87,8 +85,6 @@ def _net_arch(text: str) -> list[int]:
 def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None, history=None, wall_s=None) -> None:
     """Export the deterministic policy as a gain table (projected onto --min-margin), print it, save the
     weights (train) and evaluate it beside the thesis (``piezo-lab train`` and ``rl-export``)."""
-    from piezo_env.cli import CliError
-
     from .rl import RLError, evaluate_gains, export_table, save_weights
 
     t0 = time.perf_counter()
@@ -160,8 +156,6 @@ def _checkpoint_dir(a):
 
 def cmd_train(a) -> int:
     from pathlib import Path
-
-    from piezo_env.cli import CliError, check_outputs
 
     ckpt_dir = _checkpoint_dir(a)
     check_outputs(a, ("--out", a.out), ("--weights", a.weights), ("--json", a.json),
@@ -293,8 +287,6 @@ def cmd_rl_export(a) -> int:
     """``piezo-lab rl-export``: a trained policy (state_dict + its table's provenance) as a new gain table."""
     from pathlib import Path
 
-    from piezo_env.cli import CliError, check_outputs
-
     from tuners.gaintable import GainTable, GainTableError
 
     check_outputs(a, ("--out", a.out), ("--json", a.json), inputs=(a.weights, a.like))
@@ -335,11 +327,11 @@ def _add_export_options(t) -> None:
     """The options of the table export that ``train`` and ``rl-export`` share."""
     from .rl import DEFAULT_BREAKPOINTS
 
-    t.add_argument("--stair-hz", type=_pos_float, default=None,
+    t.add_argument("--stair-hz", type=positive, default=None,
                    help="add a row at this frequency [Hz] (below the lowest breakpoint, e.g. 1) holding the policy's "
                         "gains for the thesis stair, as the BO's --stair-hz; compare runs the stair with the lowest "
                         "row (default: no stair row)")
-    t.add_argument("--breakpoints", type=_freqs, default=list(DEFAULT_BREAKPOINTS),
+    t.add_argument("--breakpoints", type=breakpoints, default=list(DEFAULT_BREAKPOINTS),
                    help="breakpoint frequencies of the exported table [Hz] (default "
                         + ",".join(f"{f:g}" for f in DEFAULT_BREAKPOINTS) + ")")
     t.add_argument("--projection", choices=("nearest", "thesis"), default="nearest",
@@ -363,19 +355,19 @@ def register(sub) -> None:
                     "nm). See docs/ENV.md. The weights are saved as a plain torch state_dict; an SB3 model "
                     "zip is pickle, so load only your own.")
     t.add_argument("--algo", choices=("sac", "ppo"), default="sac", help="SB3 algorithm (default sac)")
-    t.add_argument("--timesteps", type=_pos_int, default=5000,
+    t.add_argument("--timesteps", type=positive_int, default=5000,
                    help="env steps in total (default 5000; one bandit step = one 0.5 s reference = 2500 ticks)")
-    t.add_argument("--seed", type=_seed, default=0, help="seed of SB3/torch and of the envs, 0 <= seed < 2**63 (default 0)")
-    t.add_argument("--n-envs", type=_pos_int, default=DEFAULT_N_ENVS,
+    t.add_argument("--seed", type=seed, default=0, help="seed of SB3/torch and of the envs, 0 <= seed < 2**63 (default 0)")
+    t.add_argument("--n-envs", type=positive_int, default=DEFAULT_N_ENVS,
                    help=f"parallel env copies (default {DEFAULT_N_ENVS}: with --vec auto the native batched env; "
                         "SAC takes --gradient-steps gradient steps per vector step of n envs)")
-    t.add_argument("--learning-rate", type=_pos_float, default=None,
+    t.add_argument("--learning-rate", type=positive, default=None,
                    help="Adam learning rate (default: SAC 1e-3, PPO SB3's 3e-4)")
-    t.add_argument("--batch-size", type=_pos_int, default=None,
+    t.add_argument("--batch-size", type=positive_int, default=None,
                    help="minibatch size in transitions (default: SAC 256, PPO min(64, rollout))")
-    t.add_argument("--gradient-steps", type=_pos_int, default=None,
+    t.add_argument("--gradient-steps", type=positive_int, default=None,
                    help="SAC: gradient steps per vector-env step (default 1; i.e. one per n-envs env steps)")
-    t.add_argument("--learning-starts", type=_pos_int, default=None,
+    t.add_argument("--learning-starts", type=positive_int, default=None,
                    help="SAC: env steps of uniform random actions before learning (default min(1000, timesteps/5))")
     t.add_argument("--target-entropy", type=float, default=None,
                    help="SAC: target entropy of the automatic entropy coefficient [nats, of the squashed Gaussian] "
@@ -383,7 +375,7 @@ def register(sub) -> None:
                         "gain, is a ~7x smaller exploration noise, std ~0.012)")
     t.add_argument("--gamma", type=_unit_float, default=None,
                    help="discount per decision (default 0 for the bandit, whose episode is one step; 0.9 for v0)")
-    t.add_argument("--reward-scale", type=_pos_float, default=1.0,
+    t.add_argument("--reward-scale", type=positive, default=1.0,
                    help="the learner sees reward x this factor (default 1; the logged rewards stay unscaled; "
                         "the reward is -log10(1 + error/nm) terms, docs/ENV.md)")
     t.add_argument("--vec", choices=("auto", "dummy", "subproc", "native"), default="auto",
@@ -406,7 +398,7 @@ def register(sub) -> None:
                         "outside 30-100 Hz; the stair gets the 30 Hz row): the RL refines the hand-tuned schedule "
                         "(default; the centre of the gain box is nominally unstable, so an untrained agent starts from "
                         "the thesis's schedule); none: the policy's action is the env's")
-    t.add_argument("--residual-scale", type=_pos_float, default=1.0,
+    t.add_argument("--residual-scale", type=positive, default=1.0,
                    help="s of --prior: the policy's action a in [-1, 1] moves the env action by up to s "
                         "(in the env's normalised units, 2 = the whole box; default 1)")
     t.add_argument("--residual-map", choices=("add", "stretch"), default="add",
@@ -431,9 +423,9 @@ def register(sub) -> None:
     t.add_argument("--squash", action="store_true",
                    help="the learner acts in Box(-3, 3) and the env gets tanh(a) (PPO: keeps the Gaussian's mean "
                         "from drifting past the box edges, where SB3 would clip it; default off)")
-    t.add_argument("--n-steps", type=_pos_int, default=None,
+    t.add_argument("--n-steps", type=positive_int, default=None,
                    help="PPO: steps per env per rollout (default min(256, timesteps/n_envs))")
-    t.add_argument("--n-epochs", type=_pos_int, default=None, help="PPO: epochs per rollout (default SB3's 10)")
+    t.add_argument("--n-epochs", type=positive_int, default=None, help="PPO: epochs per rollout (default SB3's 10)")
     t.add_argument("--log-std-init", type=float, default=None,
                    help="PPO: initial log standard deviation of the Gaussian policy (default SB3's 0)")
     t.add_argument("--amplitude", type=_range_pair, default=None, metavar="LO:HI",
@@ -455,7 +447,7 @@ def register(sub) -> None:
     t.add_argument("--json", help="write the evaluation and the training history as JSON")
     t.add_argument("--overwrite", action="store_true", help="replace existing --out/--weights/--json files")
     _add_export_options(t)
-    t.add_argument("--progress-every", type=_pos_int, default=500,
+    t.add_argument("--progress-every", type=positive_int, default=500,
                    help="print progress every this many steps, with the mean episode reward (last 100 episodes), the "
                         "median error std per laser path [nm] of the episodes since the last line and, with "
                         "--min-margin, the mean fast margin of the sampled gains (default 500); also the interval "
@@ -468,7 +460,7 @@ def register(sub) -> None:
                         "values and the lab's piezo/ episode metrics every --progress-every steps; eval/ with "
                         "--eval-every); watch with: tensorboard --logdir DIR. Needs the tensorboard package "
                         "(the [rl] extra)")
-    o.add_argument("--checkpoint-every", type=_pos_int, default=None, metavar="N",
+    o.add_argument("--checkpoint-every", type=positive_int, default=None, metavar="N",
                    help="write a checkpoint (the SB3 model with its optimiser state, SAC's replay buffer, the "
                         "training settings and history) every N env steps (at the first rollout start at or after "
                         "each multiple of N) and at the end, into --checkpoint-dir; atomic: a killed run never "
@@ -481,12 +473,12 @@ def register(sub) -> None:
                    help="continue a killed or finished run from a checkpoint (ckpt_<N>_steps.zip) or a checkpoint "
                         "folder (its newest complete checkpoint), to --timesteps in all; the other training options "
                         "must be those of the run that wrote it. The zip holds pickle: resume only your own")
-    o.add_argument("--eval-every", type=_pos_int, default=None, metavar="N",
+    o.add_argument("--eval-every", type=positive_int, default=None, metavar="N",
                    help="every N env steps (as --checkpoint-every) and at the end, run the deterministic policy on "
                         "--eval-episodes held-out references (the training distribution, seeds 1000 + i, as the "
                         "final validation) and keep the best mean reward's model as best_model.zip in "
                         "--checkpoint-dir (default: off; it does not change the training)")
-    o.add_argument("--eval-episodes", type=_pos_int, default=None, metavar="N",
+    o.add_argument("--eval-episodes", type=positive_int, default=None, metavar="N",
                    help="episodes of each --eval-every evaluation (default 400, all in one batched env call)")
     t.set_defaults(func=cmd_train)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..cli.kit import positive
+
 
 def register(sub) -> None:
     d = sub.add_parser(
@@ -25,13 +27,11 @@ def register(sub) -> None:
     d.add_argument("--map", default=None, help="column mapping with scale factors, e.g. 't=col1,u0=col3*0.1,y0=col2' "
                                                "(u in DAQ volts, y in µm, t in s)")
     d.add_argument("--no-header", action="store_true", help="the text file has no header row (columns col0, col1, …)")
-    from ..cli import _positive
-
     d.add_argument("--overwrite", action="store_true", help="allow --json and --params-out to replace existing "
                                                             "files (never the recording or --params)")
-    d.add_argument("--sample-rate", type=_positive, default=None, help="sample rate [Hz] when the file has no t column "
+    d.add_argument("--sample-rate", type=positive, default=None, help="sample rate [Hz] when the file has no t column "
                                                                    "or states none")
-    d.add_argument("--t-rtol", type=_positive, default=None, help="tolerance on each time step relative to 1/sample "
+    d.add_argument("--t-rtol", type=positive, default=None, help="tolerance on each time step relative to 1/sample "
                                                               "rate (default the format's 1e-6; loosen for lab files)")
     d.add_argument("--train-frac", type=_fraction, default=0.65, help="fraction of the recording (from its start) "
                                                                   "used for fitting; the rest is held out "
@@ -77,7 +77,7 @@ def cmd_diagnose(a) -> int:
     import json
     from pathlib import Path
 
-    from ..cli import CliError, check_magnitudes, check_outputs, with_path
+    from ..cli.kit import CliError, check_magnitudes, check_outputs, with_path
     from ..logs import get_logger
     from ..params import ParameterError, TwinParams
     from ..progress import Progress

@@ -1,6 +1,6 @@
 """``piezo-lab run``: the controller in real time on a backend (twin, emulator, NI-DAQmx).
 
-Registered by ``piezo_env/cli.py`` (EXTENSIONS). Light at import: everything heavy is
+Registered by ``piezo_env/cli/app.py`` (EXTENSIONS). Light at import: everything heavy is
 imported inside :func:`cmd_run`.
 """
 
@@ -8,15 +8,10 @@ from __future__ import annotations
 
 import argparse
 
+from piezo_env.cli.kit import CliError, check_outputs, duration, jsonable, seed
 from piezo_env.logs import get_logger
 
 log = get_logger("piezo_env.hardware.cli")
-
-
-def _err(msg):
-    from piezo_env.cli import CliError
-
-    return CliError(msg)
 
 
 def _pair(text: str, what: str) -> tuple[str, str]:
@@ -79,15 +74,15 @@ def _safety(a, params):
                                         **({"y_limit_um": a.y_limit} if a.y_limit is not None else {}),
                                         slew_v_per_ms=a.slew, oscillation=not a.no_oscillation_stop)
     except ValueError as e:
-        raise _err(str(e)) from None
+        raise CliError(str(e)) from None
 
 
 def _make_backend(a, sim, n_ticks):
     """The backend of ``--backend`` (a ``ConfigurationError`` names a bad ``--stage``)."""
     if a.stage is not None and a.backend not in ("emulator", "foreign"):
-        raise _err(f"--stage {a.stage}: a stage is emulated by --backend emulator or foreign, not {a.backend}")
+        raise CliError(f"--stage {a.stage}: a stage is emulated by --backend emulator or foreign, not {a.backend}")
     if a.backend == "foreign" and a.stage is None:
-        raise _err("--backend foreign needs --stage foreign:SEED[:key=value,...] (docs/FOREIGN.md)")
+        raise CliError("--backend foreign needs --stage foreign:SEED[:key=value,...] (docs/FOREIGN.md)")
     if a.backend == "sim":
         from .sim_backend import SimBackend
 
@@ -123,27 +118,25 @@ def _setup(a):
     params = TwinParams.load(a.params) if a.params else TwinParams()
     beyond = beyond_ratings(params, a.y_limit)
     if beyond and not a.i_know:
-        raise _err("limits beyond the hardware's ratings: " + "; ".join(beyond) + ". Pass --i-know to run with them "
+        raise CliError("limits beyond the hardware's ratings: " + "; ".join(beyond) + ". Pass --i-know to run with them "
                    "(the recording's metadata then says so)")
     for b in beyond:
         log.warning(f"{b} (--i-know)")
     a._beyond = beyond
     if a.rt_priority is not None and not 1 <= a.rt_priority <= 99:
-        raise _err(f"--rt-priority {a.rt_priority}: must be 1..99 (SCHED_FIFO)")
+        raise CliError(f"--rt-priority {a.rt_priority}: must be 1..99 (SCHED_FIFO)")
     sched = set_realtime_priority(a.rt_priority)
     return params, Simulator(params), sched
 
 
 def _check_out(a, *outputs):
-    """The output rule (``piezo_env.cli.check_outputs``: an existing file only with --overwrite, never an
+    """The output rule (``piezo_env.cli.kit.check_outputs``: an existing file only with --overwrite, never an
     input) for ``(option, path)`` pairs; recordings are CSV."""
     from pathlib import Path
 
-    from piezo_env.cli import check_outputs
-
     for what, path in outputs:
         if path and what != "--json" and Path(path).suffix != ".csv":
-            raise _err(f"{what} {path}: the real-time recorder writes CSV (.csv)")
+            raise CliError(f"{what} {path}: the real-time recorder writes CSV (.csv)")
     check_outputs(a, *outputs, inputs=(a.params, getattr(a, "gains", None), getattr(a, "table", None)))
 
 
@@ -158,7 +151,7 @@ def _run_on_backend(a, sim, ref, gains, safety, record=None, drive_axis=None, me
         return run(backend, ref, gains, sim=sim, safety=safety, overrun=a.overrun, record=record,
                    overwrite=a.overwrite, close_backend=True, drive_axis=drive_axis, meta=meta, seed=a.seed)
     except (HardwareError, FileExistsError) as e:
-        raise _err(f"{type(e).__name__}: {e}") from None
+        raise CliError(f"{type(e).__name__}: {e}") from None
 
 
 def _fmt(x):
@@ -187,10 +180,9 @@ def _write_json(path, obj):
     import json
     from pathlib import Path
 
-    from piezo_env.cli import _jsonable
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(_jsonable(obj), indent=2, allow_nan=True) + "\n")
+    Path(path).write_text(json.dumps(jsonable(obj), indent=2, allow_nan=True) + "\n")
 
 
 def cmd_run(a) -> int:
@@ -204,7 +196,7 @@ def cmd_run(a) -> int:
     try:
         ref = references.by_name(a.reference, a.duration)
     except ValueError as e:
-        raise _err(f"--reference {a.reference!r}: {e}") from None
+        raise CliError(f"--reference {a.reference!r}: {e}") from None
     if a.gains:
         from piezo_env.files import read_json_object
 
@@ -212,12 +204,11 @@ def cmd_run(a) -> int:
         try:
             gains = Gains.from_dict(d)
         except (GainError, TypeError) as e:
-            raise _err(f"--gains {a.gains}: {e}") from None
+            raise CliError(f"--gains {a.gains}: {e}") from None
     elif ref.kind == "position":
-        from baselines.thesis import thesis_gains
-        from piezo_env.cli import _nearest_row
+        from baselines.thesis import nearest_reference, thesis_gains
 
-        row = "stair" if a.reference == "stair" else _nearest_row(ref.freq_hz) if ref.freq_hz else "sine30"
+        row = "stair" if a.reference == "stair" else nearest_reference(ref.freq_hz) if ref.freq_hz else "sine30"
         gains = thesis_gains(row, "lin_sync")
     else:
         gains = Gains()
@@ -242,9 +233,9 @@ def table_references(table, names=None, duration_s: float = 1.0):
             try:
                 ref = references.by_name(n, duration_s)
             except ValueError as e:
-                raise _err(f"--reference {n!r}: {e}") from None
+                raise CliError(f"--reference {n!r}: {e}") from None
             if ref.kind != "position":
-                raise _err(f"--reference {n}: a gain table runs closed loop; {n} is an open-loop voltage signal")
+                raise CliError(f"--reference {n}: a gain table runs closed loop; {n} is an open-loop voltage signal")
             out.append(ref)
         return out
     return [references.stair() if f <= 1.0 else references.sine(f, duration_s) for f in table.breakpoints_hz]
@@ -259,11 +250,11 @@ def _run_table(a, params, sim, sched) -> int:
     try:
         table = GainTable.load(a.table, params=params, check_stability=False)
     except GainTableError as e:
-        raise _err(str(e)) from None
+        raise CliError(str(e)) from None
     if a.gains:
-        raise _err("--table and --gains: give one of them")
+        raise CliError("--table and --gains: give one of them")
     if a.record:
-        raise _err("--record records one run; with --table use --record-dir")
+        raise CliError("--record records one run; with --table use --record-dir")
     refs = table_references(table, a.reference if a.reference_given else None, a.duration)
     if a.record_dir:
         from pathlib import Path
@@ -326,7 +317,7 @@ def cmd_record(a) -> int:
 
     params, sim, sched = _setup(a)
     if a.signal not in RECORD_SIGNALS:
-        raise _err(f"--signal {a.signal!r}: use one of {', '.join(RECORD_SIGNALS)}")
+        raise CliError(f"--signal {a.signal!r}: use one of {', '.join(RECORD_SIGNALS)}")
     ref = references.by_name(a.signal)
     _check_out(a, ("--out", a.out), ("--json", a.json))
     safety = _safety(a, params)
@@ -360,7 +351,6 @@ def cmd_calibrate(a) -> int:
     from pathlib import Path
 
     from piezo_env import references
-    from piezo_env.cli import _jsonable
     from piezo_env.control.gains import Gains
     from piezo_env.identify.common import IdentificationError
     from piezo_env.identify.stage import format_report, identify_stage
@@ -371,8 +361,6 @@ def cmd_calibrate(a) -> int:
     out = Path(a.out)
     files = {stem: out / f"{stem}.csv" for stem, _, _ in CALIBRATION_SET}
     _check_out(a, *((f"--out {stem}", str(f)) for stem, f in files.items()))
-    from piezo_env.cli import check_outputs
-
     check_outputs(a, ("--out twin", str(out / "twin.toml")), ("--out report", str(out / "calibration.json")))
     safety = _safety(a, params)
     a.no_oscillation_stop = True        # open loop: no feedback to oscillate (the detector is off there anyway)
@@ -383,7 +371,7 @@ def cmd_calibrate(a) -> int:
         log.info(f"[{stem}] {ref.name} on actuator {axis}: {res.reason.value} ({res.timing['ticks']} ticks) -> "
                  f"{files[stem]}")
         if not res.ok:
-            raise _err(f"recording {stem} ended {res.reason.value}: {res.message}; nothing identified")
+            raise CliError(f"recording {stem} ended {res.reason.value}: {res.message}; nothing identified")
     recs = {stem: read_recording(f) for stem, f in files.items()}
     log.info("identifying the stage (alignment, topology, T_em and Γ, Preisach, 2x2 G) ...")
     from piezo_env.progress import Progress
@@ -392,7 +380,7 @@ def cmd_calibrate(a) -> int:
         with Progress(0, "identify", unit="step") as bar:
             twin, rep = identify_stage(recs, params=params, progress=bar.report)
     except IdentificationError as e:
-        raise _err(f"{type(e).__name__}: {e}") from None
+        raise CliError(f"{type(e).__name__}: {e}") from None
     print(format_report(rep))
     twin_path = twin.save(out / "twin.toml", overwrite=a.overwrite)
     log.info(f"twin written to {twin_path}")
@@ -417,7 +405,7 @@ def cmd_calibrate(a) -> int:
                                      "predicted_std_nm": {"a": pa, "b": pb}, "ratio_predicted_measured": {"a": ra, "b": rb},
                                      "within_25pct": bool(abs(ra - 1) <= 0.25 and abs(rb - 1) <= 0.25)})
             print(f"{name:10s} {ma:10.2f} {mb:10.2f} {pa:8.2f} {pb:7.2f} {ra:5.2f} {rb:5.2f}", flush=True)
-    (out / "calibration.json").write_text(json.dumps(_jsonable(report), indent=2, allow_nan=True) + "\n")
+    (out / "calibration.json").write_text(json.dumps(jsonable(report), indent=2, allow_nan=True) + "\n")
     log.info(f"report written to {out / 'calibration.json'}")
     log.info(f"next: piezo-lab tune --params {twin_path} --batch 24 --delay-uncertainty 1 --min-margin 0.1 "
              f"--out {out / 'table.json'}; then piezo-lab run --backend {a.backend}"
@@ -433,7 +421,7 @@ def _backend_args(p, stage_help):
     p.add_argument("--stage", help=stage_help)
     p.add_argument("--params", help="TwinParams TOML/JSON of the twin (sim/emulator) and of the model used by the "
                                     "stability check and the controller's Preisach model")
-    p.add_argument("--seed", type=_seed, default=0,
+    p.add_argument("--seed", type=seed, default=0,
                    help="noise seed of the simulated stage (sim/emulator/foreign), 0 <= seed < 2**63")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file (never an input)")
     p.add_argument("--overrun", choices=("hold", "stop"), default="hold",
@@ -476,18 +464,6 @@ def _backend_args(p, stage_help):
     g.add_argument("--n1231a-board", type=int, default=0, help="N1231A board index")
 
 
-def _duration(text):
-    from piezo_env.cli import _duration as d
-
-    return d(text)
-
-
-def _seed(text):
-    from piezo_env.cli import _seed as s
-
-    return s(text)
-
-
 class _RefAction(argparse.Action):
     def __call__(self, parser, ns, values, option_string=None):
         ns.reference = values
@@ -508,7 +484,7 @@ def register(sub) -> None:
                         "(V, both actuators; `record` drives one). With --table: comma-separated references "
                         "(default: one per table row, stair for a row at <= 1 Hz)")
     p.set_defaults(reference_given=False)
-    p.add_argument("--duration", type=_duration, default=1.0, help="duration of a sine reference [s] (at most 600)")
+    p.add_argument("--duration", type=duration, default=1.0, help="duration of a sine reference [s] (at most 600)")
     p.add_argument("--gains", help="JSON file of Gains (kp, ki, beta_f, k_a0, k_a1, beta_f1, sync_kp, sync_ki, ...); "
                                    "default: the thesis's Table 7-1 gains for the reference")
     p.add_argument("--table", help="a gain table (piezo-lab-gaintable/1 JSON, e.g. tuners/data/bo_table.json): run "

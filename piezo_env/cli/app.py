@@ -1,4 +1,8 @@
-"""``piezo-lab``: command-line entry point (simulate, evaluate, bench)."""
+"""The ``piezo-lab`` application: the parser, :func:`main` and the core subcommands (simulate,
+evaluate, stability, identify, bench); the extensions of :data:`EXTENSIONS` add theirs.
+
+It sits on top: it imports the extensions (when the parser is built) and :mod:`piezo_env.cli.kit`,
+which the extensions share; nothing imports it but :mod:`piezo_env.cli` (the entry point)."""
 
 from __future__ import annotations
 
@@ -11,39 +15,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from .errors import PiezoLabError
-from .logs import get_logger
+from ..errors import PiezoLabError
+from ..logs import get_logger
+from .kit import CliError, check_magnitudes, check_outputs, duration, jsonable, positive, positive_int, seed, with_path
 
 log = get_logger("piezo_env.cli")
-
-
-class CliError(PiezoLabError):
-    """A user error: printed without a traceback, exit code 2."""
-
-
-def with_path(path, err) -> str:
-    """``"<path>: <message>"``, the path once: not repeated when the message names it already."""
-    msg = str(err)
-    return msg if str(path) in msg else f"{path}: {msg}"
-
-
-def check_outputs(a, *outputs, inputs=()) -> None:
-    """The output rule of every command (piezo_env/files.py): ``outputs`` are (option, path) or
-    (option, path, is_directory); ``a.overwrite`` allows replacing existing files, never an input."""
-    from .files import check_outputs as _check
-
-    _check(outputs, overwrite=bool(getattr(a, "overwrite", False)), inputs=inputs)
-
-
-def _seed(text: str) -> int:
-    """argparse type of a noise seed: an integer 0 <= seed < 2**63 (NumPy's generators take no negative seed)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= v < 2**63:
-        raise argparse.ArgumentTypeError(f"{v}: a seed must be in [0, 2**63)")
-    return v
 
 
 def _seeds(text: str) -> list[int]:
@@ -58,47 +34,17 @@ def _seeds(text: str) -> list[int]:
     return out
 
 
-#: the longest simulated or real-time run [s]: 3e6 ticks at 5 kHz, whose recorded signals take ~200 MB
-MAX_DURATION_S = 600.0
-
-
-def _duration(text: str) -> float:
-    """argparse type of a run's duration [s]: positive, finite, at most MAX_DURATION_S."""
-    v = _positive(text)
-    if v > MAX_DURATION_S:
-        raise argparse.ArgumentTypeError(f"{text!r} s: at most {MAX_DURATION_S:g} s (3e6 ticks at 5 kHz; the "
-                                         "recorded signals of a longer run do not fit in memory comfortably)")
-    return v
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a positive finite number")
-    return v
-
-
 def _load_params(path):
-    from .params import TwinParams
+    from ..params import TwinParams
 
     return TwinParams.load(path) if path else TwinParams()
 
 
-def _nearest_row(freq_hz: float) -> str:
-    from baselines.thesis import TABLE_7_1
-
-    f = min(TABLE_7_1, key=lambda r: abs(math.log(r / freq_hz)))
-    return f"sine{f:g}"
-
-
 def cmd_simulate(a) -> int:
-    from baselines.thesis import thesis_gains
-    from . import references
-    from .recording import write_recording_csv
-    from .simulator import Simulator
+    from baselines.thesis import nearest_reference, thesis_gains
+    from .. import references
+    from ..recording import write_recording_csv
+    from ..simulator import Simulator
 
     check_outputs(a, ("--out", a.out), ("--json", a.json), ("--plot", a.plot),
                   inputs=(a.params, a.gains, a.reference_file))
@@ -113,7 +59,7 @@ def cmd_simulate(a) -> int:
         row = "sine30"
     else:
         ref = references.by_name(a.reference, a.duration)
-        row = a.reference if a.reference == "stair" else (_nearest_row(ref.freq_hz) if ref.freq_hz else "sine30")
+        row = a.reference if a.reference == "stair" else (nearest_reference(ref.freq_hz) if ref.freq_hz else "sine30")
     if a.gains:
         gains = _load_gains(a.gains)
     else:
@@ -141,7 +87,7 @@ def cmd_simulate(a) -> int:
                                             "verdict": verdict or "ok"}, indent=2) + "\n")
         log.info(f"metrics written to {a.json}")
     if a.plot:
-        from .plots import tracking_plot
+        from ..plots import tracking_plot
 
         log.info(f"plot written to {tracking_plot(res, a.plot, f'{ref.name}, {a.config}')}")
     return 1 if (m["diverged"] or verdict) else 0
@@ -156,7 +102,7 @@ def _closed_loop_verdict(gains, params, m) -> str:
     """'' for a sound closed-loop run, else why its metrics mean nothing: nominally unstable gains
     (``small_gain``'s spectral radius >= 1), or outputs saturated on more than 1 % of the ticks
     (a run that diverged into the limits ends without NaN and looks calm)."""
-    from .stability import StabilityError, small_gain
+    from ..stability import StabilityError, small_gain
 
     out = []
     try:
@@ -176,8 +122,8 @@ def _closed_loop_verdict(gains, params, m) -> str:
 
 def _open_loop_axis(a, params, ref):
     """``simulate --drive-axis``: one actuator driven open loop, the other at 0 V (chirps of ch. 5.2)."""
-    from .recording import Recording, write_recording
-    from .simulator import Simulator
+    from ..recording import Recording, write_recording
+    from ..simulator import Simulator
 
     if ref.kind != "voltage":
         raise CliError("--drive-axis needs a voltage reference (chirp, zigzag, ramp or --kind voltage)")
@@ -192,7 +138,7 @@ def _open_loop_axis(a, params, ref):
 def _read_identify_input(a, path):
     """A recording named on ``identify``'s command line, read with its mapping and text options
     (None stays None); a broken file is a :class:`CliError` naming it."""
-    from .recording import RecordingError, read_recording
+    from ..recording import RecordingError, read_recording
 
     if path is None:
         return None
@@ -204,27 +150,12 @@ def _read_identify_input(a, path):
     return rec
 
 
-def check_magnitudes(rec, path, option: str = "--mapping") -> None:
-    """Refuse a recording column beyond MAX_SAMPLE_MAGNITUDE (the fits square the samples)."""
-    for name, col in rec.data.items():
-        col = np.asarray(col)
-        big = float(np.max(np.abs(col))) if col.size and col.dtype.kind in "fiu" else 0.0
-        if big > MAX_SAMPLE_MAGNITUDE:
-            raise CliError(f"{path}: column {name} reaches |{big:.3g}|, beyond {MAX_SAMPLE_MAGNITUDE:g} (its squares "
-                           f"overflow float64 in the fits); rescale it with {option}")
-
-
-#: the largest |sample| the identification accepts: the least-squares fits square the samples,
-#: and 1e150² is still inside float64 (1.8e308)
-MAX_SAMPLE_MAGNITUDE = 1e150
-
-
 def cmd_identify(a) -> int:
-    from .identify import identify
-    from .identify.charge import twin_equivalent_gamma
-    from .identify.common import IdentificationError
-    from .params import TwinParams
-    from .progress import Progress
+    from ..identify import identify
+    from ..identify.charge import twin_equivalent_gamma
+    from ..identify.common import IdentificationError
+    from ..params import TwinParams
+    from ..progress import Progress
 
     check_outputs(a, ("--out", a.out), ("--json", a.json), ("--plots", a.plots, True),
                   inputs=(a.ramp, a.zigzag, a.chirp0, a.chirp1, a.loop, a.validate, a.params))
@@ -278,7 +209,7 @@ def _identify_fit_plot(a, paths, chirps, params) -> None:
     if not paths:
         log.warning("plots: no chirp recording given (--chirp0/--chirp1), so there is no N4SID fit to plot")
         return
-    from .plots import identification_fit_plot
+    from ..plots import identification_fit_plot
 
     t = next(iter(chirps.values())).data.get("t")
     dt = float(np.median(np.diff(t))) if t is not None and t.size > 1 else 0.0
@@ -305,9 +236,9 @@ def _auto_int(text, name, choices=None, what="a non-negative integer"):
 
 def _identify_stage_cli(a, params, gamma, rd) -> int:
     """``identify`` with all four recordings: :func:`piezo_env.identify.stage.identify_stage`."""
-    from .identify.common import IdentificationError
-    from .identify.stage import format_report, identify_stage
-    from .progress import Progress
+    from ..identify.common import IdentificationError
+    from ..identify.stage import format_report, identify_stage
+    from ..progress import Progress
 
     recs = {"ramp": rd(a.ramp), "zigzag": rd(a.zigzag), "chirp0": rd(a.chirp0), "chirp1": rd(a.chirp1)}
     n_par = _auto_int(a.n_parallel, "--n-parallel", what="a positive integer (stacks per actuator)")
@@ -329,19 +260,19 @@ def _identify_stage_cli(a, params, gamma, rd) -> int:
         _identify_fit_plot(a, paths, {0: recs["chirp0"], 1: recs["chirp1"]}, params)
     if a.report:
         Path(a.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.report).write_text(json.dumps(_jsonable(rep), indent=2) + "\n")
+        Path(a.report).write_text(json.dumps(jsonable(rep), indent=2) + "\n")
         log.info(f"report written to {a.report}")
     if a.out:
         log.info(f"parameter set written to {twin.save(a.out, overwrite=a.overwrite)}")
     else:
-        print(json.dumps(_jsonable(rep["overrides"]), indent=2))
+        print(json.dumps(jsonable(rep["overrides"]), indent=2))
     return 0
 
 
 def _identify_loop(a) -> int:
     """``identify --loop``: displacement Preisach model of a one-axis recording without charge channel."""
-    from .identify.common import IdentificationError
-    from .identify.real import fit_loop, format_fit, plot_fit, predict
+    from ..identify.common import IdentificationError
+    from ..identify.real import fit_loop, format_fit, plot_fit, predict
 
     def rd(path):
         return _read_identify_input(a, path)
@@ -377,7 +308,7 @@ def _identify_loop(a) -> int:
         log.info(f"plot: {plot_fit(fit, Path(a.plots) / (Path(a.loop).stem + '_loop.png'), Path(a.loop).name, unit=a.y_unit)}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(_jsonable(out), indent=2, allow_nan=False) + "\n")
+        Path(a.json).write_text(json.dumps(jsonable(out), indent=2, allow_nan=False) + "\n")
         log.info(f"JSON written to {a.json}")
     return 0
 
@@ -405,17 +336,6 @@ def _gamma(text: str) -> float:
     return v
 
 
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1 (shared by the extensions' commands)."""
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 1")
-    return v
-
-
 def _nonneg_int(text, name):
     try:
         v = int(text)
@@ -439,7 +359,7 @@ def cmd_evaluate(a) -> int:
     from baselines.reproduce import format_table, reproduce, write_json
     from baselines.thesis import CONFIGS, REFERENCES
 
-    from .progress import Progress
+    from ..progress import Progress
 
     params = _load_params(a.params)
     t0 = time.perf_counter()
@@ -470,7 +390,7 @@ def _evaluate_baselines(a) -> int:
     from baselines.reproduce import write_json
     from baselines.thesis import REFERENCES
 
-    from .progress import Progress
+    from ..progress import Progress
 
     params = _load_params(a.params)
     tuned = None
@@ -524,10 +444,10 @@ def _evaluate_baselines(a) -> int:
 
 
 def _load_gains(path):
-    from .control.gains import Gains
+    from ..control.gains import Gains
 
-    from .control.gains import GainError
-    from .files import read_json_object
+    from ..control.gains import GainError
+    from ..files import read_json_object
 
     d = read_json_object(path, "--gains")
     try:
@@ -536,25 +456,9 @@ def _load_gains(path):
         raise CliError(f"--gains {path}: {e}") from None
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, complex):
-        return [x.real, x.imag]
-    if isinstance(x, (np.floating, float)):
-        return float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    return x
-
-
 def cmd_stability(a) -> int:
     from baselines.thesis import thesis_gains
-    from .stability import linear_loop, margin_texts, print_thesis_table, small_gain
+    from ..stability import linear_loop, margin_texts, print_thesis_table, small_gain
 
     if a.thesis_table:
         print_thesis_table()
@@ -576,7 +480,7 @@ def cmd_stability(a) -> int:
         print("sync loop:  " + ", ".join(margin_texts(sy)))
     out = {k: v for k, v in r.items() if k != "poles"}
     if a.plots:
-        from .plots import stability_plots
+        from ..plots import stability_plots
 
         loop = linear_loop(gains, params, **kw)
         src = Path(a.gains).name if a.gains else f"Table 7-1 (30 Hz row), sync {r['sync_mode']}"
@@ -585,13 +489,13 @@ def cmd_stability(a) -> int:
             log.info(f"plot: {p}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(_jsonable(out), indent=2) + "\n")
+        Path(a.json).write_text(json.dumps(jsonable(out), indent=2) + "\n")
         log.info(f"JSON written to {a.json}")
     return 0 if r["robust"] else 1  # 1: nominally unstable, or stable but not certified robust
 
 
 def cmd_bench(a) -> int:
-    from .bench import run_bench
+    from ..bench import run_bench
 
     check_outputs(a, ("--json", a.json))
     res = run_bench(json_path=a.json, quick=a.quick, repeat=a.repeat)
@@ -599,7 +503,7 @@ def cmd_bench(a) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from .. import __version__
 
     ap = argparse.ArgumentParser(prog="piezo-lab", description="Digital twin, thesis controller and tuning lab for a dual-piezo stage (5 kHz).",
                                  epilog="exit codes: " + "; ".join(f"{k} {v['short']}" for k, v in EXIT_CODES.items())
@@ -613,12 +517,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--reference", default="sine30", help="stair | sine<f> with f in Hz (e.g. sine45) | chirp (eq. 5.17, open loop, V) | zigzag (Fig. 5-1, open loop, V). Default sine30")
     s.add_argument("--reference-file", help="CSV file with one column of reference samples at 5 kHz (µm for --kind position, V for --kind voltage)")
     s.add_argument("--kind", choices=("position", "voltage"), default="position", help="unit of --reference-file: position [µm] (closed loop) or voltage [V] (open loop)")
-    s.add_argument("--duration", type=_duration, default=0.5, help="duration of a sine reference [s] (default 0.5)")
+    s.add_argument("--duration", type=duration, default=0.5, help="duration of a sine reference [s] (default 0.5)")
     s.add_argument("--config", choices=("none", "lin", "lin_sync"), default="lin_sync", help="thesis configuration: none (no compensation, no sync), lin (linearization), lin_sync (linearization + sync, default); gains from the Table 7-1 row nearest to the reference frequency in log scale")
     s.add_argument("--sync-mode", choices=("stage2", "both"), default="stage2", help="sync reading: stage2 (Fig. 6-9, default) or both (∓D·Δy, eq. 6.13)")
     s.add_argument("--gains", help="JSON file with gains (kp [V/µm], ki [V/µm/tick], beta_f, k_a0, k_a1, beta_f1, sync_kp [V/µm], sync_ki [V/µm/tick], compensation, sync_mode); overrides --config")
     s.add_argument("--params", help="twin parameter file (.toml or .json); default: the calibrated twin")
-    s.add_argument("--seed", type=_seed, default=0, help="seed of the sensor noise, 0 <= seed < 2**63 (default 0)")
+    s.add_argument("--seed", type=seed, default=0, help="seed of the sensor noise, 0 <= seed < 2**63 (default 0)")
     s.add_argument("--drive-axis", choices=("0", "1"), help="open loop with a voltage reference on this actuator only, the other at 0 V (the identification chirps of ch. 5.2)")
     s.add_argument("--out", help="write the run as a recording (CSV, recording format v1): t [s], u0,u1 [V], y0,y1 [µm], ve0,ve1 [V], r [µm]")
     s.add_argument("--overwrite", action="store_true", help="allow --out, --json and --plot to replace existing files (never an input)")
@@ -635,7 +539,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "baselines/data/tuned_methods.json)")
     e.add_argument("--no-tuned", action="store_true", help="with --baseline all: the published-gains table only")
     e.add_argument("--seeds", type=_seeds, default=[0, 1, 2], help="noise seeds, comma separated; metrics are averaged (default 0,1,2)")
-    e.add_argument("--duration", type=_duration, default=1.0, help="length of each sine run [s] (the first 0.1 s are not scored; default 1.0)")
+    e.add_argument("--duration", type=duration, default=1.0, help="length of each sine run [s] (the first 0.1 s are not scored; default 1.0)")
     e.add_argument("--sync-mode", choices=("stage2", "both"), default="stage2", help="sync reading (default stage2, Fig. 6-9)")
     e.add_argument("--json", help="write results and the thesis's numbers as JSON")
     e.add_argument("--plots", help="directory for PNG plots (tracking and error per reference; u_ctrl vs u_remain before/after linearization)")
@@ -647,7 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--gains", help="JSON file with gains (kp [V/µm], ki [V/µm/tick], beta_f, k_a0, k_a1, beta_f1, sync_kp [V/µm], sync_ki [V/µm/tick], compensation, sync_mode); default: Table 7-1 at 30 Hz")
     st.add_argument("--params", help="twin parameter file (.toml or .json)")
     st.add_argument("--sync-mode", choices=("stage2", "both", "off"), default="stage2", help="sync reading when --gains is not given")
-    st.add_argument("--weight", type=_positive, default=0.66, help="uncertainty weight W [V/V], on the thesis's observer scale (ψ = 0.66); default 0.66")
+    st.add_argument("--weight", type=positive, default=0.66, help="uncertainty weight W [V/V], on the thesis's observer scale (ψ = 0.66); default 0.66")
     st.add_argument("--thesis-table", action="store_true", help="print the full table for the thesis gains in every reading")
     st.add_argument("--json", help="write the result as JSON (margins with their frequencies: outer/sync "
                     "f_phase_crossover_hz for GM, f_gain_crossover_hz for PM, every crossover [Hz])")
@@ -675,9 +579,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--validate", help="with --loop: a second recording to predict with the fitted model")
     i.add_argument("--lag", default="auto", help="with --loop: samples by which y lags u, or 'auto' (chosen on the training part; default)")
     i.add_argument("--train-fraction", type=float, default=0.7, help="with --loop: share of the samples after the first global maximum that are fitted (default 0.7)")
-    i.add_argument("--sample-rate", type=_positive, help="sampling rate [Hz] of the recordings; generates t for files without a time column")
+    i.add_argument("--sample-rate", type=positive, help="sampling rate [Hz] of the recordings; generates t for files without a time column")
     i.add_argument("--no-header", action="store_true", help="text recordings without a header row (columns are col0, col1, …)")
-    i.add_argument("--t-rtol", type=_positive, default=1e-6, help="tolerance on the time step relative to 1/sample rate (default 1e-6, the format's; loosen for lab files with jittery stamps)")
+    i.add_argument("--t-rtol", type=positive, default=1e-6, help="tolerance on the time step relative to 1/sample rate (default 1e-6, the format's; loosen for lab files with jittery stamps)")
     i.add_argument("--y-unit", default="µm", help="with --loop: unit of y for the report (default µm; 'raw' for an unscaled sensor)")
     i.add_argument("--plots", help="directory for PNG plots: with chirps, identify_fit.png (the N4SID fit beside the chirp "
                    "data: measured and model y [µm] against t [s], empirical and model frequency response [dB, deg] "
@@ -800,7 +704,7 @@ def exit_code_tables() -> str:
 
 
 def main(argv=None) -> int:
-    from .logs import configure
+    from ..logs import configure
 
     ap = build_parser()
     a = ap.parse_args(argv)
@@ -811,7 +715,7 @@ def main(argv=None) -> int:
         print(f"piezo-lab {a.cmd}: error: {error_line(err)}", file=sys.stderr)
         return 2
     except ImportError as err:  # a module of an optional extra (tune, rl, io, ...) is not installed
-        from .extras import missing_extra_message
+        from ..extras import missing_extra_message
 
         msg = missing_extra_message(err)
         if msg is None:
@@ -822,6 +726,3 @@ def main(argv=None) -> int:
         print(f"piezo-lab {a.cmd}: interrupted", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
