@@ -5,7 +5,8 @@ can sample (``piezo-lab tune --method NAME``, :mod:`tuners.method_tune`, tunes i
 thesis's loop shares keep ``GAIN_BOUNDS``'s boxes, so that every method is searched over the same
 outer PI, F(z) and linearization ranges; a method's own parameters get their own. Integer
 parameters are listed in :data:`INTEGER`. :func:`published_point` gives a method's default
-(published) point for a reference, :func:`baseline_with` the method at any point of its box.
+(published) point for a reference, :func:`baseline_with` the method at any point of its box,
+:func:`baseline_at` any method (``thesis`` too) at a tuned point.
 
 :data:`ROBUST_STABILITY` says, per method, whether the small-gain constraint of
 ``piezo_env.stability`` (the thesis's loop, sync modes off/stage2/both) applies to it.
@@ -19,7 +20,7 @@ from piezo_env.control.gains import GAIN_BOUNDS
 
 from .methods import TS, get
 
-__all__ = ["PARAMETER_SPACES", "INTEGER", "ROBUST_STABILITY", "published_point", "baseline_with"]
+__all__ = ["PARAMETER_SPACES", "INTEGER", "ROBUST_STABILITY", "published_point", "baseline_with", "baseline_at"]
 
 _OUTER = {k: GAIN_BOUNDS[k] for k in ("kp", "ki", "beta_f")}
 _LIN = {k: GAIN_BOUNDS[k] for k in ("k_a0", "k_a1", "beta_f1")}
@@ -185,3 +186,13 @@ def baseline_with(method: str, **params):
 
     return replace(b, gains=rule, feedforward=ff)
 
+
+def baseline_at(method: str, point: dict):
+    """A :class:`baselines.methods.Baseline` that runs ``method`` at ``point`` (every reference): for
+    ``thesis`` the thesis's controller with ``point``'s gains over each reference's Table 7-1 gains (the box
+    ``GAIN_BOUNDS``), for another method :func:`baseline_with` (its box in :data:`PARAMETER_SPACES`)."""
+    if method == "thesis":
+        b = get("thesis")
+        over = {k: float(v) for k, v in point.items()}
+        return replace(b, gains=lambda ref, _b=b.gains: replace(_b(ref), **over))
+    return baseline_with(method, **point)

@@ -18,6 +18,7 @@ from piezo_env import TwinParams
 
 from .evaluate import COMPARISON_FIGURES, _f, run_reference, simulator_for
 from .published import PUBLISHED
+from .spaces import baseline_at
 from .thesis import REFERENCES
 
 #: the tuned file shipped with the lab (``evaluate --baseline all`` reads it unless ``--tuned`` says otherwise)
@@ -29,8 +30,6 @@ CLAIM_REFERENCES = ("sine30", "sine60", "sine100")
 def evaluate_tuned(tuned: dict, params: TwinParams | None = None, seeds=(0, 1, 2), duration_s: float = 1.0,
                    names=None, progress=None) -> dict:
     """Each method of ``tuned`` (or ``names``) at its tuned point per reference, metrics averaged over ``seeds``."""
-    from tuners.method_tune import baseline_at
-
     out = {}
     for name, rep in tuned["methods"].items():
         if names is not None and name not in names:

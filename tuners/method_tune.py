@@ -32,10 +32,12 @@ import hashlib
 import json
 import math
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from types import SimpleNamespace
 
 import numpy as np
+
+from baselines.spaces import baseline_at
 
 from .bo import (DEFAULT_STORAGE, PENALTY_NM, TuneConfig, TuneError, add_trials_bulk, claim_run, cvar,
                  derived_seed, episode_cost, make_sampler, make_storage, redact)
@@ -112,19 +114,6 @@ def published_start(method: str, reference: str) -> dict:
         v = min(max(float(pt[k]), lo), hi)
         out[k] = int(round(v)) if k in integer_params() else v
     return out
-
-
-def baseline_at(method: str, point: dict):
-    """A :class:`baselines.methods.Baseline` that runs ``method`` at ``point`` (every reference)."""
-    from baselines.methods import get
-
-    if method == THESIS:
-        b = get(THESIS)
-        over = {k: float(v) for k, v in point.items()}
-        return replace(b, gains=lambda ref, _b=b.gains: replace(_b(ref), **over))
-    from baselines.spaces import baseline_with
-
-    return baseline_with(method, **point)
 
 
 def training_reference(reference: str, duration_s: float, warmup_s: float = 0.1):
