@@ -21,6 +21,21 @@ from .published import PUBLISHED
 from .spaces import baseline_at
 from .thesis import REFERENCES
 
+#: the format tag of a tuned-methods file (written by ``tuners.method_tune.save``)
+FORMAT = "piezo-lab-tuned-methods/1"
+
+
+def load(path) -> dict:
+    """Read a ``piezo-lab-tuned-methods/1`` file (InputError naming the file if it is not one)."""
+    from piezo_env.files import InputError, read_json_object
+
+    d = read_json_object(path, "--tuned")
+    if d.get("format") != FORMAT or not isinstance(d.get("methods"), dict):
+        raise InputError(f"--tuned {path}: not a {FORMAT} file (format {d.get('format')!r}); write one with "
+                         "piezo-lab tune --method all")
+    return d
+
+
 #: the tuned file shipped with the lab (``evaluate --baseline all`` reads it unless ``--tuned`` says otherwise)
 SHIPPED = Path(__file__).resolve().parent / "data" / "tuned_methods.json"
 #: the references of the claim

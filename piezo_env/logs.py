@@ -18,7 +18,7 @@ ROOT = "piezo_env"
 
 def get_logger(name: str) -> logging.Logger:
     """The logger of a module, inside the ``piezo_env`` hierarchy: ``piezo_env.*`` names as they
-    are, the lab's other packages (``tuners``, ``baselines``) as ``piezo_env.tuners.cli`` etc., so
+    are, the lab's other packages (``tuners``, ``baselines``) as ``piezo_env.tuners.bo`` etc., so
     that ``-v``/``-q`` reach them too."""
     return logging.getLogger(name if name == ROOT or name.startswith(ROOT + ".") else f"{ROOT}.{name}")
 

@@ -150,7 +150,7 @@ def test_cli_missing_file_is_a_cli_error(tmp_path):
     import argparse
 
     from piezo_env.cli.kit import CliError
-    from piezo_env.diagnosis.cli import register
+    from piezo_env.cli.diagnose import register
 
     ap = argparse.ArgumentParser()
     sub = ap.add_subparsers()
@@ -183,7 +183,7 @@ def test_structured_residual_outside_the_catalogue_is_unexplained_and_located():
 def test_cli_end_to_end_writes_schema_json_report_and_params(tmp_path):
     import argparse
 
-    from piezo_env.diagnosis.cli import register
+    from piezo_env.cli.diagnose import register
     from piezo_env.recording import write_recording
 
     rec, truth = make_recording("delay", excitation_kind="zigzag", duration_s=2.0, seed=3)
@@ -337,7 +337,7 @@ def test_cli_new_options_named_errors(tmp_path):
     import argparse
 
     from piezo_env.cli.kit import CliError
-    from piezo_env.diagnosis.cli import register
+    from piezo_env.cli.diagnose import register
     from piezo_env.recording import write_recording
 
     rec, _ = make_recording(None, duration_s=0.5, seed=0)

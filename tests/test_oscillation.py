@@ -300,7 +300,7 @@ def test_run_table_verifies_against_the_twin(tmp_path, capsys, sim):
     assert r["measured_std_nm"]["a"] == pytest.approx(pred["error_std_nm"]["a"], rel=1e-6)
     assert r["ratio"]["b"] == pytest.approx(1.0, rel=1e-6)
     # the default references are the table's rows (the 1 Hz row is the stair)
-    from piezo_env.hardware.cli import table_references
+    from piezo_env.cli.hardware import table_references
 
     assert [x.name for x in table_references(tab)] == ["stair", "sine30", "sine60", "sine100", "sine200"]
     assert main(["run", "--table", str(tmp_path / "missing.json")]) == 2

@@ -1,6 +1,6 @@
 """Tuners for the controller's gains: gain tables, Bayesian optimisation (Optuna), comparison.
 
-Kept light at import (the CLI imports ``tuners.cli``): the submodules are loaded on first use.
+Kept light at import (the CLI's ``piezo_env.cli.tune`` and ``.train`` import it): the submodules are loaded on first use.
 
 * :mod:`tuners.gaintable` — :class:`GainTable` (``piezo-lab-gaintable/1`` JSON, CSV, C header,
   monotone log-frequency interpolation, K_A(f) fit).

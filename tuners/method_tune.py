@@ -38,11 +38,11 @@ from types import SimpleNamespace
 import numpy as np
 
 from baselines.spaces import baseline_at
+from baselines.tuned import FORMAT, load  # noqa: F401  (the file's format and its reader live with the reader)
 
 from .bo import (DEFAULT_STORAGE, PENALTY_NM, TuneConfig, TuneError, add_trials_bulk, claim_run, cvar,
                  derived_seed, episode_cost, make_sampler, make_storage, redact)
 
-FORMAT = "piezo-lab-tuned-methods/1"
 #: the references each method is tuned at (the thesis's four)
 REFERENCES = ("stair", "sine30", "sine60", "sine100")
 THESIS = "thesis"
@@ -387,14 +387,3 @@ def save(result: dict, path) -> str:
     from piezo_env.files import write_json_atomic
 
     return str(write_json_atomic(path, result))
-
-
-def load(path) -> dict:
-    """Read a ``piezo-lab-tuned-methods/1`` file (InputError naming the file if it is not one)."""
-    from piezo_env.files import InputError, read_json_object
-
-    d = read_json_object(path, "--tuned")
-    if d.get("format") != FORMAT or not isinstance(d.get("methods"), dict):
-        raise InputError(f"--tuned {path}: not a {FORMAT} file (format {d.get('format')!r}); write one with "
-                         "piezo-lab tune --method all")
-    return d

@@ -395,8 +395,7 @@ def _evaluate_baselines(a) -> int:
     params = _load_params(a.params)
     tuned = None
     if a.baseline == "all" and not a.no_tuned:
-        from baselines.tuned import SHIPPED
-        from tuners.method_tune import load
+        from baselines.tuned import SHIPPED, load
 
         path = a.tuned if a.tuned is not None else (SHIPPED if SHIPPED.exists() else None)
         tuned = load(path) if path is not None else None
@@ -628,9 +627,11 @@ def _add_verbosity(p, global_options: bool) -> None:
             pass
 
 
-#: subcommands that live beside their code; each module has ``register(sub)`` that adds its
-#: parsers (importing nothing heavy: the commands import their dependencies when they run).
-EXTENSIONS = ("tuners.cli", "tuners.rl_cli", "piezo_env.hardware.cli", "piezo_env.diagnosis.cli")
+#: the subcommands in their own modules of this package (the application room, above every room they
+#: drive: the tuners, the hardware, the diagnosis). Each has ``register(sub)`` that adds its parsers,
+#: importing nothing heavy (a command imports its dependencies when it runs, so ``tune`` without the
+#: [tune] extra says which extra to install); each takes only :mod:`piezo_env.cli.kit` of the rest.
+EXTENSIONS = ("piezo_env.cli.tune", "piezo_env.cli.train", "piezo_env.cli.hardware", "piezo_env.cli.diagnose")
 
 
 def _register_extension(modname: str, sub) -> None:

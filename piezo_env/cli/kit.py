@@ -1,9 +1,9 @@
 """The command-line toolkit every subcommand shares: the user error, the output rule, the argparse
 types and the JSON conversion of results.
 
-The application (:mod:`piezo_env.cli.app`) and the extensions that register their own
-subcommands (``tuners.cli``, ``tuners.rl_cli``, ``piezo_env.hardware.cli``,
-``piezo_env.diagnosis.cli``) import these names from here, never from the application. The
+The application (:mod:`piezo_env.cli.app`) and the modules that register their own
+subcommands (``piezo_env.cli.tune``, ``.train``, ``.hardware``, ``.diagnose``) import these names
+from here, never from the application. The
 module is light (numpy and the lab's error base) and imports neither the application nor any
 extension.
 """

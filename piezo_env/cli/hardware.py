@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import argparse
 
-from piezo_env.cli.kit import CliError, check_outputs, duration, jsonable, seed
-from piezo_env.logs import get_logger
+from .kit import CliError, check_outputs, duration, jsonable, seed
+from ..logs import get_logger
 
-log = get_logger("piezo_env.hardware.cli")
+log = get_logger("piezo_env.cli.hardware")
 
 
 def _pair(text: str, what: str) -> tuple[str, str]:
@@ -67,7 +67,7 @@ def _bounded(lo, hi, what, unit, kind=float):
 
 
 def _safety(a, params):
-    from .safety import SafetyConfig
+    from ..hardware.safety import SafetyConfig
 
     try:
         return SafetyConfig.from_params(params, ramp_time_s=a.ramp_ms * 1e-3, watchdog_periods=a.watchdog,
@@ -84,19 +84,19 @@ def _make_backend(a, sim, n_ticks):
     if a.backend == "foreign" and a.stage is None:
         raise CliError("--backend foreign needs --stage foreign:SEED[:key=value,...] (docs/FOREIGN.md)")
     if a.backend == "sim":
-        from .sim_backend import SimBackend
+        from ..hardware.sim_backend import SimBackend
 
         return SimBackend(sim, seed=a.seed, n_ticks=n_ticks, realtime=a.realtime)
     if a.backend == "foreign":
-        from .foreign_backend import ForeignBackend
+        from ..hardware.foreign_backend import ForeignBackend
 
         return ForeignBackend(a.stage, seed=a.seed)
     if a.backend == "emulator":
-        from .emulator import EmulatorBackend
+        from ..hardware.emulator import EmulatorBackend
 
         return EmulatorBackend(sim.params, seed=a.seed, n_ticks=n_ticks, mode=a.clock, sim=sim,
                                rt_priority=a.rt_priority, stage=a.stage, watchdog_periods=a.watchdog)
-    from .nidaq import NidaqBackend, make_sensor
+    from ..hardware.nidaq import NidaqBackend, make_sensor
 
     if a.sensor == "analog":
         sensor = make_sensor("analog", channels=a.position_channels or ("ai2", "ai3"),
@@ -113,7 +113,7 @@ def _setup(a):
     from piezo_env.params import TwinParams
     from piezo_env.simulator import Simulator
 
-    from .pacing import set_realtime_priority
+    from ..hardware.pacing import set_realtime_priority
 
     params = TwinParams.load(a.params) if a.params else TwinParams()
     beyond = beyond_ratings(params, a.y_limit)
@@ -141,8 +141,8 @@ def _check_out(a, *outputs):
 
 
 def _run_on_backend(a, sim, ref, gains, safety, record=None, drive_axis=None, meta=None):
-    from .backend import HardwareError
-    from .realtime import run
+    from ..hardware.backend import HardwareError
+    from ..hardware.realtime import run
 
     if getattr(a, "_beyond", None):
         meta = {**(meta or {}), "limits_beyond_ratings": " | ".join(a._beyond)}

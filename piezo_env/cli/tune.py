@@ -12,10 +12,10 @@ import sys
 import time
 from pathlib import Path
 
-from piezo_env.cli.kit import CliError, check_outputs, duration, frequencies, positive_int, seed
+from .kit import CliError, check_outputs, duration, frequencies, positive_int, seed
 from piezo_env.logs import get_logger
 
-log = get_logger("tuners.cli")
+log = get_logger(__name__)
 
 #: presets of ``tune``: defaults that explicit options override
 PRESETS = {
@@ -43,7 +43,7 @@ def _ints(text: str) -> list[int]:
 
 # --------------------------------------------------------------------------- tune
 def cmd_tune(a) -> int:
-    from .bo import TuneConfig, TuneError, tune
+    from tuners.bo import TuneConfig, TuneError, tune
 
     if a.method is not None:
         return cmd_tune_method(a)
@@ -94,8 +94,8 @@ _NOT_WITH_METHOD = (("preset", "--preset"), ("frequencies", "--frequencies"), ("
 
 def cmd_tune_method(a) -> int:
     """``tune --method NAME|all``: each compared method's space with one recipe (tuners/method_tune.py)."""
-    from .bo import TuneError
-    from .method_tune import MethodTuneConfig, resolve_methods, save, tune_methods
+    from tuners.bo import TuneError
+    from tuners.method_tune import MethodTuneConfig, resolve_methods, save, tune_methods
 
     defaults = {"ensemble": 0, "delay_uncertainty": 0, "gain_uncertainty": 0.0}
     given = [opt for k, opt in _NOT_WITH_METHOD if getattr(a, k) not in (None, defaults.get(k))]
@@ -159,12 +159,12 @@ def _sqlite_file(url):
 
 
 def cmd_export(a) -> int:
-    from .gaintable import GainTableError, fit_ka
+    from tuners.gaintable import GainTableError, fit_ka
 
     check_outputs(a, ("--out", a.out), inputs=(None if a.table == "thesis" else a.table,))
 
     try:
-        from .compare import load_table
+        from tuners.compare import load_table
 
         name, table = load_table(a.table)
         if a.fit_ka:
@@ -199,8 +199,8 @@ def cmd_export(a) -> int:
 def cmd_compare(a) -> int:
     from piezo_env.progress import Progress
 
-    from .compare import evaluate, format_table, load_table, plot, reference_list, write_json
-    from .gaintable import GainTableError
+    from tuners.compare import evaluate, format_table, load_table, plot, reference_list, write_json
+    from tuners.gaintable import GainTableError
 
     check_outputs(a, ("--json", a.json), ("--plots", a.plots, True),
                   inputs=(a.params, *[t for t in a.tables if t != "thesis"]))
@@ -243,7 +243,7 @@ def cmd_compare(a) -> int:
 
 
 def register(sub) -> None:
-    from .bo import DEFAULT_STORAGE, SEARCH_SPACE, OUTER_SPACE
+    from tuners.bo import DEFAULT_STORAGE, SEARCH_SPACE, OUTER_SPACE
 
     space = "; ".join(f"{k} [{lo:g}, {hi:g}]{' log' if lg else ''} {u}" for k, (lo, hi, lg, u, _) in
                       {**SEARCH_SPACE, **OUTER_SPACE}.items())

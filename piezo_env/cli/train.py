@@ -13,7 +13,7 @@ import time
 
 from piezo_env.control.gains import GAIN_BOUNDS
 from piezo_env.logs import get_logger
-from piezo_env.cli.kit import CliError, breakpoints, check_outputs, positive, positive_int, seed
+from .kit import CliError, breakpoints, check_outputs, positive, positive_int, seed
 
 log = get_logger(__name__)
 
@@ -85,7 +85,7 @@ def _net_arch(text: str) -> list[int]:
 def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None, history=None, wall_s=None) -> None:
     """Export the deterministic policy as a gain table (projected onto --min-margin), print it, save the
     weights (train) and evaluate it beside the thesis (``piezo-lab train`` and ``rl-export``)."""
-    from .rl import RLError, evaluate_gains, export_table, save_weights
+    from tuners.rl import RLError, evaluate_gains, export_table, save_weights
 
     t0 = time.perf_counter()
     try:
@@ -99,7 +99,7 @@ def _export_and_report(a, predict, env_id, env_kwargs, prov, params, model=None,
     if not a.no_eval:
         from baselines.policy import thesis_gains_at
 
-        from .rl import validation_reward
+        from tuners.rl import validation_reward
 
         try:
             validation = (validation_reward(table.gains_at, env_id, env_kwargs),
@@ -172,11 +172,11 @@ def cmd_train(a) -> int:
 
         require("tensorboard")    # before anything is trained: one line naming the extra
 
-    from .rl import RLError, train
+    from tuners.rl import RLError, train
 
     from piezo_env.envs.core import GAIN_SPECS
 
-    from .rl import OUTER_RANGES, default_env_kwargs
+    from tuners.rl import OUTER_RANGES, default_env_kwargs
 
     env_id = ENV_ALIASES[a.env]
     gains = [g.strip() for g in a.action_gains.split(",") if g.strip()]
@@ -291,7 +291,7 @@ def cmd_rl_export(a) -> int:
 
     check_outputs(a, ("--out", a.out), ("--json", a.json), inputs=(a.weights, a.like))
 
-    from .rl import RLError, load_policy
+    from tuners.rl import RLError, load_policy
 
     for f in (a.weights, a.like):
         if not Path(f).is_file():
@@ -325,7 +325,7 @@ def cmd_rl_export(a) -> int:
 
 def _add_export_options(t) -> None:
     """The options of the table export that ``train`` and ``rl-export`` share."""
-    from .rl import DEFAULT_BREAKPOINTS
+    from tuners.rl import DEFAULT_BREAKPOINTS
 
     t.add_argument("--stair-hz", type=positive, default=None,
                    help="add a row at this frequency [Hz] (below the lowest breakpoint, e.g. 1) holding the policy's "
@@ -343,7 +343,7 @@ def _add_export_options(t) -> None:
 
 
 def register(sub) -> None:
-    from .rl import DEFAULT_ACTION_GAINS, DEFAULT_N_ENVS
+    from tuners.rl import DEFAULT_ACTION_GAINS, DEFAULT_N_ENVS
 
     t = sub.add_parser(
         "train", help="reinforcement learning (SB3 SAC/PPO) of the gains -> gain table + state_dict",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..cli.kit import positive
+from .kit import positive
 
 
 def register(sub) -> None:
@@ -77,15 +77,15 @@ def cmd_diagnose(a) -> int:
     import json
     from pathlib import Path
 
-    from ..cli.kit import CliError, check_magnitudes, check_outputs, with_path
+    from .kit import CliError, check_magnitudes, check_outputs, with_path
     from ..logs import get_logger
     from ..params import ParameterError, TwinParams
     from ..progress import Progress
     from ..recording import RecordingError, read_recording
-    from . import DiagnosisError, diagnose
-    from .report import to_json, write_report
+    from ..diagnosis import DiagnosisError, diagnose
+    from ..diagnosis.report import to_json, write_report
 
-    log = get_logger("piezo_env.diagnosis.cli")
+    log = get_logger("piezo_env.cli.diagnose")
     check_outputs(a, ("--json", a.json), ("--params-out", a.params_out), ("--report", a.report, True),
                   ("--identified-out", getattr(a, "identified_out", None)),
                   inputs=(a.recording, a.params, getattr(a, "fit", None), getattr(a, "test", None)))
@@ -119,7 +119,7 @@ def cmd_diagnose(a) -> int:
         check_magnitudes(test, a.test, "--map")
     if a.identify_from:
         from ..identify import IdentificationError
-        from .identified import identify_twin, load_identification
+        from ..diagnosis.identified import identify_twin, load_identification
 
         try:
             params, id_summary = identify_twin(load_identification(a.identify_from, **kw), params)
