@@ -72,14 +72,11 @@ import numpy as np
 
 from piezo_env.control.gains import Gains
 
+from .robust import ROBUST_CCC_K_PER_S, TS
 from .thesis import BETA_F, OUTER_PI, SYNC_PI, table_row, thesis_gains
 
 #: slave PI of the master-slave baseline [V/µm, V/µm per tick]: the thesis's outer PI
 MASTER_SLAVE_PI = (0.3, 0.3)
-#: the robust CCC's integrator C(s) = k/s [V/µm per second]: the thesis's Di = 0.02 per tick at 5 kHz
-ROBUST_CCC_K_PER_S = 100.0
-#: the loop's sample period [s] (5 kHz, Fig. 2-15; the references are sampled at it)
-TS = 1.0 / 5000.0
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,11 @@ import numpy as np
 
 from .thesis import thesis_gains
 
+#: the robust CCC's integrator C(s) = k/s [V/µm per second]: the thesis's Di = 0.02 per tick at 5 kHz
+ROBUST_CCC_K_PER_S = 100.0
+#: the loop's sample period [s] (5 kHz, Fig. 2-15; the references are sampled at it)
+TS = 1.0 / 5000.0
+
 __all__ = ["integrator_response", "measured_integrator_response", "sync_amplitude_nm", "integrator_argument",
            "LITERAL_K_PER_S"]
 
@@ -87,8 +92,6 @@ def integrator_argument(sim=None, k_per_s: float | None = None, seed: int = 0, d
         ``freq_hz`` for both integrators.
     """
     from piezo_env import Simulator, references
-
-    from .methods import ROBUST_CCC_K_PER_S, TS
 
     sim = sim if sim is not None else Simulator()
     k = ROBUST_CCC_K_PER_S if k_per_s is None else float(k_per_s)

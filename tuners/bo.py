@@ -45,7 +45,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 from piezo_env.control.gains import GAIN_BOUNDS, INNER_GAINS, OUTER_GAINS
-from piezo_env.errors import PiezoLabError
+from .errors import TuneError
 
 #: name -> (low, high, log scale, unit, description): the one gain box
 #: (``piezo_env.control.gains.GAIN_BOUNDS``), compensator and sync gains
@@ -56,10 +56,6 @@ SAMPLERS = ("tpe", "gp", "cmaes")
 DEFAULT_STORAGE = "sqlite:///out/tune.db"
 FAILED_COST_NM = 1e4           # cost of a diverged run [nm]
 PENALTY_NM = 1e3               # penalty scale for samplers without a constraints API [nm]
-
-
-class TuneError(PiezoLabError, ValueError):
-    """A bad tuning setting or an impossible result; the message names the problem."""
 
 
 @dataclass

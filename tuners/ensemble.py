@@ -23,6 +23,8 @@ import numpy as np
 
 from piezo_env.params import TwinParams
 
+from .errors import TuneError
+
 __all__ = ["draw_ensemble", "check_ensemble", "GAIN_KEYS"]
 
 #: the keys scaled per drawn twin: the paths' numerator gains [µm/V] and G10/G01 [1]
@@ -31,8 +33,6 @@ GAIN_KEYS = ("mechanics.g00_gain", "mechanics.g01_gain", "mechanics.g11_gain", "
 
 def check_ensemble(n, gain_rel, delay_max) -> None:
     """A named error (``tuners.bo.TuneError``) for settings :func:`draw_ensemble` cannot use."""
-    from .bo import TuneError
-
     if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= 64:
         raise TuneError(f"--ensemble {n!r}: an integer 0-64 (twins drawn around the nominal one)")
     if isinstance(gain_rel, bool) or not (isinstance(gain_rel, (int, float)) and math.isfinite(gain_rel)

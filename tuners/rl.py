@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 
 import numpy as np
 from piezo_env.control.gains import GAIN_BOUNDS, OUTER_GAINS
-from piezo_env.errors import PiezoLabError
+from .errors import RLError
 
 if TYPE_CHECKING:   # the margin lives with the stability analysis; imported where used (scipy stays lazy)
     from piezo_env.stability import FastMargin
@@ -60,9 +60,6 @@ def default_env_kwargs(action_gains=DEFAULT_ACTION_GAINS) -> dict:
     ag = tuple(action_gains)
     return {"action_gains": list(ag), "gain_ranges": {k: list(v) for k, v in OUTER_RANGES.items() if k in ag}}
 
-
-class RLError(PiezoLabError, ValueError):
-    """Bad RL settings; the message names the option."""
 
 
 #: priors of the residual action space (``prior=``): name -> gain table file in tuners/data

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .rl import RLError
+from .errors import RLError
 
 #: the manifest's ``format`` key
 FORMAT = "piezo-lab-rl-checkpoint/1"
