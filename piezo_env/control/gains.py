@@ -54,13 +54,13 @@ class GainError(PiezoLabError, ValueError):
 _NUMBER_TYPES = (int, float, np.floating, np.integer)
 
 
-def check_gain_fields(obj, *, poles: tuple = (), flags: tuple = (), skip: tuple = (), split: bool = False) -> None:
+def check_gain_fields(obj, *, poles: tuple = (), flags: tuple = (), skip: tuple = (), detailed: bool = False) -> None:
     """Check the fields of a gain dataclass (:class:`Gains`, the baselines' ``KorenGains``, ``FuzzyGains``,
     ``LiuGains``, ``DobGains``); raise :class:`GainError` naming the first bad field.
 
     In field order: a field of ``flags`` must be a boolean (``"NAME = V: expected true or false"``), a
     field of ``skip`` is left to the caller, any other must be a finite real number, not a bool
-    (``"gain NAME = V: expected a finite number"``; ``split=True``, :class:`Gains`'s texts: ``expected a
+    (``"gain NAME = V: expected a finite number"``; ``detailed=True``, :class:`Gains`'s texts: ``expected a
     number``, ``an integer of N digits is too large``, ``must be finite``). Then every field of ``poles``
     must be a filter pole 0 <= β < 1 (eq. 6.10). Range checks of the other fields stay with their class.
     """
@@ -71,24 +71,16 @@ def check_gain_fields(obj, *, poles: tuple = (), flags: tuple = (), skip: tuple 
                 raise GainError(f"{name} = {v!r}: expected true or false")
         elif name in skip:
             continue
-        elif not split:
-            if isinstance(v, bool) or not isinstance(v, _NUMBER_TYPES):
-                raise GainError(f"gain {name} = {v!r}: expected a finite number")
-            try:
-                finite = math.isfinite(v)
-            except OverflowError:  # an int beyond float range
-                raise GainError(f"gain {name}: an integer of {len(str(v))} digits is too large") from None
-            if not finite:
-                raise GainError(f"gain {name} = {v!r}: expected a finite number")
         else:
             if isinstance(v, bool) or not isinstance(v, _NUMBER_TYPES):
-                raise GainError(f"gain {name} = {v!r}: expected a number")
+                raise GainError(f"gain {name} = {v!r}: expected a {'number' if detailed else 'finite number'}")
             try:
                 fv = float(v)
-            except OverflowError:
+            except OverflowError:  # an int beyond float range
                 raise GainError(f"gain {name}: an integer of {len(str(v))} digits is too large") from None
             if not math.isfinite(fv):
-                raise GainError(f"gain {name} = {v}: must be finite")
+                raise GainError(f"gain {name} = {v}: must be finite" if detailed else
+                                f"gain {name} = {v!r}: expected a finite number")
     for name in poles:
         v = getattr(obj, name)
         if not (0.0 <= v < 1.0):
@@ -126,7 +118,7 @@ class Gains:
     sync_mode: str = "stage2"
 
     def __post_init__(self) -> None:
-        check_gain_fields(self, poles=("beta_f", "beta_f1"), skip=("compensation", "sync_mode"), split=True)
+        check_gain_fields(self, poles=("beta_f", "beta_f1"), skip=("compensation", "sync_mode"), detailed=True)
         if not isinstance(self.compensation, (bool, np.bool_)):
             raise GainError(f"compensation = {self.compensation!r}: expected true or false (a string such as "
                             "'no' is not a boolean)")
