@@ -214,11 +214,11 @@ def test_action_map_prior_and_penalty():
     """prior='thesis': a zero policy action gives the Table 7-1 gains (PCHIP in ln f) at the observed
     frequency; the penalty is 0 for the thesis's margin 0.236 and positive for a low-margin Ki."""
     from tuners.gaintable import GainTable
-    from tuners.rl import ActionMap, _env_config
+    from tuners.rl import ActionMap, env_config
 
     ek = default_env_kwargs()
     ek["gain_ranges"].update({"sync_ki": [0.0, 0.4], "k_a0": [2.0, 100.0], "k_a1": [2.0, 100.0]})
-    cfg = _env_config("piezo_env/PiezoStageBandit-v0", ek)
+    cfg = env_config("piezo_env/PiezoStageBandit-v0", ek)
     amap = ActionMap(cfg, prior="thesis", min_margin=0.2, margin_penalty=5.0)
     thesis = GainTable.from_thesis()
     env = make_env(env_kwargs=ek)
@@ -289,11 +289,11 @@ def test_cli_train_constrained_residual(tmp_path):
 
 
 def _bo_box_env_config(ki_range=(0.05, 0.7)):
-    from tuners.rl import _env_config
+    from tuners.rl import env_config
 
     ek = default_env_kwargs()
     ek["gain_ranges"].update({"sync_ki": [0.0, 0.4], "k_a0": [2.0, 100.0], "k_a1": [2.0, 100.0], "ki": list(ki_range)})
-    return _env_config("piezo_env/PiezoStageBandit-v0", ek), ek
+    return env_config("piezo_env/PiezoStageBandit-v0", ek), ek
 
 
 def test_ki_gamma_coordinate_and_squash():

@@ -38,15 +38,6 @@ Heavy imports (torch, SB3) happen inside the functions: importing this face load
 
 from __future__ import annotations
 
-# names the module had at its top level before the split (``from tuners.rl import np`` etc. keep working)
-import math  # noqa: F401
-import time  # noqa: F401
-from dataclasses import dataclass, field  # noqa: F401
-from typing import TYPE_CHECKING, Callable, Sequence  # noqa: F401
-
-import numpy as np  # noqa: F401
-from piezo_env.control.gains import GAIN_BOUNDS, OUTER_GAINS  # noqa: F401
-
 from .errors import RLError
 from .rl_actions import MARGIN_GAINS, PRIORS, RESIDUAL_MAPS, ActionMap, action_margins
 from .rl_envs import (DEFAULT_ACTION_GAINS, DEFAULT_ENV, LAB_ENV_IDS, OUTER_RANGES, VEC_MODES, choose_vec,
@@ -55,9 +46,6 @@ from .rl_eval import evaluate_gains, heldout_evaluation, validation_reward, vec_
 from .rl_policy import (ALGOS, DEFAULT_BREAKPOINTS, PROJECTIONS, export_table, load_policy, model_predictor,
                         policy_gains, project_nearest, project_to_margin, save_weights)
 from .rl_train import DEFAULT_N_ENVS, TrainResult, train
-
-#: the former private name of :func:`env_config` (tests/test_rl.py imports it)
-_env_config = env_config
 
 __all__ = [
     # settings
