@@ -42,7 +42,7 @@ from piezo_env import layout as L
 from piezo_env.control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_PREV0, CS_PREV1, CS_SYNC, CS_YF, controller_core
 from piezo_env.control.gains import GainError, Gains
 from piezo_env.control.observer import observe_u_remain
-from piezo_env.metrics import summarize
+from piezo_env.metrics import metrics_add, metrics_load, metrics_store, metrics_tick, summarize
 from piezo_env.plant.sensing import daq_convert
 from piezo_env.plant.tick import PlantState, load_state, plant_advance, plant_constants, plant_position, plant_sense, store_state
 
@@ -100,11 +100,7 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
     gf = (g_law[0], g_law[1], g_law[2], g_law[3], g_law[4], g_law[5], g_law[6], g_law[7], g_law[8], g_law[9], g_law[10])
     gh = (g_law[0], g_law[1], g_law[2], g_law[3], g_law[4], g_law[5], g_law[6], g_law[7], g_law[8], g_law[9], g_law[10],
           g_law[11])
-    n_m, sa, sa2, mina, maxa = m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA]
-    sb, sb2, minb, maxb = m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB]
-    ss, ss2, mins, maxs = m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS]
-    u0sq, u1sq, ao_clip, amp_hit, ai_clip = m[L.M_U0SQ], m[L.M_U1SQ], m[L.M_AO_CLIP], m[L.M_AMP_HIT], m[L.M_AI_CLIP]
-    travel, ticks = m[L.M_TRAVEL], m[L.M_TICKS]
+    acc = metrics_load(m)
     stk0, pre0, meta0, hcoef0 = stk[0], pre[0], meta[0], hcoef[0]
     stk1, pre1, meta1, hcoef1 = stk[1], pre[1], meta[1], hcoef[1]
     cstk, cpre, cmeta = stk[2:4], pre[2:4], meta[2:4]
@@ -120,7 +116,6 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
             break
         rk = r[k]
         yt0, yt1, y0m, y1m, ai0, ai1, clips = plant_sense(pc, p, fs, st, y0, y1, noise, k, fx)
-        ai_clip += clips
         if law == LAW_THESIS:
             ctl, cst = controller_core(y0m, y1m, rk, uff[k, 0], uff[k, 1], gt, cst, cstk, cpre, cmeta, ckind, ccoef,
                                        ctable, cu_lo, cu_hi, ch)
@@ -140,30 +135,9 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
         st, u0, u1, ao_c, amp_h, u_h0, u_h1 = plant_advance(pc, p, fs, st, y0, y1, ctl[0], ctl[1], stk0, pre0, meta0,
                                                             stk1, pre1, meta1, hkind, hcoef0, hcoef1, htable, fx)
         s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = st
-        ao_clip += ao_c
-        amp_hit += 0.0 + amp_h
-        ticks += 1.0
-        if abs(yt0) > trav or abs(yt1) > trav:
-            travel += 1.0
+        acc = metrics_tick(acc, ao_c, amp_h, clips, abs(yt0) > trav or abs(yt1) > trav)
         if mask[k]:
-            ea = rk - y0m
-            eb = rk - y1m
-            es = y0m - y1m
-            n_m += 1.0
-            sa += ea
-            sa2 += ea * ea
-            mina = min(mina, ea)
-            maxa = max(maxa, ea)
-            sb += eb
-            sb2 += eb * eb
-            minb = min(minb, eb)
-            maxb = max(maxb, eb)
-            ss += es
-            ss2 += es * es
-            mins = min(mins, es)
-            maxs = max(maxs, es)
-            u0sq += u0 * u0
-            u1sq += u1 * u1
+            acc = metrics_add(acc, rk - y0m, rk - y1m, y0m - y1m, u0, u1)
         if record:
             ve0 = daq_convert(ai0, lsb, daq_range)[0]
             ve1 = daq_convert(ai1, lsb, daq_range)[0]
@@ -193,11 +167,7 @@ def _run_stage(p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, g_th
     if law != LAW_DOB:  # dob_core updated ks in place
         for j in range(NTS):
             ks[j] = kst[j]
-    m[L.M_N], m[L.M_SA], m[L.M_SA2], m[L.M_MINA], m[L.M_MAXA] = n_m, sa, sa2, mina, maxa
-    m[L.M_SB], m[L.M_SB2], m[L.M_MINB], m[L.M_MAXB] = sb, sb2, minb, maxb
-    m[L.M_SS], m[L.M_SS2], m[L.M_MINS], m[L.M_MAXS] = ss, ss2, mins, maxs
-    m[L.M_U0SQ], m[L.M_U1SQ], m[L.M_AO_CLIP], m[L.M_AMP_HIT], m[L.M_AI_CLIP] = u0sq, u1sq, ao_clip, amp_hit, ai_clip
-    m[L.M_TRAVEL], m[L.M_TICKS] = travel, ticks
+    metrics_store(m, acc)
     return stop
 
 

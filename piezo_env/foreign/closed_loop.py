@@ -8,7 +8,8 @@ the twin's kernel (``piezo_env/loop/kernel.py``) and the real-time loop
 (``piezo_env/hardware/realtime.py``): read the sample, run the controller on the laser
 readings, write the two commands, advance the plant.
 
-Metrics: the accumulators of :mod:`piezo_env.layout` (``M_*``) summarised by
+Metrics: the accumulators of :mod:`piezo_env.layout` (``M_*``), added by the kernel's own
+accumulator (:func:`piezo_env.metrics.metrics_add`) and summarised by
 :func:`piezo_env.metrics.summarize`, with the twin kernel's semantics: on the ticks where
 ``reference.mask`` is set, the errors ``r − y0_meas`` (path A), ``r − y1_meas`` (path B)
 and the sync error ``y0_meas − y1_meas``; a true position that is not finite or beyond
@@ -25,10 +26,8 @@ import numpy as np
 
 from ..control.controller import NCS, controller_core, controller_reset
 from ..control.gains import NG, SYNC_MODE, SYNC_OFF, Gains
-from ..layout import (DIVERGE_UM, M_AI_CLIP, M_AMP_HIT, M_AO_CLIP, M_MAXA, M_MAXB, M_MAXS, M_MINA, M_MINB, M_MINS, M_N, M_SA,
-                      M_SA2, M_SB, M_SB2, M_SS, M_SS2, M_STATUS, M_STOP_TICK, M_TICKS, M_TRAVEL, M_U0SQ, M_U1SQ,
-                      STATUS_DIVERGED)
-from ..metrics import new_accumulators, summarize
+from ..layout import DIVERGE_UM, M_STATUS, M_STOP_TICK, STATUS_DIVERGED
+from ..metrics import metrics_add, metrics_load, metrics_store, metrics_tick, new_accumulators, summarize
 from . import hysteresis as H
 from . import layout as F
 from .plant import noise_rows, pack, plant_read, plant_reset, plant_write
@@ -86,6 +85,8 @@ def _closed_loop(par, ht, st, hs, r, uff, mask, noise, g, cstk, cpre, cmeta, cco
     ro = np.zeros(F.NRO)
     wo = np.zeros(F.NWO)
     cst = (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6])
+    acc = metrics_load(m)
+    trav = par[F.GP_TRAVEL]
     stop = n
     for k in range(n):
         plant_read(par, st, noise[k], ro)
@@ -100,32 +101,9 @@ def _closed_loop(par, ht, st, hs, r, uff, mask, noise, g, cstk, cpre, cmeta, cco
         ctl, cst = controller_core(y0m, y1m, rk, uff[k], uff[k], g, cst, cstk, cpre, cmeta, KIND_POLY, ccoef, ctable,
                                    cu_lo, cu_hi, 1.0)
         plant_write(par, ht, st, hs, ctl[0], ctl[1], noise[k + 1], wo)
-        m[M_AO_CLIP] += wo[F.W_AO_CLIP]
-        m[M_AMP_HIT] += wo[F.W_AMP_HIT]
-        m[M_AI_CLIP] += ro[F.R_AI_CLIP]
-        m[M_TICKS] += 1.0
-        trav = par[F.GP_TRAVEL]
-        if abs(y0t) > trav or abs(y1t) > trav:
-            m[M_TRAVEL] += 1.0
+        acc = metrics_tick(acc, wo[F.W_AO_CLIP], wo[F.W_AMP_HIT], ro[F.R_AI_CLIP], abs(y0t) > trav or abs(y1t) > trav)
         if mask[k]:
-            ea = rk - y0m
-            eb = rk - y1m
-            es = y0m - y1m
-            m[M_N] += 1.0
-            m[M_SA] += ea
-            m[M_SA2] += ea * ea
-            m[M_MINA] = min(m[M_MINA], ea)
-            m[M_MAXA] = max(m[M_MAXA], ea)
-            m[M_SB] += eb
-            m[M_SB2] += eb * eb
-            m[M_MINB] = min(m[M_MINB], eb)
-            m[M_MAXB] = max(m[M_MAXB], eb)
-            m[M_SS] += es
-            m[M_SS2] += es * es
-            m[M_MINS] = min(m[M_MINS], es)
-            m[M_MAXS] = max(m[M_MAXS], es)
-            m[M_U0SQ] += wo[F.W_U0Q] * wo[F.W_U0Q]
-            m[M_U1SQ] += wo[F.W_U1Q] * wo[F.W_U1Q]
+            acc = metrics_add(acc, rk - y0m, rk - y1m, y0m - y1m, wo[F.W_U0Q], wo[F.W_U1Q])
         if record:
             o = out[k]
             o[0], o[1], o[2], o[3], o[4] = rk, y0m, y1m, y0t, y1t
@@ -134,6 +112,7 @@ def _closed_loop(par, ht, st, hs, r, uff, mask, noise, g, cstk, cpre, cmeta, cco
             o[12], o[13] = wo[F.W_VAMP0], wo[F.W_VAMP1]
             o[14], o[15] = wo[F.W_UH0], wo[F.W_UH1]
             o[16], o[17] = wo[F.W_UP0], wo[F.W_UP1]
+    metrics_store(m, acc)
     for i in range(7):
         cs[i] = cst[i]
     return stop

@@ -70,22 +70,14 @@ class RunResult:
 
 
 def _accumulate(m, rows):
-    """Add scored rows (float[n, len(SIGNAL_NAMES)]) to a piezo_env.metrics accumulator row."""
-    from .. import layout as L
+    """Add scored rows (float[n, len(SIGNAL_NAMES)]) to a piezo_env.metrics accumulator row, tick by
+    tick with the kernel's accumulator (:func:`piezo_env.metrics.accumulate_rows`)."""
+    from ..metrics import accumulate_rows
 
     if not len(rows):
         return
-    r, ya, yb = rows[:, _S["r"]], rows[:, _S["y0_meas"]], rows[:, _S["y1_meas"]]
-    ea, eb, es = r - ya, r - yb, ya - yb
-    m[L.M_N] += len(rows)
-    for e, s1, s2, lo, hi in ((ea, L.M_SA, L.M_SA2, L.M_MINA, L.M_MAXA), (eb, L.M_SB, L.M_SB2, L.M_MINB, L.M_MAXB),
-                              (es, L.M_SS, L.M_SS2, L.M_MINS, L.M_MAXS)):
-        m[s1] += e.sum()
-        m[s2] += (e * e).sum()
-        m[lo] = min(m[lo], e.min())
-        m[hi] = max(m[hi], e.max())
-    m[L.M_U0SQ] += (rows[:, _S["u0"]] ** 2).sum()
-    m[L.M_U1SQ] += (rows[:, _S["u1"]] ** 2).sum()
+    c = [np.ascontiguousarray(rows[:, _S[k]]) for k in ("r", "y0_meas", "y1_meas", "u0", "u1")]
+    accumulate_rows(m, *c)
 
 
 class RealtimeSession:

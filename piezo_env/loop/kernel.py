@@ -16,6 +16,7 @@ import numpy as np
 
 from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_PREV0, CS_PREV1, CS_SYNC, CS_YF, controller_core
 from ..control.observer import observe_u_remain
+from ..metrics import metrics_add, metrics_load, metrics_store, metrics_tick
 from ..plant.sensing import daq_convert
 from ..plant.tick import (PlantState, load_state, plant_advance, plant_constants, plant_position, plant_sense,
                           store_state)
@@ -45,8 +46,8 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
     Why it is written this way (one stage-tick is a serial dependency chain, y → laser →
     controller → DAQ → amplifier → Preisach → charge circuit → mechanics → next y, so its
     latency is the speed): parameters, gains, plant and controller state and the metric
-    accumulators live in local variables for the whole call and are written back to their
-    arrays once at the end.  In arrays they cost a store and a reload (store forwarding)
+    accumulators (:data:`piezo_env.metrics.MetricAcc`) live in local variables for the whole
+    call and are written back to their arrays once at the end.  In arrays they cost a store and a reload (store forwarding)
     on the chain, and every store may alias every other array, so LLVM reloads them all.
     Only the Preisach stacks, the output FIFO and the recording stay in memory.
     """
@@ -62,12 +63,8 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
     # aggregate of the whole PlantState; measured 4-5 % faster) ----
     s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = load_state(fs)
     cst = (cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1])
-    # ---- metric accumulators (same update order as before, so the sums are bit-equal) ----
-    n_m, sa, sa2, mina, maxa = m[M_N], m[M_SA], m[M_SA2], m[M_MINA], m[M_MAXA]
-    sb, sb2, minb, maxb = m[M_SB], m[M_SB2], m[M_MINB], m[M_MAXB]
-    ss, ss2, mins, maxs = m[M_SS], m[M_SS2], m[M_MINS], m[M_MAXS]
-    u0sq, u1sq, ao_clip, amp_hit, ai_clip = m[M_U0SQ], m[M_U1SQ], m[M_AO_CLIP], m[M_AMP_HIT], m[M_AI_CLIP]
-    travel, ticks = m[M_TRAVEL], m[M_TICKS]
+    # ---- metric accumulators: the one accumulator of piezo_env/metrics.py, in registers ----
+    acc = metrics_load(m)
     # ---- gain schedule: the segment's gains are re-read only at a segment start ----
     seg = 0
     nseg = seg_start.shape[0]
@@ -99,7 +96,6 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
         # V_e as the AI reads it is quantised only where it is used (charge feedback, the
         # recording): the thesis loop itself only counts its clips
         yt0, yt1, y0m, y1m, ai0, ai1, clips = plant_sense(pc, p, fs, st, y0, y1, noise, ku, fx)
-        ai_clip += clips
         # ---- compute (charge feedback: the controller sees K·V_e + C instead of the laser) ----
         yc0, yc1 = y0m, y1m
         if fb_charge:
@@ -111,31 +107,10 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
         st, u0, u1, ao_c, amp_h, u_h0, u_h1 = plant_advance(pc, p, fs, st, y0, y1, ctl[0], ctl[1], stk0, pre0, meta0,
                                                             stk1, pre1, meta1, hkind, hcoef0, hcoef1, htable, fx)
         s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1 = st
-        ao_clip += ao_c
-        amp_hit += 0.0 + amp_h
-        ticks += 1.0
-        if abs(yt0) > trav or abs(yt1) > trav:
-            travel += 1.0
+        acc = metrics_tick(acc, ao_c, amp_h, clips, abs(yt0) > trav or abs(yt1) > trav)
         # ---- metrics on the measured error (what the thesis could compute) ----
         if mask[ku]:
-            ea = rk - y0m
-            eb = rk - y1m
-            es = y0m - y1m
-            n_m += 1.0
-            sa += ea
-            sa2 += ea * ea
-            mina = min(mina, ea)
-            maxa = max(maxa, ea)
-            sb += eb
-            sb2 += eb * eb
-            minb = min(minb, eb)
-            maxb = max(maxb, eb)
-            ss += es
-            ss2 += es * es
-            mins = min(mins, es)
-            maxs = max(maxs, es)
-            u0sq += u0 * u0
-            u1sq += u1 * u1
+            acc = metrics_add(acc, rk - y0m, rk - y1m, y0m - y1m, u0, u1)
         if record:
             ve0 = daq_convert(ai0, lsb, daq_range)[0]
             ve1 = daq_convert(ai1, lsb, daq_range)[0]
@@ -163,11 +138,7 @@ def run_stage(k0, k1, p, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, nois
     # ---- write the state back (also after a divergence: the state at the start of that tick) ----
     store_state(fs, PlantState(s00, s10, s01, s11, v_amp0, v_amp1, x0, x1, v_e0, v_e1, u_p0, u_p1))
     cs[CS_INTEG], cs[CS_YF], cs[CS_SYNC], cs[CS_F1_0], cs[CS_F1_1], cs[CS_PREV0], cs[CS_PREV1] = cst
-    m[M_N], m[M_SA], m[M_SA2], m[M_MINA], m[M_MAXA] = n_m, sa, sa2, mina, maxa
-    m[M_SB], m[M_SB2], m[M_MINB], m[M_MAXB] = sb, sb2, minb, maxb
-    m[M_SS], m[M_SS2], m[M_MINS], m[M_MAXS] = ss, ss2, mins, maxs
-    m[M_U0SQ], m[M_U1SQ], m[M_AO_CLIP], m[M_AMP_HIT], m[M_AI_CLIP] = u0sq, u1sq, ao_clip, amp_hit, ai_clip
-    m[M_TRAVEL], m[M_TICKS] = travel, ticks
+    metrics_store(m, acc)
     return stop
 
 
