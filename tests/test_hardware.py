@@ -94,9 +94,11 @@ def test_realtime_loop_on_sim_equals_kernel(sim, sine):
     n = ref.n
     for name in ("u0", "u1", "y0_meas", "y1_meas", "v_e0", "u_ctrl"):
         assert np.max(np.abs(out.signals[name][:n] - res.signals[name])) <= 1e-9, name
-    for p in ("a", "b"):
-        assert out.metrics["error_std_nm"][p] == pytest.approx(res.metrics["error_std_nm"][p], rel=1e-9)
-    assert out.metrics["sync_std_nm"] == pytest.approx(res.metrics["sync_std_nm"], rel=1e-9)
+    # the same laser readings, scored tick by tick with the kernel's accumulator (metrics_add):
+    # the error statistics are the kernel's exactly
+    for key in ("error_std_nm", "error_rms_nm", "error_mean_nm", "error_range_nm"):
+        assert out.metrics[key] == res.metrics[key], key
+    assert out.metrics["sync_std_nm"] == res.metrics["sync_std_nm"]
     _ramped_to_zero(out, b)  # a completed run also ends at 0 V
 
 
