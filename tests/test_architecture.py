@@ -15,8 +15,6 @@ import ast
 from collections import defaultdict
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("piezo_env", "baselines", "tuners", "scripts")
 
@@ -123,13 +121,12 @@ def test_the_graph_reader_sees_a_known_arrow():
     assert "piezo_env" not in edges and None not in edges
 
 
-@pytest.mark.parametrize("f", [f for f in _sources() if _room(f) != "piezo_env/cli"],
-                         ids=lambda f: str(f.relative_to(ROOT)))
-def test_no_private_name_is_imported_from_another_room(f):
+def test_no_private_name_is_imported_from_another_room():
     """An extension uses another room's public names only (issue 15: no `from piezo_env.cli import _x`)."""
     bad = []
-    for line, target, names in _imports(f):
-        if _room(target) != _room(f):
-            bad += [f"{f.relative_to(ROOT)}:{line} imports {n} from {target.relative_to(ROOT)}"
-                    for n in names if n.startswith("_") and not n.startswith("__")]
+    for f in _sources():
+        for line, target, names in _imports(f):
+            if _room(target) != _room(f):
+                bad += [f"{f.relative_to(ROOT)}:{line} imports {n} from {target.relative_to(ROOT)}"
+                        for n in names if n.startswith("_") and not n.startswith("__")]
     assert not bad, "\n".join(bad)
