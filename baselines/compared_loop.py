@@ -228,7 +228,8 @@ def run_batch(sim, references, gains, seeds, record: bool, u_ff, *, loop: str, l
     :param final_state: None, or a callable that receives each stage's final law state (``NLS`` floats).
     :returns: ``piezo_env.simulator.Result`` per stage.
     """
-    from piezo_env.simulator import GainSchedule, Result
+    from piezo_env.control.gains import GainSchedule
+    from piezo_env.simulator import Result
 
     n = len(references)
     if not (len(gains) == len(seeds) == n) or n == 0:

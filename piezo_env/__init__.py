@@ -6,9 +6,9 @@ SB3, no Optuna, no matplotlib.
 """
 
 from . import references
-from .control.gains import Gains, GainError
+from .control.gains import GainError, Gains, GainSchedule
 from .params import ParameterError, TwinParams
-from .simulator import GainSchedule, Result, Simulator
+from .simulator import Result, Simulator
 
 __all__ = ["Simulator", "TwinParams", "Gains", "GainSchedule", "Result", "references", "ParameterError", "GainError"]
 __version__ = "0.1.0"

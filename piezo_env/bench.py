@@ -77,7 +77,7 @@ def _best_of(fn, repeat: int = 3, budget_s: float = 1.0, max_runs: int = 2000) -
 def _kernel_batch(sim, ref, gains, seed: int):
     """The kernel batch Simulator.run_batch builds for one stage (record=False), ready to advance."""
     from .loop.batch import KernelBatch
-    from .simulator import GainSchedule
+    from .control.gains import GainSchedule
 
     sched = gains if isinstance(gains, GainSchedule) else GainSchedule.constant(gains)
     starts, gv = sched.arrays(ref.n)

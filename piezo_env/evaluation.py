@@ -25,7 +25,8 @@ import numpy as np
 from .control.gains import Gains
 from .errors import PiezoLabError
 from .references import Reference
-from .simulator import GainSchedule, Result
+from .control.gains import GainSchedule
+from .simulator import Result
 
 __all__ = ["EvaluationError", "SeedRuns", "evaluate", "seed_average"]
 

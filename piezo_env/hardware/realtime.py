@@ -575,7 +575,7 @@ def run(backend: Backend, reference, gains=None, *, sim=None, safety: SafetyConf
         write; on hardware this costs about a millisecond per 1000 rows, counted as late).
     """
     from ..control.gains import Gains
-    from ..simulator import GainSchedule
+    from ..control.gains import GainSchedule
 
     if abs(reference.sample_rate_hz - backend.sample_rate_hz) > 1e-9:
         raise ValueError(f"reference {reference.name} is sampled at {reference.sample_rate_hz:g} Hz, the backend at "
