@@ -31,9 +31,9 @@ the synchronisation structure differs from the thesis's. The PI integrators accu
 (Wi·ε), as ``controller_core`` does.
 
 The twin's kernel (``piezo_env/loop/kernel.py``) has one tracking loop (on y0); (K1) needs a
-second one on y1. Rather than a new mode in the central kernel, :func:`run_batch` runs the
-compared baselines' compiled whole-episode loop, ``baselines.compared_loop._run_stage`` (shared
-with ``baselines/fuzzy.py`` and ``baselines/dob.py``), with the very plant calls of the kernel (``plant/tick.py``) and the
+second one on y1. Rather than a new mode in the central kernel, Koren's law runs in the
+compared baselines' compiled whole-episode loop (``baselines.compared_loop.run_koren``, shared
+with the fuzzy sync, the DOB and Liu's observer), with the very plant calls of the kernel (``plant/tick.py``) and the
 kernel's metric accumulators. Its thesis law runs ``controller_core`` in that loop: it
 reproduces ``Simulator.run`` bit for bit (tested), which proves the loop; its Koren law runs
 :func:`koren_core`, tested against the plain-Python :func:`koren_step_py`.
@@ -53,7 +53,7 @@ from piezo_env.control.gains import check_gain_fields
 from piezo_env.control.tracking import feedback_filter
 from piezo_env.hysteresis.preisach import preisach_step
 
-__all__ = ["KorenGains", "koren_core", "koren_step_py", "run_batch", "NKG", "KOREN_STATE"]
+__all__ = ["KorenGains", "koren_core", "koren_step_py", "NKG", "KOREN_STATE"]
 
 # Koren gain vector layout
 KG_KP, KG_KI, KG_BETA_F, KG_KA0, KG_KA1, KG_BETA_F1, KG_WP, KG_WI, KG_COMP_ON = range(9)
@@ -173,15 +173,3 @@ def initial_state(cs) -> np.ndarray:
     ks[7], ks[8] = cs[CS_PREV0], cs[CS_PREV1]
     return ks
 
-
-def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None) -> list:
-    """Run stages through ``baselines.compared_loop._run_stage``, with the arguments of ``Simulator.run_batch``.
-
-    :param gains: per stage a :class:`KorenGains` (Koren's law) or a constant thesis
-        :class:`~piezo_env.control.gains.Gains` (the thesis's controller in this loop).
-    :returns: ``piezo_env.simulator.Result`` per stage (the same metrics and signals).
-    """
-    from . import compared_loop
-
-    return compared_loop.run_batch(sim, references, gains, seeds, record, u_ff, loop="the cross-coupled loop",
-                                   law=compared_loop.LAW_KOREN, law_type=KorenGains, initial_state=initial_state)

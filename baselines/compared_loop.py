@@ -24,13 +24,13 @@ Liu's law's states are carried in the loop as one tuple of their ``NTS`` = 9 flo
 one type for it, so all must keep that length) and stored back into ``ks`` at the end; the DOB's
 ``dob_core`` updates ``ks`` in place (its first ``NST`` entries) instead.
 
-:func:`run_batch` is the three modules' ``run_batch``: the checks of the references, the
-feed-forward, the law per stage (the module's gains type, or a thesis ``Gains``), the noise and
-the metric mask; each module passes its law, its gains type and its initial law state.
+:func:`run_batch` holds what every law's run shares: the checks of the references, the
+feed-forward, the law per stage (the law's gains type, or a thesis ``Gains``), the noise and the
+metric mask. :func:`run_koren`, :func:`run_fuzzy`, :func:`run_dob` and :func:`run_liu` call it with
+their law, gains type and initial law state, with the arguments of ``Simulator.run_batch``.
 
-Imports: this module imports the four cores; ``ccc.run_batch``, ``fuzzy.run_batch``,
-``dob.run_batch`` and ``liu.run_batch`` import it inside the function, so no core module imports another or this one
-at import time.
+Imports: this module imports the four law modules (their gains, cores and rest states); they do
+not import it, nor one another's loop.
 """
 
 from __future__ import annotations
@@ -46,13 +46,14 @@ from piezo_env.metrics import metrics_add, metrics_load, metrics_store, metrics_
 from piezo_env.plant.sensing import daq_convert
 from piezo_env.plant.tick import PlantState, load_state, plant_advance, plant_constants, plant_position, plant_sense, store_state
 
+from . import ccc, dob, fuzzy, liu
 from .ccc import NKG, NKS, koren_core
 from .dob import NDG, NST, dob_core
 from .fuzzy import NFG, NFS, fuzzy_core
 from .liu import NHG, NHS, liu_core
 
 __all__ = ["LAW_THESIS", "LAW_KOREN", "LAW_FUZZY", "LAW_DOB", "LAW_LIU", "NLG", "NLS", "law_gains", "run_stage",
-           "run_batch"]
+           "run_batch", "run_koren", "run_fuzzy", "run_dob", "run_liu"]
 
 LAW_THESIS, LAW_KOREN, LAW_FUZZY, LAW_DOB, LAW_LIU = 0, 1, 2, 3, 4
 #: length of the law gain vector g_law and of the law state ks
@@ -214,7 +215,7 @@ def run_stage(sim, values, uff, noise, g_thesis, g_law, law, mask, ks, record: b
 
 def run_batch(sim, references, gains, seeds, record: bool, u_ff, *, loop: str, law: int, law_type: type,
               initial_state, inverse=None, final_state=None) -> list:
-    """The ``run_batch`` of ``baselines/ccc.py``, ``fuzzy.py``, ``dob.py`` and ``liu.py``: the arguments of
+    """What :func:`run_koren`, :func:`run_fuzzy`, :func:`run_dob` and :func:`run_liu` share: the arguments of
     ``Simulator.run_batch``, each stage through :func:`run_stage`.
 
     A stage whose gains are a ``law_type`` runs ``law`` with ``g_law = law_gains(gains.vector())``;
@@ -266,3 +267,58 @@ def run_batch(sim, references, gains, seeds, record: bool, u_ff, *, loop: str, l
         sig = {name: out[:, i].copy() for i, name in enumerate(L.SIGNALS)} if record else None
         results.append(Result(summarize(m), sig, ref, GainSchedule([0], [g]), int(seeds[s])))
     return results
+
+
+def run_koren(sim, references, gains, seeds, record: bool = False, u_ff=None) -> list:
+    """Run stages through :func:`run_stage` with ``LAW_KOREN``, with the arguments of ``Simulator.run_batch``.
+
+    :param gains: per stage a :class:`~baselines.ccc.KorenGains` (Koren's law) or a constant thesis
+        :class:`~piezo_env.control.gains.Gains` (the thesis's controller in this loop).
+    :returns: ``piezo_env.simulator.Result`` per stage (the same metrics and signals).
+    """
+    return run_batch(sim, references, gains, seeds, record, u_ff, loop="the cross-coupled loop",
+                     law=LAW_KOREN, law_type=ccc.KorenGains, initial_state=ccc.initial_state)
+
+
+def run_fuzzy(sim, references, gains, seeds, record: bool = False, u_ff=None, final_state: list | None = None) -> list:
+    """Run stages through :func:`run_stage` with ``LAW_FUZZY``, with the arguments of ``Simulator.run_batch``.
+
+    :param gains: per stage a :class:`~baselines.fuzzy.FuzzyGains` (the fuzzy law) or a constant thesis ``Gains``
+        (the thesis's controller in this loop).
+    :param final_state: if a list, receives each stage's final fuzzy state (:data:`baselines.fuzzy.FUZZY_STATE`).
+    :returns: ``piezo_env.simulator.Result`` per stage.
+    """
+    keep = None if final_state is None else (lambda ks: final_state.append(dict(zip(fuzzy.FUZZY_STATE, ks.tolist()))))
+    return run_batch(sim, references, gains, seeds, record, u_ff, loop="the fuzzy sync loop",
+                     law=LAW_FUZZY, law_type=fuzzy.FuzzyGains, initial_state=fuzzy.initial_state,
+                     final_state=keep)
+
+
+def run_dob(sim, references, gains, seeds, record: bool = False, u_ff=None) -> list:
+    """Run stages through :func:`run_stage` with ``LAW_DOB``, with the arguments of ``Simulator.run_batch``.
+
+    :param gains: per stage a :class:`~baselines.dob.DobGains` (the DOB law) or a constant thesis
+        :class:`~piezo_env.control.gains.Gains` (the thesis's controller in this loop).
+    :returns: ``piezo_env.simulator.Result`` per stage.
+    """
+    inv_cache: dict = {}
+
+    def inverse(g: dob.DobGains) -> tuple:
+        if g.nominal not in inv_cache:
+            inv_cache[g.nominal] = dob.inverse_coefficients(sim.params, g.nominal)
+        ib, ia = inv_cache[g.nominal]
+        return ib / g.nominal_scale, ia
+
+    return run_batch(sim, references, gains, seeds, record, u_ff, loop="the DOB loop",
+                     law=LAW_DOB, law_type=dob.DobGains, initial_state=dob.initial_state,
+                     inverse=inverse)
+
+
+def run_liu(sim, references, gains, seeds, record: bool = False, u_ff=None) -> list:
+    """Run stages through :func:`run_stage` with ``LAW_LIU``, with the arguments of ``Simulator.run_batch``.
+
+    :param gains: per stage a :class:`~baselines.liu.LiuGains` (Liu's law) or a constant thesis ``Gains``.
+    :returns: ``piezo_env.simulator.Result`` per stage.
+    """
+    return run_batch(sim, references, gains, seeds, record, u_ff, loop="Liu's loop",
+                     law=LAW_LIU, law_type=liu.LiuGains, initial_state=liu.initial_state)

@@ -39,8 +39,8 @@ Defaults (the thesis gives none): n = 2 (Q rolls off faster than P0⁻¹'s 960 H
 f_Q = 300 Hz, the band over which G was identified (the chirp's pre-filter corner, eq. 5.19), i.e.
 where the nominal model is trusted; above the 100 Hz reference and below the ~950 Hz resonance.
 
-Like :mod:`baselines.ccc`, :func:`run_batch` runs the compared baselines' compiled whole-episode
-loop, ``baselines.compared_loop._run_stage`` (the kernel's plant calls, ``plant/tick.py``, and metric
+Like :mod:`baselines.ccc`, the law runs in the compared baselines' compiled whole-episode
+loop, ``baselines.compared_loop.run_dob`` (the kernel's plant calls, ``plant/tick.py``, and metric
 accumulators); its thesis law runs ``controller_core`` in it (bit-equal to ``Simulator.run``,
 tested), its DOB law (``LAW_DOB``) :func:`dob_core`, tested against the plain-Python
 :func:`dob_step_py`.
@@ -61,7 +61,7 @@ import numpy as np
 
 from piezo_env.control.gains import GainError, Gains, check_gain_fields
 
-__all__ = ["DobGains", "dob_core", "dob_step_py", "nominal_model", "q_response", "run_batch", "yi_references",
+__all__ = ["DobGains", "dob_core", "dob_step_py", "nominal_model", "q_response", "yi_references",
            "YI_FREQS_HZ", "YI_AMPLITUDE_UM", "NQ_MAX", "NINV"]
 
 # gain vector layout
@@ -253,26 +253,6 @@ def initial_state(cs) -> np.ndarray:
     return np.zeros(NST)
 
 
-def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None) -> list:
-    """Run stages through ``baselines.compared_loop._run_stage``, with the arguments of ``Simulator.run_batch``.
-
-    :param gains: per stage a :class:`DobGains` (the DOB law) or a constant thesis
-        :class:`~piezo_env.control.gains.Gains` (the thesis's controller in this loop).
-    :returns: ``piezo_env.simulator.Result`` per stage.
-    """
-    from . import compared_loop
-
-    inv_cache: dict = {}
-
-    def inverse(g: DobGains) -> tuple:
-        if g.nominal not in inv_cache:
-            inv_cache[g.nominal] = inverse_coefficients(sim.params, g.nominal)
-        ib, ia = inv_cache[g.nominal]
-        return ib / g.nominal_scale, ia
-
-    return compared_loop.run_batch(sim, references, gains, seeds, record, u_ff, loop="the DOB loop",
-                                   law=compared_loop.LAW_DOB, law_type=DobGains, initial_state=initial_state,
-                                   inverse=inverse)
 
 
 def yi_references(duration_s: float = 1.0) -> list:

@@ -50,8 +50,8 @@ rule base as the lab's author recalls it; the lab holds no copy of the paper to 
 against (docs/BASELINES.md says so).
 
 The loop: the kernel (``piezo_env/loop/kernel.py``) has no hook for another sync unit, so
-:func:`run_batch` runs the compiled whole-episode loop it shares with ``baselines/ccc.py`` and
-``baselines/dob.py`` (``baselines.compared_loop._run_stage``, the kernel's plant calls); its thesis
+the law runs in the compiled whole-episode loop it shares with the other compared laws
+(``baselines.compared_loop.run_fuzzy``, the kernel's plant calls); its thesis
 law runs ``controller_core`` in it (reproduces ``Simulator.run`` bit for bit, tested), its fuzzy law
 :func:`fuzzy_core` (equals the plain-Python :func:`fuzzy_step_py` to 1e-12, tested).
 """
@@ -70,7 +70,7 @@ from piezo_env.control.gains import GainError, check_gain_fields
 from piezo_env.control.tracking import feedback_filter
 from piezo_env.hysteresis.preisach import preisach_step
 
-__all__ = ["FuzzyGains", "fuzzy_sync", "fuzzy_sync_py", "fuzzy_core", "fuzzy_step_py", "run_batch", "RULES_DU",
+__all__ = ["FuzzyGains", "fuzzy_sync", "fuzzy_sync_py", "fuzzy_core", "fuzzy_step_py", "RULES_DU",
            "RULES_ALPHA", "FUZZY_STATE"]
 
 NSETS = 7
@@ -258,20 +258,6 @@ def initial_state(cs) -> np.ndarray:
     return ks
 
 
-def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None, final_state: list | None = None) -> list:
-    """Run stages through ``baselines.compared_loop._run_stage``, with the arguments of ``Simulator.run_batch``.
-
-    :param gains: per stage a :class:`FuzzyGains` (the fuzzy law) or a constant thesis ``Gains``
-        (the thesis's controller in this loop).
-    :param final_state: if a list, receives each stage's final fuzzy state (:data:`FUZZY_STATE`).
-    :returns: ``piezo_env.simulator.Result`` per stage.
-    """
-    from . import compared_loop
-
-    keep = None if final_state is None else (lambda ks: final_state.append(dict(zip(FUZZY_STATE, ks.tolist()))))
-    return compared_loop.run_batch(sim, references, gains, seeds, record, u_ff, loop="the fuzzy sync loop",
-                                   law=compared_loop.LAW_FUZZY, law_type=FuzzyGains, initial_state=initial_state,
-                                   final_state=keep)
 
 
 def published_gains(reference: str) -> FuzzyGains:

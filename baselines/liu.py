@@ -79,7 +79,7 @@ from piezo_env.control.tracking import feedback_filter
 from piezo_env.hysteresis.preisach import preisach_step
 from piezo_env.metrics import summarize
 
-__all__ = ["LiuGains", "liu_core", "liu_step_py", "initial_state", "initial_state_py", "run_batch",
+__all__ = ["LiuGains", "liu_core", "liu_step_py", "initial_state", "initial_state_py",
            "published_gains", "LIU_STATE", "NHG", "NHS"]
 
 TS = 1.0 / 5000.0
@@ -254,16 +254,6 @@ def initial_state_py(cs) -> dict:
     return st
 
 
-def run_batch(sim, references, gains, seeds, record: bool = False, u_ff=None) -> list:
-    """Run stages through ``baselines.compared_loop._run_stage``, with the arguments of ``Simulator.run_batch``.
-
-    :param gains: per stage a :class:`LiuGains` (Liu's law) or a constant thesis ``Gains``.
-    :returns: ``piezo_env.simulator.Result`` per stage.
-    """
-    from . import compared_loop
-
-    return compared_loop.run_batch(sim, references, gains, seeds, record, u_ff, loop="Liu's loop",
-                                   law=compared_loop.LAW_LIU, law_type=LiuGains, initial_state=initial_state)
 
 
 def nominal_constants(params=None) -> dict:

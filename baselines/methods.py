@@ -91,7 +91,7 @@ class Baseline:
     :param feedforward: ``(simulator, reference) -> u_ff [V]`` or ``None``.
     :param published: key into :data:`baselines.published.PUBLISHED`, or ``None``.
     :param runner: ``(simulator, references, gains, seeds, record=, u_ff=) -> results`` for a
-        structure the kernel does not have (``baselines.ccc.run_batch``), or ``None``: the
+        structure the kernel does not have (``baselines.compared_loop.run_koren``), or ``None``: the
         kernel (``Simulator.run_batch``).
     :param details: ``simulator -> {name: value}`` printed with the results (an identified
         model's fit), or ``None``.
@@ -183,9 +183,21 @@ def _koren(ref: str):
 
 
 def _koren_run(sim, references, gains, seeds, record=False, u_ff=None):
-    from .ccc import run_batch
+    from .compared_loop import run_koren
 
-    return run_batch(sim, references, gains, seeds, record=record, u_ff=u_ff)
+    return run_koren(sim, references, gains, seeds, record=record, u_ff=u_ff)
+
+
+def _fuzzy_run(sim, references, gains, seeds, record=False, u_ff=None):
+    from .compared_loop import run_fuzzy
+
+    return run_fuzzy(sim, references, gains, seeds, record=record, u_ff=u_ff)
+
+
+def _liu_run(sim, references, gains, seeds, record=False, u_ff=None):
+    from .compared_loop import run_liu
+
+    return run_liu(sim, references, gains, seeds, record=record, u_ff=u_ff)
 
 
 def _robust_ccc(ref: str) -> Gains:
@@ -213,9 +225,9 @@ def _yi_dob(ref: str):
 
 
 def _dob_run(sim, references, gains, seeds, record=False, u_ff=None):
-    from .dob import run_batch
+    from .compared_loop import run_dob
 
-    return run_batch(sim, references, gains, seeds, record=record, u_ff=u_ff)
+    return run_dob(sim, references, gains, seeds, record=record, u_ff=u_ff)
 
 
 def _yi_references(duration_s: float):
@@ -273,13 +285,13 @@ BASELINES: dict[str, Baseline] = {b.name: b for b in (
                     "'close' at 10 and 100 Hz.")),
     Baseline("shih_fuzzy", "adaptive fuzzy sync (Shih; Mudi & Pal's self-tuning fuzzy PI)", "ch. 1.2, 7.5.1",
              lambda ref: __import__("baselines.fuzzy").fuzzy.published_gains(ref),
-             runner=lambda *a, **k: __import__("baselines.fuzzy").fuzzy.run_batch(*a, **k),
+             runner=_fuzzy_run,
              notes=("The thesis's loop with its sync PI replaced by a 7×7 MacVicar-Whelan fuzzy PI on y0 − y1 "
                     "(weighted average) and Mudi & Pal's gain-updating factor α; linear core at α = 1 = D.",)),
     Baseline("liu_observer", "hybrid hysteresis observer + Preisach estimator (Liu et al.)",
              "ch. 4.1, 7.6.4, Figs. 7-25…7-30",
              lambda ref: __import__("baselines.liu").liu.published_gains(ref),
-             runner=lambda *a, **k: __import__("baselines.liu").liu.run_batch(*a, **k), published="hybrid_observer",
+             runner=_liu_run, published="hybrid_observer",
              notes=("ĥ = Prsh(c + u_cmp,k−1) + d̂, d̂ the 100 Hz low-pass of the observer's (û_h − κ·v̂)/10 minus the "
                     "model (eqs. 4.8-4.9, both stacks); u = c + ĥ/(1 − κ) on each axis; the thesis's outer PI on y0 "
                     "as the master command, no sync.",)),

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.signal import lfilter
 
+from baselines import compared_loop
 from baselines import dob
 from baselines.spaces import PARAMETER_SPACES, ROBUST_STABILITY, baseline_with, published_point
 from baselines.thesis import thesis_gains
@@ -48,7 +49,7 @@ def test_dob_loop_with_the_thesis_law_equals_the_kernel_bit_for_bit(sim):
     g = thesis_gains("sine60")
     ff = 0.01 * np.sin(np.arange(ref.n) * 0.01)
     a = sim.run(ref, g, seed=3, u_ff=ff)
-    b = dob.run_batch(sim, [ref], [g], [3], record=True, u_ff=[ff])[0]
+    b = compared_loop.run_dob(sim, [ref], [g], [3], record=True, u_ff=[ff])[0]
     assert a.metrics == b.metrics
     for k in a.signals:
         assert np.array_equal(a.signals[k], b.signals[k]), k
@@ -116,7 +117,7 @@ def test_yi_references_are_the_thesis_signals():
 
 def test_dob_is_stable_on_the_twin_at_all_its_references_with_its_defaults(sim):
     refs = _all_references(0.6)
-    res = dob.run_batch(sim, refs, [dob.DobGains()] * len(refs), [0] * len(refs))
+    res = compared_loop.run_dob(sim, refs, [dob.DobGains()] * len(refs), [0] * len(refs))
     for r in res:
         m = r.metrics
         assert not m["diverged"], r.reference.name
@@ -130,7 +131,7 @@ def test_what_the_dob_leaves_at_the_sines_is_the_outer_pis_linear_error_on_p_n(s
     """With the hysteresis removed the outer loop sees P_n: the centre error at the 1.2 µm sines is within
     25 % of the closed form of C, F on P_n (docs/BASELINES.md: why the DOB is worse than plain PI here)."""
     refs = [references.by_name(n, 0.6) for n in ("sine30", "sine60", "sine100")]
-    res = dob.run_batch(sim, refs, [dob.DobGains()] * 3, [0] * 3)
+    res = compared_loop.run_dob(sim, refs, [dob.DobGains()] * 3, [0] * 3)
     for r in res:
         pred = dob.linear_tracking_error_nm(r.reference.freq_hz, 1.2, params=sim.params)
         assert 0.75 < r.metrics["error_std_nm"]["a"] / pred < 1.25, (r.reference.name, r.metrics["error_std_nm"], pred)

@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from baselines import compared_loop
 from baselines import fuzzy
 from baselines.methods import BASELINES, get
 from piezo_env import Gains, Simulator, references
@@ -110,7 +111,7 @@ def test_fuzzy_loop_with_the_thesis_law_equals_the_kernel_bit_for_bit(sim):
     ref = references.by_name("sine60", 0.2)
     g = thesis_gains("sine60", "lin_sync")
     a = sim.run(ref, g, seed=1)
-    b = fuzzy.run_batch(sim, [ref], [g], [1], record=True)[0]
+    b = compared_loop.run_fuzzy(sim, [ref], [g], [1], record=True)[0]
     assert a.metrics == b.metrics
     for k in a.signals:
         assert np.array_equal(a.signals[k], b.signals[k]), k
@@ -128,7 +129,7 @@ def test_frozen_fuzzy_pi_in_its_linear_region_equals_the_thesis_pi(sim):
     g = Gains(fg.kp, fg.ki, fg.beta_f, fg.k_a0, fg.k_a1, fg.beta_f1, 0.21, 0.02, True, "stage2")
     a = sim.run(ref, g, seed=0).signals
     fin = []
-    b = fuzzy.run_batch(sim, [ref], [fg], [0], record=True, final_state=fin)[0].signals
+    b = compared_loop.run_fuzzy(sim, [ref], [fg], [0], record=True, final_state=fin)[0].signals
     eps = b["y0_meas"] - b["y1_meas"]
     e, d = fg.g_e * eps, fg.g_de * np.diff(eps, prepend=0.0)
     assert np.max(np.abs(e + d)) <= 1.0 / 3.0                 # the linear region held
@@ -137,7 +138,7 @@ def test_frozen_fuzzy_pi_in_its_linear_region_equals_the_thesis_pi(sim):
         assert np.allclose(a[k], b[k], rtol=0.0, atol=1e-9), (k, np.max(np.abs(a[k] - b[k])))
     assert np.ptp(eps) > 1e-3                                  # the sync unit had work to do
     # and the fuzzy surface's saturation matters at the default scaling: not the same run
-    c = fuzzy.run_batch(sim, [ref], [replace(fg, g_e=fuzzy.G_E, g_de=fuzzy.G_DE, g_u=fuzzy.G_U)], [0],
+    c = compared_loop.run_fuzzy(sim, [ref], [replace(fg, g_e=fuzzy.G_E, g_de=fuzzy.G_DE, g_u=fuzzy.G_U)], [0],
                         record=True)[0].signals
     assert np.max(np.abs(a["y1"] - c["y1"])) > 1e-4
 

@@ -10,6 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from baselines import compared_loop
 from baselines import liu
 from baselines.methods import BASELINES, get
 from piezo_env import Simulator, references
@@ -82,7 +83,7 @@ def test_observer_reads_the_circuits_hysteresis_term_exactly():
     1/(1 − λ) ≈ 10 and a V_e weight of 1 + c_e/c_p2 ≈ 24 bound the amplification)."""
     sim = Simulator(TwinParams(EXACT), controller_coeffs=np.zeros((2, 10)))
     lg = liu.published_gains("sine60")
-    s = liu.run_batch(sim, [references.by_name("sine60", 0.2)], [lg], [0], record=True)[0].signals
+    s = compared_loop.run_liu(sim, [references.by_name("sine60", 0.2)], [lg], [0], record=True)[0].signals
     lam = lg.lam
     for i, kappa in ((0, lg.kappa0), (1, lg.kappa1)):
         h_true = (s[f"u_h{i}"] - kappa * s[f"v_amp{i}"]) / 10.0
@@ -104,12 +105,12 @@ def test_hysteresis_free_plant_gives_a_zero_estimate_and_the_plain_master_comman
     sim = Simulator(p, controller_coeffs=np.zeros((2, 10)))
     ref = references.by_name("sine100", 0.2)
     lg = liu.published_gains("sine100")
-    a = liu.run_batch(sim, [ref], [lg], [0], record=True)[0].signals
+    a = compared_loop.run_liu(sim, [ref], [lg], [0], record=True)[0].signals
     assert np.max(np.abs(a["u_cmp0"])) < 1e-9 and np.max(np.abs(a["u_cmp1"])) < 1e-9
     b = sim.run(ref, Gains(lg.kp, lg.ki, lg.beta_f, 0.0, 0.0, 0.963, 0.0, 0.0, False, "off"), seed=0).signals
     for k in ("y0", "y1", "u0", "u1"):
         assert np.allclose(a[k], b[k], rtol=0.0, atol=1e-8), (k, np.max(np.abs(a[k] - b[k])))
-    c = liu.run_batch(sim, [ref], [replace(lg, kappa0=0.645)], [0], record=True)[0].signals
+    c = compared_loop.run_liu(sim, [ref], [replace(lg, kappa0=0.645)], [0], record=True)[0].signals
     assert np.max(np.abs(c["u_cmp0"])) > 1e-3
 
 
@@ -117,7 +118,7 @@ def test_hybrid_estimate_follows_the_true_hysteresis_on_the_twin(sim):
     """The default twin (noise, 16-bit V_e, relaxation): the hybrid ĥ_k (L4) tracks the hysteresis of
     the write it compensates within a few % of its span, and the linearized plant keeps (1 − κ) of c."""
     lg = liu.published_gains("sine30")
-    s = liu.run_batch(sim, [references.by_name("sine30", 0.3)], [lg], [0], record=True)[0].signals
+    s = compared_loop.run_liu(sim, [references.by_name("sine30", 0.3)], [lg], [0], record=True)[0].signals
     h_true = (s["u_h0"] - lg.kappa0 * s["v_amp0"]) / 10.0
     h_hat = (1.0 - lg.kappa0) * s["u_cmp0"]
     n0 = 500
@@ -136,7 +137,7 @@ def test_loop_with_the_thesis_law_equals_the_kernel_bit_for_bit(sim):
     ref = references.by_name("sine30", 0.2)
     g = thesis_gains("sine30", "lin_sync")
     a = sim.run(ref, g, seed=2)
-    b = liu.run_batch(sim, [ref], [g], [2], record=True)[0]
+    b = compared_loop.run_liu(sim, [ref], [g], [2], record=True)[0]
     assert a.metrics == b.metrics
     for k in a.signals:
         assert np.array_equal(a.signals[k], b.signals[k]), k
@@ -164,7 +165,7 @@ def test_liu_observer_is_stable_at_the_four_references_and_compensates(sim):
         assert max(abs(v) for v in e["error_range_nm"]["b"]) < 200.0, e["reference"]
         assert e["published_std_nm"] is not None
     for name in ("stair", "sine100"):
-        s = liu.run_batch(sim, [references.by_name(name, 0.3)], [liu.published_gains(name)], [0], record=True)[0]
+        s = compared_loop.run_liu(sim, [references.by_name(name, 0.3)], [liu.published_gains(name)], [0], record=True)[0]
         assert np.max(np.abs(s.signals["u_cmp0"])) > 0.05 and np.all(np.isfinite(s.signals["u0"]))
 
 
@@ -215,11 +216,11 @@ def test_bad_runs_are_refused(sim):
     ref = references.by_name("sine30", 0.2)
     g = liu.published_gains("sine30")
     with pytest.raises(ValueError, match="as many gains"):
-        liu.run_batch(sim, [ref, ref], [g], [0])
+        compared_loop.run_liu(sim, [ref, ref], [g], [0])
     with pytest.raises(GainError, match="expected LiuGains or Gains"):
-        liu.run_batch(sim, [ref], [object()], [0])
+        compared_loop.run_liu(sim, [ref], [object()], [0])
     with pytest.raises(ValueError, match="finite voltages"):
-        liu.run_batch(sim, [ref], [g], [0], u_ff=[np.full(3, np.nan)])
+        compared_loop.run_liu(sim, [ref], [g], [0], u_ff=[np.full(3, np.nan)])
     with pytest.raises(KeyError, match="unknown reference"):
         liu.published_gains("sine45")
     from baselines.compared_loop import law_gains, run_stage

@@ -12,6 +12,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from baselines import compared_loop
 from baselines import ccc, prandtl
 from baselines.methods import BASELINES, ROBUST_CCC_K_PER_S, TS, get, prandtl_model
 from baselines.robust import integrator_argument, integrator_response, measured_integrator_response
@@ -136,7 +137,7 @@ def test_ccc_loop_with_the_thesis_law_equals_the_kernel_bit_for_bit(sim):
         g = replace(thesis_gains(name), sync_mode=sync_mode)
         ff = 0.01 * np.sin(np.arange(ref.n) * 0.01)
         a = sim.run(ref, g, seed=3, u_ff=ff)
-        b = ccc.run_batch(sim, [ref], [g], [3], record=True, u_ff=[ff])[0]
+        b = compared_loop.run_koren(sim, [ref], [g], [3], record=True, u_ff=[ff])[0]
         assert a.metrics == b.metrics
         for k in a.signals:
             assert np.array_equal(a.signals[k], b.signals[k]), k
@@ -156,7 +157,7 @@ def test_koren_distribution_equals_the_kernels_symmetric_sync_without_axis_loops
     kg = ccc.KorenGains(0.0, 0.0, 0.8, 13.6, 13.5, 0.963, 0.4, 0.04, True)
     g = Gains(0.0, 0.0, 0.8, 13.6, 13.5, 0.963, 0.2, 0.02, True, "both")
     a = sim.run(ref, g, seed=0, u_ff=ff).signals
-    b = ccc.run_batch(sim, [ref], [kg], [0], record=True, u_ff=[ff])[0].signals
+    b = compared_loop.run_koren(sim, [ref], [kg], [0], record=True, u_ff=[ff])[0].signals
     for k in ("y0", "y1", "u0", "u1"):
         assert np.allclose(a[k], b[k], rtol=1e-9, atol=1e-12), k
     assert np.ptp(a["y0"] - a["y1"]) > 1e-3                    # the sync unit did act
@@ -166,7 +167,7 @@ def test_koren_ccc_closes_each_axis_on_its_own_laser(sim):
     """Its axis-1 PI sees y1: with W = 0 the two axes are independent loops on the same r."""
     ref = references.by_name("sine30", 0.5)
     kg = replace(get("koren_ccc").gains("sine30"), w_p=0.0, w_i=0.0)
-    res = ccc.run_batch(sim, [ref], [kg], [0], record=True)[0]
+    res = compared_loop.run_koren(sim, [ref], [kg], [0], record=True)[0]
     assert not res.metrics["diverged"] and res.metrics["counts"]["amplifier_limit"] == 0
     assert not np.allclose(res.signals["u0"] - res.signals["u_cmp0"], res.signals["u1"] - res.signals["u_cmp1"])
 
