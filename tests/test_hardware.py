@@ -29,7 +29,7 @@ from piezo_env import Simulator, references
 from piezo_env.control.gains import Gains
 from piezo_env.hardware import (Backend, BackendTimeoutError, DependencyMissingError, HardwareError,
                                 MissingChannelError, SampleRateError, StopReason, VendorLibraryMissingError)
-from piezo_env.hardware.realtime import FLAG_MISSED, FLAG_RAMP, open_session, run, run_chunk
+from piezo_env.hardware.realtime import FLAG_LATE, FLAG_MISSED, FLAG_OK, FLAG_RAMP, missed_clock_note, open_session, run, run_chunk
 from piezo_env.hardware.safety import Guard, SafetyConfig, check_gains
 from piezo_env.hardware.sim_backend import SimBackend, SimPlant
 from piezo_env.recording import read_recording
@@ -184,6 +184,14 @@ class Faulty(Backend):
 
     def _close(self):
         self.inner.close()
+
+
+def test_an_oscillation_stop_after_missed_clocks_says_so():
+    """The stop message names missed clocks in the window before it (the loop's own pauses can look like an
+    oscillation on a loaded machine), and adds nothing when every clock was read."""
+    assert missed_clock_note(np.array([FLAG_OK, FLAG_LATE] * 40, float)) == ""
+    note = missed_clock_note(np.array([FLAG_OK] * 150 + [FLAG_MISSED] * 7 + [FLAG_LATE] * 3, float))
+    assert "7 of the last 160 clocks were missed" in note and "unloaded machine" in note
 
 
 def test_late_sample_counter_with_slow_backend(sim):
@@ -622,8 +630,12 @@ KILL_SCRIPT = textwrap.dedent("""
     b = EmulatorBackend(seed=0, n_ticks=ref.n, mode="hold", timeout_s=60)
     b.open()
     print("server", b.proc.pid, flush=True)
-    run(b, ref, Gains(), record=sys.argv[1], chunk_ticks=500, chunk_rows=500,
-        safety=SafetyConfig.from_params(TwinParams(), watchdog_periods=10**7))
+    # the error-based stops off: on a loaded machine missed clocks can end the run early (the oscillation
+    # detector sees the held command's transients), and this test is about the recording, not the safety
+    out = run(b, ref, Gains(), record=sys.argv[1], chunk_ticks=500, chunk_rows=500,
+              safety=SafetyConfig.from_params(TwinParams(), watchdog_periods=10**7, oscillation=False,
+                                              growth_floor_um=1e6, error_limit_um=1e6))
+    print("ended", out.reason, out.message, flush=True)
 """)
 
 
@@ -639,6 +651,7 @@ def test_sigkill_leaves_every_completed_chunk(tmp_path):
         if part.exists() and part.read_bytes().count(b"\n") >= 20 + 1500:
             break
         time.sleep(0.05)
+    assert p.poll() is None, f"the run ended before it was killed: {p.stdout.read()}"
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     assert p.returncode == -signal.SIGKILL

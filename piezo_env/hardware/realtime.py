@@ -35,7 +35,7 @@ from .backend import Backend, BackendTimeoutError, ConfigurationError, Dependenc
 from .safety import Guard, SafetyConfig, StopReason, check_gains
 
 __all__ = ["RealtimeSession", "RunResult", "open_session", "run_chunk", "run", "gains_from_vector", "OVERRUN_POLICIES",
-           "SIGNAL_NAMES", "FLAG_OK", "FLAG_LATE", "FLAG_MISSED", "FLAG_RAMP"]
+           "SIGNAL_NAMES", "FLAG_OK", "FLAG_LATE", "FLAG_MISSED", "FLAG_RAMP", "missed_clock_note"]
 
 OVERRUN_POLICIES = ("hold", "stop")
 FLAG_OK, FLAG_LATE, FLAG_MISSED, FLAG_RAMP = 0, 1, 2, 3
@@ -67,6 +67,18 @@ class RunResult:
     @property
     def ok(self) -> bool:
         return self.reason == StopReason.COMPLETED
+
+
+def missed_clock_note(flags) -> str:
+    """The note an ``oscillation`` stop gets when clocks were missed just before it ("" if none):
+    the held command of missed clocks (flag 2: this process ran late) disturbs the loop, so the stop
+    may come from the machine's load rather than from the gains."""
+    n_miss = int(np.count_nonzero(np.asarray(flags) == FLAG_MISSED))
+    if not n_miss:
+        return ""
+    return (f"; {n_miss} of the last {len(flags)} clocks were missed (flag 2: this process ran late and the DAQ "
+            "held the command), so the loop may be disturbed by its own pauses rather than oscillating: run on "
+            "an unloaded machine or raise the loop's priority")
 
 
 def _accumulate(m, rows):
@@ -345,6 +357,7 @@ class RealtimeSession:
                     reason, msg = g.oscillation(rk, y0, y1)
                     if reason is not None:
                         msg = f"tick {self.tick}: {msg}"
+                        msg += missed_clock_note(rows[max(0, i - 4 * int(self.safety.osc_window)):i, 11])
                         break
             row = rows[i]
             out = st._out
