@@ -22,10 +22,9 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
-from .control.gains import Gains
+from .control.gains import Gains, GainSchedule
 from .errors import PiezoLabError
 from .references import Reference
-from .control.gains import GainSchedule
 from .simulator import Result
 
 __all__ = ["EvaluationError", "SeedRuns", "evaluate", "seed_average"]

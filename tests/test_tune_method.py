@@ -12,9 +12,10 @@ import pytest
 pytest.importorskip("optuna")
 
 from baselines import tuned as tuned_mod  # noqa: E402
-from baselines.spaces import PARAMETER_SPACES, ROBUST_STABILITY, baseline_at  # noqa: E402
+from baselines.spaces import PARAMETER_SPACES, ROBUST_STABILITY  # noqa: E402
+from baselines.tuned import load  # noqa: E402
 from piezo_env.cli import main  # noqa: E402
-from tuners.method_tune import (MethodObjective, MethodTuneConfig, constrained, load, method_names,  # noqa: E402
+from tuners.method_tune import (MethodObjective, MethodTuneConfig, constrained, method_names,  # noqa: E402
                                 published_start, result_row, space, tune_methods)
 
 

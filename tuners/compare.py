@@ -57,8 +57,7 @@ def evaluate(tables: dict, between_hz: Sequence[float] = BETWEEN_HZ, seeds=(0, 1
     :returns: ``{"results": [{"reference", "freq_hz", "table", "std_a_nm", "std_b_nm", "sync_std_nm",
         "diverged", "margin", "gains"}...], "targets": {...}, "settings": {...}}``.
     """
-    from piezo_env import Simulator
-    from piezo_env import evaluation
+    from piezo_env import Simulator, evaluation
     from piezo_env.stability import small_gain
 
     sim = Simulator(params)

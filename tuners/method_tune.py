@@ -38,7 +38,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from baselines.spaces import baseline_at
-from baselines.tuned import FORMAT, load  # noqa: F401  (the file's format and its reader live with the reader)
+from baselines.tuned import FORMAT
 
 from .bo import (DEFAULT_STORAGE, PENALTY_NM, TuneConfig, TuneError, add_trials_bulk, claim_run, cvar,
                  derived_seed, episode_cost, make_sampler, make_storage, redact)

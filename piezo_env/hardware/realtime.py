@@ -587,8 +587,7 @@ def run(backend: Backend, reference, gains=None, *, sim=None, safety: SafetyConf
     :param chunk_ticks: ticks between two recording appends (the loop is paused for the
         write; on hardware this costs about a millisecond per 1000 rows, counted as late).
     """
-    from ..control.gains import Gains
-    from ..control.gains import GainSchedule
+    from ..control.gains import Gains, GainSchedule
 
     if abs(reference.sample_rate_hz - backend.sample_rate_hz) > 1e-9:
         raise ValueError(f"reference {reference.name} is sampled at {reference.sample_rate_hz:g} Hz, the backend at "
