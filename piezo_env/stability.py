@@ -680,9 +680,20 @@ class FastMargin:
         self.integ = 1.0 / (1.0 - self.zi)
         self.s0, self.s1, self.mode = loop.s0, loop.s1, loop.mode
 
+    #: gain sets per vectorised pass: [chunk, n_freq] complex temporaries stay in cache (one pass over
+    #: 4,700 sets took 4.0 s here, chunks of 256 0.45 s, with the same results)
+    CHUNK = 256
+
     def __call__(self, kp, ki, beta_f, dp, di) -> np.ndarray:
         """Margins float[n] for gain arrays [n] (Kp, Dp V/µm; Ki, Di V/µm per tick; β_f 1)."""
-        kp, ki, bf, dp, di = (np.atleast_1d(np.asarray(x, float))[:, None] for x in (kp, ki, beta_f, dp, di))
+        arrs = np.broadcast_arrays(*(np.atleast_1d(np.asarray(x, float)) for x in (kp, ki, beta_f, dp, di)))
+        n = arrs[0].shape[0]
+        if n <= self.CHUNK:
+            return self._margins(*arrs)
+        return np.concatenate([self._margins(*(a[i:i + self.CHUNK] for a in arrs)) for i in range(0, n, self.CHUNK)])
+
+    def _margins(self, kp, ki, beta_f, dp, di) -> np.ndarray:
+        kp, ki, bf, dp, di = (x[:, None] for x in (kp, ki, beta_f, dp, di))
         cf = (kp + ki * self.integ) * (1.0 - bf) / (1.0 - bf * self.zi)
         D = (dp + di * self.integ) if self.mode != "off" else np.zeros_like(cf)
         H = self.H

@@ -75,6 +75,21 @@ def test_chunked_batch_equals_run_batch():
     assert half[0]["scored_ticks"] < got[0]["scored_ticks"]
 
 
+def test_chunked_batch_repeated_seeds_give_the_runs_of_those_seeds():
+    """A batch repeats each noise seed once per gain set and draws it once: every stage still equals
+    ``Simulator.run_batch`` with that seed (the draw of stage 2 is the copy of stage 0's)."""
+    sim = Simulator()
+    ref = references.sine(60.0, 0.2)
+    gains = [thesis_gains("sine30"), thesis_gains("sine60"), thesis_gains("sine60"), thesis_gains("sine30")]
+    seeds = [5, 6, 5, 6]
+    want = [r.metrics for r in sim.run_batch([ref] * 4, gains, seeds)]
+    got = bo.ChunkedBatch(sim, ref, gains, seeds).advance(ref.n)
+    for w, g in zip(want, got):
+        assert (g["error_std_nm"]["a"], g["error_std_nm"]["b"], g["sync_std_nm"]) == \
+            (w["error_std_nm"]["a"], w["error_std_nm"]["b"], w["sync_std_nm"])
+    assert got[1]["error_std_nm"]["a"] != got[2]["error_std_nm"]["a"]     # same gains, other seed
+
+
 # ---------------------------------------------------------------- constraint never best
 def _inverted(monkeypatch):
     """Objective whose value favours a high sync Dp: the best values are the (nominally) unstable sets."""

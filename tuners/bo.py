@@ -289,8 +289,15 @@ class ChunkedBatch:
         self.kb.r[:] = reference.values[None]
         self.kb.mask[:] = reference.mask[None]
         self.kb.set_gains(np.stack([g.vector() for g in gains_list]))
+        first = {}                  # one draw per integer seed (a batch repeats each seed per gain set)
         for s, sd in enumerate(seeds):
-            self.kb.set_noise(s, sd)
+            key = int(sd) if isinstance(sd, (int, np.integer)) else None
+            if key is not None and key in first:
+                self.kb.noise[s] = self.kb.noise[first[key]]
+            else:
+                self.kb.set_noise(s, sd)
+                if key is not None:
+                    first[key] = s
 
     def advance(self, k1: int) -> list[dict]:
         from piezo_env.metrics import summarize

@@ -25,6 +25,10 @@ import numpy as np
 
 THESIS_REFS = ("stair", "sine30", "sine60", "sine100")
 BETWEEN_HZ = (20.0, 45.0, 80.0, 150.0)
+#: ``compare --grid``: sines from 10 to 200 Hz besides the thesis's 30/60/100, rows and between rows of the
+#: shipped tables; 12, 25, 35, 70, 90, 110, 140 and 190 Hz are in no tuner's objective (held out)
+GRID_HZ = (10.0, 12.0, 15.0, 20.0, 25.0, 35.0, 45.0, 50.0, 70.0, 80.0, 90.0, 110.0, 125.0, 140.0, 150.0, 175.0,
+           190.0, 200.0)
 TARGET_REDUCTION = 0.30
 #: the RL target: "the RL table comes within 15 % of BO" (error std, both paths, the thesis's references)
 RL_WITHIN = 0.15
@@ -79,6 +83,7 @@ def evaluate(tables: dict, between_hz: Sequence[float] = BETWEEN_HZ, seeds=(0, 1
                 progress(row)
     dense = {n: dense_margins(tables[n], sim.params) for n in names}
     return {"tables": names, "results": results, "targets": targets(results, names), "dense_margin": dense,
+            "grid_targets": grid_targets(results, names),
             "rl_vs_bo": rl_vs_bo(results, {n: tables[n].provenance for n in names}),
             "settings": {"seeds": seeds, "duration_s": duration_s, "between_hz": [float(f) for f in between_hz],
                          "params_digest": sim.params.digest(),
@@ -127,6 +132,27 @@ def targets(results: list[dict], names: list[str]) -> dict:
             rows[ref] = {"ratio_a": ra, "ratio_b": rb, "met": bool(good), "target": need}
             ok &= good
         out[n] = {"against": base, "per_reference": rows, "all_met": bool(ok)}
+    return out
+
+
+def grid_targets(results: list[dict], names: list[str]) -> dict:
+    """The tuning targets at EVERY reference of the run (the thesis's and the extra sines), for every table
+    against the first: ≥ 30 % lower error std on both paths at each sine, no worse at the stair. A
+    schedule is run between its rows too, so it is judged there too."""
+    by = {(r["table"], r["reference"]): r for r in results}
+    refs = list(dict.fromkeys(r["reference"] for r in results))
+    base = names[0]
+    out = {}
+    for n in names[1:]:
+        worst, missed = {}, []
+        for ref in refs:
+            b, t = by[(base, ref)], by[(n, ref)]
+            r = max(t["std_a_nm"] / b["std_a_nm"], t["std_b_nm"] / b["std_b_nm"])
+            limit = 1.0 if ref == "stair" else 1 - TARGET_REDUCTION
+            worst[ref] = r
+            if r > limit or t["diverged"]:
+                missed.append(ref)
+        out[n] = {"against": base, "worst_ratio": worst, "missed": missed, "n": len(refs), "all_met": not missed}
     return out
 
 
@@ -180,6 +206,12 @@ def format_table(report: dict) -> str:
             lines.append(f"  {ref:8s} ratio A {c['ratio_a']:.3f}  B {c['ratio_b']:.3f}  target {c['target']}: "
                          f"{'met' if c['met'] else 'NOT met'}")
         lines.append(f"  all targets {'met' if t['all_met'] else 'NOT met'}")
+    for n, t in report.get("grid_targets", {}).items():
+        lines.append("")
+        lines.append(f"{n} against {t['against']} at all {t['n']} references (the larger ratio of paths A and B; target "
+                     f"<= {1 - TARGET_REDUCTION:.2f} at each sine, <= 1 at the stair):")
+        lines.append("  " + " ".join(f"{ref.replace('sine', '')}={r:.2f}" for ref, r in t["worst_ratio"].items()))
+        lines.append(f"  {'met at every reference' if t['all_met'] else 'NOT met at ' + ', '.join(t['missed'])}")
     for key, t in report.get("rl_vs_bo", {}).items():
         lines.append("")
         lines.append(f"{t['rl']} against {t['bo']} (RL target: within {RL_WITHIN:.0%} of BO, ratio <= "

@@ -48,8 +48,12 @@ def cmd_tune(a) -> int:
     if a.method is not None:
         return cmd_tune_method(a)
     a.out = a.out or "out/table.json"
+    check_outputs(a, ("--out", a.out), inputs=(a.params, _sqlite_file(a.storage), a.start))
+    if a.start is not None:
+        if not a.schedule_trials:
+            raise CliError("--start TABLE refines a table with the schedule-aware stage: give --schedule-trials N")
+        return cmd_tune_schedule(a, None)
     a.sync_mode = a.sync_mode or "stage2"
-    check_outputs(a, ("--out", a.out), inputs=(a.params, _sqlite_file(a.storage)))
 
     preset = PRESETS.get(a.preset, {}) if a.preset else {}
     pick = lambda k, v: v if v is not None else preset.get(k, DEFAULTS[k])  # noqa: E731
@@ -70,6 +74,8 @@ def cmd_tune(a) -> int:
         table, wall = tune(cfg, workers=a.workers, progress_bar=not a.no_progress)
     except TuneError as e:
         raise CliError(str(e)) from None
+    if a.schedule_trials:
+        return cmd_tune_schedule(a, table)
     out = table.save(a.out)
     n_total = sum(sum(s["trials"].values()) for s in table.provenance["study"].values())
     print(f"{'freq [Hz]':>9s} {'risk':>9s} {'std A':>6s} {'std B':>6s} {'sync':>6s} {'margin':>6s}  "
@@ -83,6 +89,51 @@ def cmd_tune(a) -> int:
     log.info(f"{n_total} trials in the studies; this run {wall:.1f} s wall "
              f"({60 * n_total / max(wall, 1e-9):.0f} trials/min if none were done before)")
     log.info(f"gain table written to {out}")
+    return 0
+
+
+def cmd_tune_schedule(a, rows) -> int:
+    """The joint schedule stage (tuners/schedule.py) from the rows just tuned, or from ``--start``."""
+    from tuners.bo import TuneError
+    from tuners.gaintable import GainTable, GainTableError
+    from tuners.schedule import ScheduleConfig, tune_schedule
+
+    preset = PRESETS.get(a.preset, {}) if a.preset else {}
+    try:
+        if rows is None:
+            from piezo_env.params import TwinParams
+
+            rows = GainTable.load(a.start, params=TwinParams.load(a.params) if a.params else None)
+            if a.sync_mode is not None and a.sync_mode != rows.sync_mode:
+                raise CliError(f"--sync-mode {a.sync_mode}: the --start table {a.start} has sync mode "
+                               f"{rows.sync_mode!r}, which its rows are tuned for; leave --sync-mode out")
+        cfg = ScheduleConfig(block_trials=a.schedule_trials, sweeps=a.schedule_sweeps, seeds=a.seeds, duration_s=a.duration, alpha=a.alpha,
+                             w_sync=a.w_sync if a.w_sync is not None else preset.get("w_sync", 0.1),
+                             min_margin=a.min_margin, knots_hz=a.knots or [], sync_mode=rows.sync_mode, seed=a.seed,
+                             storage=a.storage, params_path=a.params,
+                             tune_outer=bool(a.tune_outer if a.tune_outer is not None else preset.get("tune_outer", True)))
+        n_rows = len(set(rows.breakpoints_hz) | set(cfg.validate().knots_hz))
+        log.info(f"schedule: {cfg.sweeps} sweeps over {n_rows} rows, {cfg.block_trials} trials per row in generations "
+                 f"of {cfg.batch}, scored on the interpolated gains at the stair and at sines on the rows and between "
+                 f"them (10-200 Hz), margin >= "
+                 f"{cfg.min_margin:g} at every 1 Hz from 10 to 200 Hz")
+        from piezo_env.progress import Progress
+
+        with Progress(cfg.sweeps * n_rows * cfg.block_trials, "schedule", "trial", enabled=not a.no_progress) as bar:
+            table, rep = tune_schedule(rows, cfg, progress=bar.update)
+    except (TuneError, GainTableError) as e:
+        raise CliError(str(e)) from None
+    out = table.save(a.out)
+    print(f"{'reference':>9s} {'start':>7s} {'tuned':>7s}   risk = rel(std A, std B) + w_sync*sync, thesis = "
+          f"{1 + cfg.w_sync:g}, tuning seeds {cfg.seeds}")
+    for k, v in rep["risk_per_hz"].items():
+        print(f"{k:>9s} {rep['start_risk_per_hz'][k]:7.3f} {v:7.3f}")
+    print(f"{'objective':>9s} {rep['start_objective']:7.3f} {rep['objective']:7.3f}   dense margin min "
+          f"{rep['dense_margin']['min_margin']:.3f} at {rep['dense_margin']['at_hz']:g} Hz")
+    if rep["repair_blend"] > 0:
+        print(f"the start missed the margin {cfg.min_margin:g} between its rows: its loop gains were first blended "
+              f"{rep['repair_blend']:.3f} of the way to the thesis's (score {rep['repaired_objective']:.3f})")
+    log.info(f"schedule study {rep['study']}: {rep['wall_s']:.1f} s wall; gain table written to {out}")
     return 0
 
 
@@ -218,6 +269,10 @@ def cmd_compare(a) -> int:
             tables[name] = t
     except GainTableError as e:
         raise CliError(str(e)) from None
+    if a.grid:
+        from tuners.compare import GRID_HZ
+
+        a.frequencies = sorted(set(a.frequencies) | set(GRID_HZ))
     t0 = time.perf_counter()
     # one unit per table at each reference (a kernel batch of every table x seed runs each reference)
     n_refs = len(reference_list(a.frequencies, a.duration))
@@ -322,6 +377,17 @@ def register(sub) -> None:
                         "--seeds and cost, under the robust-stability constraint where ROBUST_STABILITY says it "
                         "applies; trial 0 is the published point; no pruning. Output: a piezo-lab-tuned-methods/1 "
                         "JSON for evaluate --tuned (default out/tuned_methods.json; docs/TUNING.md)")
+    t.add_argument("--schedule-trials", type=positive_int, default=None, metavar="N",
+                   help="then tune the schedule as the controller runs it: row by row, N trials each, with the other "
+                        "rows fixed, scored on the interpolated gains at the stair and at sines from 10 to 200 Hz (every "
+                        "row and two points inside each interval between rows), the margin held at every 1 Hz from 10 to 200 Hz (tuners/schedule.py; "
+                        "docs/TUNING.md 'Schedule-aware tuning'); --out is the tuned schedule")
+    t.add_argument("--schedule-sweeps", type=positive_int, default=2, metavar="K",
+                   help="with --schedule-trials: passes over the rows (default 2)")
+    t.add_argument("--start", metavar="TABLE",
+                   help="with --schedule-trials: refine this gain table instead of tuning rows first")
+    t.add_argument("--knots", type=frequencies, default=None,
+                   help="with --schedule-trials: rows to add to the table before the joint study [Hz], e.g. 45,150")
     t.add_argument("--out", default=None, help="gain table to write (default out/table.json; with --method "
                                                "out/tuned_methods.json)")
     t.add_argument("--overwrite", action="store_true",
@@ -348,10 +414,14 @@ def register(sub) -> None:
                                    "--frequencies between the breakpoints; prints error std per laser path and "
                                    "the sync std [nm], and the tuning targets of every table against the first "
                                    "(>= 30 % lower error std on both paths at 30/60/100 Hz, no worse at the stair; "
-                                   "an RL table within 15 % of a BO table).")
+                                   "the same at every reference run; an RL table within 15 % of a BO table), and "
+                                   "the robust margin of the scheduled gains at every 1 Hz from 10 to 200 Hz.")
     c.add_argument("tables", nargs="+", help="gain table JSON files, or 'thesis' (put the baseline first)")
     c.add_argument("--frequencies", type=frequencies, default=[20.0, 45.0, 80.0, 150.0],
                    help="extra sine frequencies [Hz] between breakpoints (default 20,45,80,150)")
+    c.add_argument("--grid", action="store_true",
+                   help="also run the 10-200 Hz grid of tuners.compare.GRID_HZ (18 sines besides 30/60/100 Hz, some in "
+                        "no tuner's objective) and check the targets at every reference")
     c.add_argument("--seeds", type=_ints, default=[0, 1, 2], help="noise seeds, results averaged (default 0,1,2)")
     c.add_argument("--duration", type=duration, default=1.0, help="sine duration [s] (default 1.0; first 0.1 s unscored)")
     c.add_argument("--params", help="twin parameter file (default: the embedded twin)")
