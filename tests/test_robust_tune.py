@@ -146,6 +146,34 @@ def test_batched_tune_stores_every_trial_and_resumes(tmp_path):
         bo.tune(cfg, workers=2)
 
 
+def test_linear_cmaes_sampler_samples_as_optunas():
+    """make_sampler('cmaes') lists the study's trials without deep-copying every pruned trial at
+    every ask; a study of 60 trials (a third pruned, so the pruned trials' values feed CMA-ES)
+    asks exactly the points that Optuna's own CmaEsSampler asks with the same settings."""
+    import warnings
+
+    import optuna
+
+    def run(sampler):
+        st = optuna.create_study(sampler=sampler)
+        for i in range(60):
+            t = st.ask()
+            x, y = t.suggest_float("x", -2.0, 2.0), t.suggest_float("y", 0.1, 10.0, log=True)
+            v = (x - 0.3) ** 2 + (y - 2.0) ** 2
+            t.report(v * 1.5, 0)
+            st.tell(t, state=optuna.trial.TrialState.PRUNED) if i % 3 == 1 else st.tell(t, v)
+        return [t.params for t in st.get_trials()]
+
+    kw = dict(seed=7, n_startup_trials=1, x0={"x": 0.0, "y": 1.0}, sigma0=0.15, popsize=6,
+              consider_pruned_trials=True, warn_independent_sampling=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ours, stock = run(bo._cmaes_sampler_class()(**kw)), run(optuna.samplers.CmaEsSampler(**kw))
+    assert bo._cmaes_sampler_class() is not optuna.samplers.CmaEsSampler
+    assert ours == stock
+    assert len({(p["x"], p["y"]) for p in ours}) == 60        # CMA-ES moved: not one point repeated
+
+
 def test_bulk_written_trials_read_back_as_added_one_by_one(tmp_path):
     """add_trials_bulk (one transaction, Optuna's ORM rows) against Study.add_trials (the public
     API, one trial at a time): the same trials come back through load_study."""

@@ -646,10 +646,48 @@ def make_sampler(name: str, seed: int | None, n_startup: int = 10, x0: dict | No
             warnings.simplefilter("ignore", FutureWarning)
             # start at the thesis (x0, in the 0-1 transformed space sigma0 = 0.15); pruned trials
             # count with their half-episode value, so pruning does not starve the generations
-            return optuna.samplers.CmaEsSampler(seed=seed, n_startup_trials=1, x0=x0, sigma0=0.15 if x0 else None,
-                                                popsize=24, consider_pruned_trials=True,
-                                                warn_independent_sampling=False)
+            return _cmaes_sampler_class()(seed=seed, n_startup_trials=1, x0=x0, sigma0=0.15 if x0 else None,
+                                          popsize=24, consider_pruned_trials=True, warn_independent_sampling=False)
     raise TuneError(f"sampler {name!r}: use one of {SAMPLERS}")
+
+
+@functools.cache
+def _cmaes_sampler_class():
+    """Optuna's CmaEsSampler, with its list of the study's trials built in linear time.
+
+    With ``consider_pruned_trials`` the stock sampler deep-copies every pruned trial at every ask
+    (to give it its last intermediate value), system attributes (the pickled CMA state) and all:
+    O(pruned trials) per ask, O(n^2) per study, 24 of the 37 s of a 480-trial batched study here.
+    A shallow copy is enough: the sampler only reads the copy, and ``FrozenTrial.value = v`` binds a
+    new list. Same trials, same order, same values, so the same samples (tests/test_tune.py
+    checks it against the stock sampler). Falls back to the stock class if a future Optuna drops
+    the private ``_get_trials``.
+    """
+    import copy
+
+    import optuna
+    from optuna.trial import TrialState
+
+    base = optuna.samplers.CmaEsSampler
+    if not callable(getattr(base, "_get_trials", None)):
+        return base
+
+    class LinearCmaEsSampler(base):
+        def _get_trials(self, study):
+            out = []
+            for t in study._get_trials(deepcopy=False, use_cache=True):
+                if t.state == TrialState.COMPLETE:
+                    out.append(t)
+                elif t.state == TrialState.PRUNED and t.intermediate_values and self._consider_pruned_trials:
+                    _, value = max(t.intermediate_values.items())
+                    if value is None:
+                        continue
+                    c = copy.copy(t)
+                    c.value = value
+                    out.append(c)
+            return out
+
+    return LinearCmaEsSampler
 
 
 def thesis_start(cfg: TuneConfig, freq_hz: float) -> dict:
