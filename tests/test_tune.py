@@ -424,3 +424,50 @@ def test_progress_in_a_log_file_is_one_summary_line(capsys):
         resumed.n = 57                  # a resumed study: spawn_workers sets n from the storage
         resumed.refresh()
     assert capsys.readouterr().err.startswith("tune: 57/100 trials in ")
+
+
+# ---------------------------------------------------------------- the demo preset's batch
+class _Stop(Exception):
+    """Raised by the stand-in of bo.tune once it has seen the resolved config."""
+
+
+@pytest.mark.parametrize("extra, workers, want", [([], 1, 24), (["--batch", "0"], 1, 0), (["--batch", "8"], 1, 8),
+                                                  ([], 2, 0), (["--batch", "0"], 2, 0)])
+def test_demo_preset_resolves_batch(tmp_path, monkeypatch, extra, workers, want):
+    """--preset demo runs batched (24 trials = one CMA-ES generation per kernel call); an explicit
+    --batch wins (--batch 0: one trial at a time); with --workers > 1 the preset's batch drops to 0."""
+    from piezo_env.cli import main
+    from piezo_env.cli.tune import PRESETS
+
+    seen = {}
+
+    def fake_tune(cfg, workers=1, progress_bar=True):
+        seen.update(batch=cfg.batch, trials=cfg.n_trials, sampler=cfg.sampler, workers=workers)
+        raise _Stop
+
+    monkeypatch.setattr(bo, "tune", fake_tune)
+    with pytest.raises(_Stop):
+        main(["tune", "--preset", "demo", "--workers", str(workers), "--storage", f"sqlite:///{tmp_path}/t.db",
+              "--out", str(tmp_path / "t.json"), "--no-progress", *extra])
+    assert seen == {"batch": want, "trials": PRESETS["demo"]["trials"], "sampler": "cmaes", "workers": workers}
+
+
+def test_batch_defaults_to_zero_and_is_refused_with_workers(tmp_path, monkeypatch, capsys):
+    from piezo_env.cli import main
+
+    seen = {}
+    real_tune = bo.tune
+
+    def fake_tune(cfg, workers=1, progress_bar=True):
+        seen["batch"] = cfg.batch
+        if workers > 1:
+            return real_tune(cfg, workers, progress_bar)    # refuses before it runs anything
+        raise _Stop
+
+    monkeypatch.setattr(bo, "tune", fake_tune)
+    args = ["tune", "--storage", f"sqlite:///{tmp_path}/t.db", "--out", str(tmp_path / "t.json"), "--no-progress"]
+    with pytest.raises(_Stop):
+        main(args)                                          # no preset: one trial at a time
+    assert seen["batch"] == 0
+    assert main([*args, "--preset", "demo", "--workers", "2", "--batch", "24"]) == 2
+    assert seen["batch"] == 24 and "one worker" in capsys.readouterr().err

@@ -19,16 +19,29 @@ log = get_logger(__name__)
 
 #: presets of ``tune``: defaults that explicit options override
 PRESETS = {
-    "demo": {"frequencies": [30.0, 60.0, 100.0], "trials": 600, "sampler": "cmaes", "tune_outer": True,
-             "paths": "rel", "w_sync": 0.1, "stair_hz": 1.0,
-             "help": "30, 60, 100 Hz (+ a 1 Hz stair row) x 600 trials, cmaes, --tune-outer, --paths rel, "
-                     "--w-sync 0.1, --stair-hz 1 (about 3 min here with one worker)"},
+    "demo": {"frequencies": [30.0, 60.0, 100.0], "trials": 1800, "sampler": "cmaes", "tune_outer": True,
+             "paths": "rel", "w_sync": 0.1, "stair_hz": 1.0, "batch": 24,
+             "help": "30, 60, 100 Hz (+ a 1 Hz stair row) x 1800 trials, cmaes, --batch 24 (0 with --workers > 1), "
+                     "--tune-outer, --paths rel, --w-sync 0.1, --stair-hz 1 (about 2.5 min here with one worker)"},
     "full": {"frequencies": [float(f) for f in range(10, 201, 10)], "trials": 400, "sampler": "cmaes",
              "tune_outer": True, "paths": "rel", "w_sync": 0.1, "stair_hz": 1.0,
              "help": "10, 20, ..., 200 Hz x 400 trials, otherwise as demo"},
 }
 DEFAULTS = {"frequencies": [30.0, 60.0, 100.0], "trials": 100, "sampler": "tpe", "tune_outer": False,
-            "paths": "max", "w_sync": 0.25, "stair_hz": None}
+            "paths": "max", "w_sync": 0.25, "stair_hz": None, "batch": 0}
+
+
+def resolve_batch(given: int | None, preset: dict, workers: int) -> int:
+    """Trials per kernel call: an explicit --batch wins; else the preset's (dropped to 0, one trial at a
+    time, when several workers share the studies: a batched study has one worker); else 0."""
+    if given is not None:
+        return given
+    n = preset.get("batch", DEFAULTS["batch"])
+    if n and workers > 1:
+        log.info(f"--workers {workers}: the preset's --batch {n} drops to 0 (several workers share a study one "
+                 "trial at a time; give --batch to override)")
+        return 0
+    return n
 
 
 def _ints(text: str) -> list[int]:
@@ -61,11 +74,11 @@ def cmd_tune(a) -> int:
                      heartbeat_s=a.heartbeat, params_path=a.params, study_prefix=a.study_prefix,
                      ensemble=a.ensemble, ensemble_gain_rel=a.ensemble_gain, ensemble_delay_max=a.ensemble_delay,
                      ensemble_seed=a.ensemble_seed, delay_uncertainty=a.delay_uncertainty,
-                     gain_uncertainty=a.gain_uncertainty, batch=a.batch)
+                     gain_uncertainty=a.gain_uncertainty, batch=resolve_batch(a.batch, preset, a.workers))
     try:
         cfg.validate()
         log.info(f"tune: {len(cfg.frequencies_hz)} frequencies {cfg.frequencies_hz} Hz x {cfg.n_trials} trials, "
-                 f"sampler {cfg.sampler}, {a.workers} worker(s), storage {cfg.storage.split('@')[-1]}, "
+                 f"sampler {cfg.sampler}, {a.workers} worker(s), batch {cfg.batch or 'off'}, storage {cfg.storage.split('@')[-1]}, "
                  f"studies {cfg.study_name(cfg.frequencies_hz[0])} ...")
         table, wall = tune(cfg, workers=a.workers, progress_bar=not a.no_progress)
     except TuneError as e:
@@ -257,7 +270,7 @@ def register(sub) -> None:
                     "machines with a PostgreSQL URL, share them. Output: a piezo-lab-gaintable/1 JSON. "
                     "See docs/TUNING.md.")
     t.add_argument("--preset", choices=sorted(PRESETS),
-                   help="defaults for --frequencies/--trials/--sampler: " +
+                   help="defaults for --frequencies/--trials/--sampler/--batch etc. (explicit options win): " +
                         "; ".join(f"{k}: {v['help']}" for k, v in PRESETS.items()))
     t.add_argument("--frequencies", type=frequencies, help="breakpoints [Hz], comma-separated (default 30,60,100)")
     t.add_argument("--trials", type=positive_int, help="finished trials per frequency (complete + pruned; default 100)")
@@ -296,10 +309,11 @@ def register(sub) -> None:
                    help="trial heartbeat [s]; a worker silent for 2x this is failed and its trial re-queued (default 10)")
     t.add_argument("--params", help="twin parameter file (.toml/.json; default: the embedded twin)")
     t.add_argument("--study-prefix", default="piezo", help="prefix of the study names (default piezo)")
-    t.add_argument("--batch", type=int, default=0, metavar="N",
+    t.add_argument("--batch", type=int, default=None, metavar="N",
                    help="ask N trials at a time (cmaes: 24 = one generation), evaluate them in one kernel call and "
                         "write them to the storage after each batch (one worker; a killed run loses at most one "
-                        "batch); default 0: one trial at a time, workers can share a study")
+                        "batch); 0: one trial at a time, workers can share a study (default 0; --preset demo: 24, "
+                        "which drops to 0 with --workers > 1 unless --batch is given)")
     t.add_argument("--ensemble", type=int, default=0, metavar="N",
                    help="also score every trial on N twins drawn around --params (path gains x exp(N(0, "
                         "--ensemble-gain)), 0..--ensemble-delay extra samples of loop delay): CVaR over twins x seeds, "
