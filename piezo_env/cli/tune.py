@@ -39,7 +39,7 @@ def resolve_batch(given: int | None, preset: dict, workers: int) -> int:
     n = preset.get("batch", DEFAULTS["batch"])
     if n and workers > 1:
         log.info(f"--workers {workers}: the preset's --batch {n} drops to 0 (several workers share a study one "
-                 "trial at a time; give --batch to override)")
+                 "trial at a time; a batched tune runs one worker)")
         return 0
     return n
 
