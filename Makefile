@@ -24,8 +24,8 @@ demo: $(STAMP)
 	$(BIN)/piezo-lab tune --preset demo --out out/table.json --overwrite
 	$(BIN)/piezo-lab export out/table.json --format c-header --out out/gains.h --overwrite
 	$(BIN)/piezo-lab export out/table.json --format csv --out out/gains.csv --fit-ka --overwrite
-	$(BIN)/piezo-lab compare thesis out/table.json tuners/data/bo_table.json tuners/data/rl_ppo_table.json \
-		--json out/compare.json --plots out/plots --overwrite
+	$(BIN)/piezo-lab compare thesis out/table.json tuners/data/bo_table.json tuners/data/bo_schedule_table.json \
+		tuners/data/rl_ppo_table.json --grid --json out/compare.json --plots out/plots --overwrite
 
 # the shipped RL table's training run (docs/RL.md: PPO, 1.8M bandit episodes, ~25 min on 2 cores).
 # Watch it: $(BIN)/tensorboard --logdir out/tb. A checkpoint every 200k steps in out/rl_ppo_table_checkpoints;

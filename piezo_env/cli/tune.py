@@ -393,9 +393,10 @@ def register(sub) -> None:
                         "JSON for evaluate --tuned (default out/tuned_methods.json; docs/TUNING.md)")
     t.add_argument("--schedule-trials", type=positive_int, default=None, metavar="N",
                    help="then tune the schedule as the controller runs it: row by row, N trials each, with the other "
-                        "rows fixed, scored on the interpolated gains at the stair and at sines from 10 to 200 Hz (every "
-                        "row and two points inside each interval between rows), the margin held at every 1 Hz from 10 to 200 Hz (tuners/schedule.py; "
-                        "docs/TUNING.md 'Schedule-aware tuning'); --out is the tuned schedule")
+                        "rows fixed, scored on the interpolated gains at the stair and at sines from 10 to 200 Hz "
+                        "(every row and two points inside each interval between rows), the margin held at every 1 Hz "
+                        "from 10 to 200 Hz (tuners/schedule.py; docs/TUNING.md 'Schedule-aware tuning'); --out is the "
+                        "tuned schedule")
     t.add_argument("--schedule-sweeps", type=positive_int, default=2, metavar="K",
                    help="with --schedule-trials: passes over the rows (default 2)")
     t.add_argument("--start", metavar="TABLE",
