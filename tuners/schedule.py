@@ -1,28 +1,32 @@
-"""Schedule-aware tuning: all rows of a gain table tuned together, judged as the controller runs them.
+"""Schedule-aware tuning: the rows of a gain table tuned together, judged as the controller runs them.
 
 A scheduled controller runs ``table.gains_at(f)`` (PCHIP in ln f between the rows), not the rows.
 Rows tuned one by one (:mod:`tuners.bo`) are independent optima, and the interpolation between
-two of them can land in a bad place (the shipped BO table was 2.3× worse than the thesis at
-150 Hz, and its margin fell to 0.187 at 42 Hz, docs/TUNING.md). This stage starts from such a
-table and searches all its rows at once:
+two of them can land in a bad place (the shipped independent-rows table is 2.3× the thesis's error
+at 150 Hz, and its margin falls to 0.187 at 42 Hz, docs/TUNING.md). This stage starts from such a
+table (``--knots`` adds rows first) and tunes its rows as one schedule:
 
-* **decision variables**: every tuned gain of every row (:meth:`TuneConfig.space` per breakpoint,
-  ``"kp@30"`` = Kp of the 30 Hz row), one CMA-ES (Optuna's ``CmaEsSampler``) started at the table;
-* **objective**: over a grid of reference frequencies, rows *and* between rows (:func:`auto_grid`
-  and the stair), the mean plus a hinge above 0.65 (:meth:`ScheduleObjective.score`) of the BO's own row risk: CVaR_α over the noise seeds of
+* **blocks**: sweep by sweep, row by row, one CMA-ES study (Optuna's ``CmaEsSampler``, started at
+  the current row, which is trial 0) of that row's gains (:meth:`TuneConfig.space`), the other rows
+  fixed. PCHIP is local: a row moves only the references of its four neighbouring intervals
+  (:meth:`ScheduleObjective.support`), and a block is scored on those;
+* **objective**: over the stair and sines on the rows and between them (:func:`auto_grid`), the
+  mean plus a hinge above 0.65 (:meth:`ScheduleObjective.score`, a sum over references, so a block's
+  terms are the whole score's change) of the BO's own row risk: CVaR_α over the noise seeds of
   ``max(std_A/std_A⁰, std_B/std_B⁰) + w_sync·sync/sync⁰`` relative to the thesis schedule on the
-  same seeds (:func:`tuners.bo.episode_cost` with ``paths="rel"``), each trial's interpolated gains;
-* **constraint**: the robust margin 1/‖T_I‖∞ of the interpolated gains at every 1 Hz from 10 to
-  200 Hz (:data:`DENSE_HZ`) and at the rows, ≥ ``min_margin`` + ``margin_slack``. The search reads
-  the batched :class:`piezo_env.stability.FastMargin` (a sampled peak: never below the exact
-  margin, at most ~0.002 above it, so the slack covers it); the returned table is re-checked with
-  the exact ``small_gain`` on the same grid, and refused with a named error if that fails.
+  same seeds (:func:`tuners.bo.episode_cost` with ``paths="rel"``), for the interpolated gains;
+* **constraint**: the robust margin 1/‖T_I‖∞ of the interpolated gains ≥ ``min_margin`` +
+  ``margin_slack`` at every 2 Hz from 10 to 200 Hz, at the rows and at the grid, read by the
+  batched :class:`piezo_env.stability.FastMargin` (a sampled peak: never below the exact margin,
+  at most ~0.002 above it, which the slack covers). The result is re-checked with the exact
+  ``small_gain`` at every 1 Hz (:data:`DENSE_HZ`) and refused with a named error if that fails. A
+  start that misses the margin is first repaired (:meth:`ScheduleObjective.repair`).
 
-Trials run a CMA-ES generation at a time: all trials × seeds of one grid frequency in ONE kernel
-batch (:class:`tuners.bo.ChunkedBatch`), told to an in-memory study whose finished trials are written
-to the RDB storage after each generation (``tuners.bo.add_trials_bulk``): a killed run resumes and
-loses at most one generation. The study's name comes from the settings, the twin's digest and the
-start table's content.
+A block's trials run a CMA-ES generation at a time: all trials × seeds of one reference in ONE
+kernel batch (:class:`tuners.bo.ChunkedBatch`), told to an in-memory study whose finished trials are
+written to the RDB storage after each generation (``tuners.bo.add_trials_bulk``). A study's name
+holds the settings, the twin's digest, the start table and the rows the block starts from, so a
+rerun finds the finished blocks and resumes the one in flight, losing at most one generation.
 """
 
 from __future__ import annotations
