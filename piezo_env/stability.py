@@ -687,10 +687,8 @@ class FastMargin:
     def __call__(self, kp, ki, beta_f, dp, di) -> np.ndarray:
         """Margins float[n] for gain arrays [n] (Kp, Dp V/µm; Ki, Di V/µm per tick; β_f 1)."""
         arrs = np.broadcast_arrays(*(np.atleast_1d(np.asarray(x, float)) for x in (kp, ki, beta_f, dp, di)))
-        n = arrs[0].shape[0]
-        if n <= self.CHUNK:
-            return self._margins(*arrs)
-        return np.concatenate([self._margins(*(a[i:i + self.CHUNK] for a in arrs)) for i in range(0, n, self.CHUNK)])
+        return np.concatenate([self._margins(*(a[i:i + self.CHUNK] for a in arrs))
+                               for i in range(0, arrs[0].shape[0], self.CHUNK)])
 
     def _margins(self, kp, ki, beta_f, dp, di) -> np.ndarray:
         kp, ki, bf, dp, di = (x[:, None] for x in (kp, ki, beta_f, dp, di))

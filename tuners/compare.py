@@ -111,6 +111,12 @@ def dense_margins(table, params=None, freqs_hz: Sequence[float] = DENSE_HZ, min_
             "below": [float(f) for f, m in zip(freqs_hz, ms) if m < min_margin]}
 
 
+def _limit(ref: str) -> float:
+    """The tuning target's largest ratio to the base table at a reference: no worse at the stair,
+    :data:`TARGET_REDUCTION` lower at a sine."""
+    return 1.0 if ref == "stair" else 1 - TARGET_REDUCTION
+
+
 def targets(results: list[dict], names: list[str]) -> dict:
     """The tuning targets for every table against the first (≥ 30 % lower error std on both paths at
     30/60/100 Hz, no worse at the stair): ratios per path and pass/fail."""
@@ -123,12 +129,9 @@ def targets(results: list[dict], names: list[str]) -> dict:
         for ref in THESIS_REFS:
             b, t = by[(base, ref)], by[(n, ref)]
             ra, rb = t["std_a_nm"] / b["std_a_nm"], t["std_b_nm"] / b["std_b_nm"]
-            if ref == "stair":
-                good = ra <= 1.0 and rb <= 1.0 and not t["diverged"]
-                need = "no worse (ratio <= 1)"
-            else:
-                good = ra <= 1 - TARGET_REDUCTION and rb <= 1 - TARGET_REDUCTION and not t["diverged"]
-                need = f">= {TARGET_REDUCTION:.0%} lower (ratio <= {1 - TARGET_REDUCTION:.2f})"
+            good = max(ra, rb) <= _limit(ref) and not t["diverged"]
+            need = "no worse (ratio <= 1)" if ref == "stair" else \
+                f">= {TARGET_REDUCTION:.0%} lower (ratio <= {1 - TARGET_REDUCTION:.2f})"
             rows[ref] = {"ratio_a": ra, "ratio_b": rb, "met": bool(good), "target": need}
             ok &= good
         out[n] = {"against": base, "per_reference": rows, "all_met": bool(ok)}
@@ -148,9 +151,8 @@ def grid_targets(results: list[dict], names: list[str]) -> dict:
         for ref in refs:
             b, t = by[(base, ref)], by[(n, ref)]
             r = max(t["std_a_nm"] / b["std_a_nm"], t["std_b_nm"] / b["std_b_nm"])
-            limit = 1.0 if ref == "stair" else 1 - TARGET_REDUCTION
             worst[ref] = r
-            if r > limit or t["diverged"]:
+            if r > _limit(ref) or t["diverged"]:
                 missed.append(ref)
         out[n] = {"against": base, "worst_ratio": worst, "missed": missed, "n": len(refs), "all_met": not missed}
     return out

@@ -19,7 +19,7 @@ table (``--knots`` adds rows first) and tunes its rows as one schedule:
   ``margin_slack`` at every 2 Hz from 10 to 200 Hz, at the rows and at the grid, read by the
   batched :class:`piezo_env.stability.FastMargin` (a sampled peak: never below the exact margin,
   at most ~0.002 above it, which the slack covers). The result is re-checked with the exact
-  ``small_gain`` at every 1 Hz (:data:`DENSE_HZ`) and refused with a named error if that fails. A
+  ``small_gain`` at every 1 Hz (:data:`tuners.compare.DENSE_HZ`) and refused with a named error if that fails. A
   start that misses the margin is first repaired (:meth:`ScheduleObjective.repair`).
 
 A block's trials run a CMA-ES generation at a time: all trials × seeds of one reference in ONE
@@ -42,12 +42,12 @@ import numpy as np
 
 from .bo import (BO_OBJECTIVE, PENALTY_NM, ChunkedBatch, TuneConfig, _params, add_trials_bulk, cvar, episode_cost,
                  gains_from_params, make_storage, redact, thesis_gains_at)
+from .compare import DENSE_HZ, dense_margins
 from .errors import TuneError
 
-#: the band of the objective's grid and of the dense margin check [Hz]
+#: the band of the objective's grid and of the dense margin check (:data:`tuners.compare.DENSE_HZ`) [Hz];
+#: a row below it is the stair row
 GRID_BAND_HZ = (10.0, 200.0)
-#: the dense grid of the robust-stability constraint [Hz]: every 1 Hz from 10 to 200 Hz
-DENSE_HZ = tuple(float(f) for f in range(10, 201))
 
 
 @dataclass
@@ -324,7 +324,7 @@ class ScheduleObjective:
         with the smallest ``t`` (bisection, ``steps`` halvings) whose search margin reaches ``need``; K_A
         and β1 are kept. ``t = 0`` when the table already keeps it. The thesis schedule keeps 0.236."""
         lin = ("kp", "ki", "beta_f", "sync_kp", "sync_ki")
-        th = [thesis_gains_at(self.rc, 0.0 if f < 10.0 else f).as_dict() for f in self.bp]
+        th = [thesis_gains_at(self.rc, 0.0 if f < GRID_BAND_HZ[0] else f).as_dict() for f in self.bp]
 
         def blend(t):
             rows = []
@@ -434,7 +434,6 @@ def _result(obj: ScheduleObjective, cfg: ScheduleConfig, start, rows, t_repair: 
     """The tuned rows as a GainTable, re-checked with the exact margin at every 1 Hz from 10 to 200 Hz."""
     import optuna
 
-    from .compare import dense_margins
     from .gaintable import GainTable
 
     params = obj.sim.params
