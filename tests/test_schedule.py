@@ -206,3 +206,16 @@ def test_two_fresh_runs_give_the_same_table(tmp_path, start):
     b, _ = tune_schedule(start, _cfg(tmp_path / "b", block_trials=12))
     assert a.to_dict()["gains"] == b.to_dict()["gains"] and a.margins == b.margins
     assert any(x["trial"] != 0 for x in ra["blocks"])                 # rows moved: not trivially equal
+
+
+def test_cli_schedule_after_rows_keeps_their_weight_and_search_space(tmp_path):
+    """``tune --schedule-trials`` after a row tune tunes the same gains with the same sync weight as the
+    rows (here the defaults: no outer PI, w_sync 0.25), not the --start defaults (outer PI, 0.1)."""
+    from piezo_env.cli import main
+
+    out = tmp_path / "t.json"
+    assert main(["tune", "--frequencies", "60", "--trials", "3", "--seeds", "100", "--duration", "0.2",
+                 "--schedule-trials", "2", "--schedule-sweeps", "1", "--storage", f"sqlite:///{tmp_path}/r.db",
+                 "--out", str(out), "--no-progress"]) == 0
+    st = GainTable.load(out).provenance["settings"]
+    assert st["tune_outer"] is False and st["w_sync"] == 0.25

@@ -88,7 +88,7 @@ def cmd_tune(a) -> int:
     except TuneError as e:
         raise CliError(str(e)) from None
     if a.schedule_trials:
-        return cmd_tune_schedule(a, table)
+        return cmd_tune_schedule(a, table, cfg)
     out = table.save(a.out)
     n_total = sum(sum(s["trials"].values()) for s in table.provenance["study"].values())
     print(f"{'freq [Hz]':>9s} {'risk':>9s} {'std A':>6s} {'std B':>6s} {'sync':>6s} {'margin':>6s}  "
@@ -105,8 +105,10 @@ def cmd_tune(a) -> int:
     return 0
 
 
-def cmd_tune_schedule(a, rows) -> int:
-    """The joint schedule stage (tuners/schedule.py) from the rows just tuned, or from ``--start``."""
+def cmd_tune_schedule(a, rows, row_cfg=None) -> int:
+    """The schedule-aware stage (tuners/schedule.py) from the rows just tuned (``row_cfg``: their
+    settings, whose sync weight and search space the stage keeps), or from ``--start``. Its risk is
+    always relative to the thesis (``--paths rel``)."""
     from tuners.bo import TuneError
     from tuners.gaintable import GainTable, GainTableError
     from tuners.schedule import ScheduleConfig, tune_schedule
@@ -120,11 +122,15 @@ def cmd_tune_schedule(a, rows) -> int:
             if a.sync_mode is not None and a.sync_mode != rows.sync_mode:
                 raise CliError(f"--sync-mode {a.sync_mode}: the --start table {a.start} has sync mode "
                                f"{rows.sync_mode!r}, which its rows are tuned for; leave --sync-mode out")
-        cfg = ScheduleConfig(block_trials=a.schedule_trials, sweeps=a.schedule_sweeps, seeds=a.seeds, duration_s=a.duration, alpha=a.alpha,
-                             w_sync=a.w_sync if a.w_sync is not None else preset.get("w_sync", 0.1),
-                             min_margin=a.min_margin, knots_hz=a.knots or [], sync_mode=rows.sync_mode, seed=a.seed,
-                             storage=a.storage, params_path=a.params,
-                             tune_outer=bool(a.tune_outer if a.tune_outer is not None else preset.get("tune_outer", True)))
+        if row_cfg is not None:         # the rows' own objective weight and search space
+            w_sync, tune_outer = row_cfg.w_sync, row_cfg.tune_outer
+        else:
+            w_sync = a.w_sync if a.w_sync is not None else preset.get("w_sync", 0.1)
+            tune_outer = bool(a.tune_outer if a.tune_outer is not None else preset.get("tune_outer", True))
+        cfg = ScheduleConfig(block_trials=a.schedule_trials, sweeps=a.schedule_sweeps, seeds=a.seeds,
+                             duration_s=a.duration, alpha=a.alpha, w_sync=w_sync, min_margin=a.min_margin,
+                             knots_hz=a.knots or [], sync_mode=rows.sync_mode, seed=a.seed, storage=a.storage,
+                             params_path=a.params, tune_outer=tune_outer)
         n_rows = len(set(rows.breakpoints_hz) | set(cfg.validate().knots_hz))
         log.info(f"schedule: {cfg.sweeps} sweeps over {n_rows} rows, {cfg.block_trials} trials per row in generations "
                  f"of {cfg.batch}, scored on the interpolated gains at the stair and at sines on the rows and between "
