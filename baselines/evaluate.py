@@ -120,7 +120,7 @@ def format_baseline(report: dict) -> str:
                      f"{_f(r.get('published_std_nm'))} {_f(r['sync_std_nm'])} {_rng(r['error_range_nm']['b']):>18s} "
                      f"{_rng(r.get('published_range_nm')):>16s}  {' '.join(flags)}")
     if report.get("extra_results"):
-        lines.append(f"its own comparison signals, beside the thesis's controller on them (path A = centre, B = edge):")
+        lines.append("its own comparison signals, beside the thesis's controller on them (path A = centre, B = edge):")
         lines.append(f"{'reference':13s} {'std A':>7s} {'std B':>7s} {'thesis A':>8s} {'thesis B':>8s} {'range B [nm]':>18s} "
                      f"{'thesis range B':>18s}")
         for r in report["extra_results"]:

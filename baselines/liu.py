@@ -77,7 +77,6 @@ from piezo_env.control.controller import CS_PREV0, CS_PREV1
 from piezo_env.control.gains import GainError, check_gain_fields
 from piezo_env.control.tracking import feedback_filter
 from piezo_env.hysteresis.preisach import preisach_step
-from piezo_env.metrics import summarize
 
 __all__ = ["LiuGains", "liu_core", "liu_step_py", "initial_state", "initial_state_py",
            "published_gains", "LIU_STATE", "NHG", "NHS"]
@@ -252,8 +251,6 @@ def initial_state_py(cs) -> dict:
     st["p_prev0"], st["p_prev1"] = float(cs[CS_PREV0]), float(cs[CS_PREV1])
     st["d_hat0"], st["d_hat1"] = -float(cs[CS_PREV0]), -float(cs[CS_PREV1])
     return st
-
-
 
 
 def nominal_constants(params=None) -> dict:
