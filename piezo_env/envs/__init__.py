@@ -27,7 +27,7 @@ Importing ``piezo_env`` registers the ids below (via :func:`register_envs`, whic
      - 25
      - 60 Hz sine, A 1.2 µm (override `reference_dist`)
    * - `piezo_env/PiezoStageScheduling-v0`
-     - 1 tick (5 kHz)
+     - 1 tick (5 kHz), ``period_info=False``
      - 0.1 s
      - 500
      - as v0
@@ -47,7 +47,9 @@ VARIANTS = {
                                         "reference_dist": {"duration_s": 0.5, "warmup_s": 0.1}}, None),
     "piezo_env/PiezoStageFixedFreq-v0": ({"reference_dist": {"freq_hz": (60.0, 60.0), "amplitude_um": (1.2, 1.2),
                                                              "stair_prob": 0.0}}, 25),
-    "piezo_env/PiezoStageScheduling-v0": ({"decision_period": 1, "reference_dist": {"duration_s": 0.1}}, 500),
+    # one tick per step: the period's metrics and gains dicts of info (one sample each) are left out
+    "piezo_env/PiezoStageScheduling-v0": ({"decision_period": 1, "reference_dist": {"duration_s": 0.1},
+                                           "period_info": False}, 500),
 }
 
 

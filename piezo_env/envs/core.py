@@ -1,8 +1,9 @@
-"""Configuration, action mapping, reference distribution, observation and reward of the
-piezo-stage envs, vectorised over n stages (shared by the single and the vector env).
+"""Configuration, action mapping, reference distribution and observation layout of the
+piezo-stage envs (shared by the single and the vector env).
 
-Everything here is NumPy on arrays of n stages; the simulation itself is
-:class:`~piezo_env.envs.episode.StageBatch`.
+The step itself (actions → gains → the period's ticks → observation, reward, episode end) is
+compiled: :mod:`piezo_env.envs.step_kernel`; the episodes' arrays are
+:class:`~piezo_env.envs.episode.StageBatch`'s.
 """
 
 from __future__ import annotations
@@ -14,8 +15,6 @@ import numpy as np
 
 from .. import references as R
 from ..control.gains import (GAIN_BOUNDS, GAIN_INDEX, INNER_GAINS, Gains, GainError)
-from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_SYNC
-from .. import layout as L
 from ..errors import PiezoLabError
 
 #: the longest episode [s]: 300 000 ticks at 5 kHz; an episode is one reference run, and the batch
@@ -116,12 +115,6 @@ OBS_FIXED = (
 )
 N_OBS_FIXED = len(OBS_FIXED)
 LOG_CAP = 8.0
-
-
-def _log_nm(x_um: np.ndarray) -> np.ndarray:
-    # fmin: NaN and inf (a diverged period) become the cap, the worst value
-    with np.errstate(invalid="ignore", over="ignore"):
-        return np.fmin(np.log10(1.0 + 1e3 * np.abs(x_um)), LOG_CAP)
 
 
 @dataclass
@@ -286,7 +279,7 @@ class EnvConfig:
     def period_ticks(self, ref_ticks: int) -> int:
         return ref_ticks if self.decision_period == "episode" else int(self.decision_period)
 
-    # -- observation and reward -------------------------------------------
+    # -- observation layout -------------------------------------------------
     @property
     def n_obs(self) -> int:
         return N_OBS_FIXED + len(self.action_gains)
@@ -299,52 +292,6 @@ class EnvConfig:
         self._obs_bounds = (lo, hi)
         return lo, hi
 
-    def observe(self, m, ticks, freq, amp, ema, progress, cs, fs, obs_p, action) -> np.ndarray:
-        """float32[n, n_obs] from a chunk's accumulators m[n, NM] (zeros for a fresh episode)."""
-        n = m.shape[0]
-        o = np.zeros((n, self.n_obs))
-        stair = freq <= 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            o[:, 0] = np.where(stair, -1.0, np.log10(np.maximum(freq, 1e-3) / 10.0) / math.log10(20.0))
-            o[:, 1] = stair
-            o[:, 2] = amp
-            nm = m[:, L.M_N]
-            has = nm > 0
-            safe = np.where(has, nm, 1.0)
-            for col, (s, s2) in ((3, (L.M_SA, L.M_SA2)), (4, (L.M_SB, L.M_SB2)), (7, (L.M_SS, L.M_SS2))):
-                mean = m[:, s] / safe
-                var = np.maximum(m[:, s2] / safe - mean * mean, 0.0)
-                o[:, col] = np.where(has, _log_nm(np.sqrt(var)), 0.0)
-            for col, (lo_, hi_) in ((5, (L.M_MINA, L.M_MAXA)), (6, (L.M_MINB, L.M_MAXB)), (8, (L.M_MINS, L.M_MAXS))):
-                o[:, col] = np.where(has, _log_nm(np.maximum(np.abs(m[:, lo_]), np.abs(m[:, hi_]))), 0.0)
-            o[:, 9] = np.where(has, np.sqrt(m[:, L.M_U0SQ] / safe), 0.0)
-            o[:, 10] = np.where(has, np.sqrt(m[:, L.M_U1SQ] / safe), 0.0)
-            o[:, 11] = np.where(ticks > 0, m[:, L.M_AMP_HIT] / (2.0 * np.maximum(ticks, 1)), 0.0)
-            o[:, 12] = ema
-            o[:, 13] = np.where(ticks > 0, nm / np.maximum(ticks, 1), 0.0)
-            o[:, 14] = progress
-            o[:, 15] = cs[:, CS_INTEG]
-            o[:, 16] = cs[:, CS_SYNC]
-            o[:, 17] = cs[:, CS_F1_0]
-            o[:, 18] = cs[:, CS_F1_1]
-            for i in range(2):
-                y = fs[:, L.FS_MECH + 6 * i] + fs[:, L.FS_MECH + 6 * i + 3]
-                ve = fs[:, L.FS_VE + i]
-                o[:, 19 + i] = ((obs_p[1] * ve - obs_p[2] * y) / obs_p[0] + ve) * L.INV_REF_GAIN
-        o[:, N_OBS_FIXED:] = action
-        lo, hi = self.obs_bounds()
-        o[~np.isfinite(o)] = 0.0
-        return np.clip(o, lo, hi).astype(np.float32)
-
-    def reward(self, obs: np.ndarray, has_scored: np.ndarray, terminated: np.ndarray) -> np.ndarray:
-        """−(w_max·max(e_a, e_b) + w_a·e_a + w_b·e_b + w_sync·e_sync) − w_effort·(u0_rms² + u1_rms²) − penalty
-        with e = obs[3], obs[4], obs[7] (log10(1 + std / nm))."""
-        w = self.weights
-        o = obs.astype(np.float64)
-        err = w["max"] * np.maximum(o[:, 3], o[:, 4]) + w["a"] * o[:, 3] + w["b"] * o[:, 4] + w["sync"] * o[:, 7]
-        eff = w["effort"] * (o[:, 9] ** 2 + o[:, 10] ** 2)
-        return -np.where(has_scored, err + eff, 0.0) - self.safety_penalty * terminated
-
 
 def stair_reference(amplitude_um: float, duration_s: float, fs: float = R.FS_DEFAULT) -> R.Reference:
     """The thesis stair (6 steps up and down, 0.1 s each) with height 2·amplitude, tiled or cut to ``duration_s``."""
@@ -354,18 +301,3 @@ def stair_reference(amplitude_um: float, duration_s: float, fs: float = R.FS_DEF
     vals = np.tile(base.values, reps)[:n]
     mask = np.tile(base.mask, reps)[:n]
     return R.Reference("stair", vals, mask, "position", fs, 0.0, dict(base.meta))
-
-
-MERGE_SUM = [L.M_N, L.M_SA, L.M_SA2, L.M_SB, L.M_SB2, L.M_SS, L.M_SS2, L.M_U0SQ, L.M_U1SQ, L.M_AO_CLIP,
-             L.M_AMP_HIT, L.M_AI_CLIP, L.M_TRAVEL, L.M_TICKS]
-MERGE_MIN = [L.M_MINA, L.M_MINB, L.M_MINS]
-MERGE_MAX = [L.M_MAXA, L.M_MAXB, L.M_MAXS]
-
-
-def merge_accumulators(total: np.ndarray, chunk: np.ndarray) -> None:
-    """Add a chunk's accumulators to an episode's (in place; status and stop tick from the chunk)."""
-    total[:, MERGE_SUM] += chunk[:, MERGE_SUM]
-    total[:, MERGE_MIN] = np.minimum(total[:, MERGE_MIN], chunk[:, MERGE_MIN])
-    total[:, MERGE_MAX] = np.maximum(total[:, MERGE_MAX], chunk[:, MERGE_MAX])
-    total[:, L.M_STATUS] = chunk[:, L.M_STATUS]
-    total[:, L.M_STOP_TICK] = chunk[:, L.M_STOP_TICK]

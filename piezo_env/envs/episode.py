@@ -1,16 +1,15 @@
-"""Chunk-by-chunk episodes of n stages on the batch kernel (the simulation backend of the envs).
+"""Episodes of n stages on the kernel (the simulation backend of the envs).
 
 :class:`StageBatch` holds the packed arrays of :class:`~piezo_env.simulator.Simulator`
-(parameters, plant coefficients, Everett coefficients) and the state of ``n`` stages, each
-with its own reference, noise and tick position. :meth:`StageBatch.advance` runs every
-stage for up to ``n_ticks`` ticks with one gain vector per stage through a
-:class:`~piezo_env.loop.batch.KernelBatch` (ticks 0…L) on per-chunk copies of each stage's reference, noise and mask
-(so stages may be at different ticks of different episodes), with ``seg_start = [0]``
-and ``seg_gains[n, 1, NG]``. The metric accumulators are cleared before each chunk, so
-the returned accumulators are the statistics of that decision period; divergence status
-is kept (a diverged stage is not advanced again until it is reset).
+(parameters, plant coefficients, Everett coefficients) in a
+:class:`~piezo_env.loop.batch.KernelBatch`, the state of ``n`` stages, and each stage's
+whole episode: its reference ``R[s]``, noise ``NZ[s]`` and scoring mask ``MK[s]``, written once
+at :meth:`StageBatch.start`. A decision period is run in place on those rows
+(:func:`~piezo_env.envs.step_kernel.advance_stages`): stages may be at different ticks of different
+episodes, and no per-period copy is made. The period's accumulators replace ``m`` (the
+divergence status is kept: a diverged stage is not advanced again until it is reset).
 
-A chunk of a continuing stage is bit-equal to the same ticks of one whole-episode run:
+A period of a continuing stage is bit-equal to the same ticks of one whole-episode run:
 the kernel's state lives in the arrays and the tick index only addresses r, noise and mask.
 """
 
@@ -21,16 +20,13 @@ import numpy as np
 from ..control.gains import NG
 from .. import layout as L
 from ..loop.batch import KernelBatch
-from ..metrics import new_accumulators
 from ..references import Reference
 from ..simulator import Simulator
-
-#: accumulator columns cleared at the start of each chunk (all except status and stop tick)
-_CHUNK_COLS = np.array([i for i in range(L.NM) if i not in (L.M_STATUS, L.M_STOP_TICK)])
+from .step_kernel import I_ADV, I_LEN, I_POS, NI, advance_plain, advance_stages
 
 
 class StageBatch:
-    """n independent stages advanced chunk by chunk.
+    """n independent stages advanced period by period.
 
     :param sim: the twin (its packed arrays are shared by all stages).
     :param n: number of stages.
@@ -41,17 +37,46 @@ class StageBatch:
             raise ValueError(f"n = {n}: need at least one stage")
         self.sim = sim
         self.n = n
-        self._kb = {False: KernelBatch(sim, n, 1), True: None}   # the recording batch is made on first use
-        self.kb = self._kb[False]
+        self.kb = KernelBatch(sim, n, 1)       # the constants and the state (its per-tick inputs unused)
+        #: a stage has the output-side effects on: the kernel's effects variant runs
+        self.fx = bool(np.any(self.kb.P[:, L.P_FX] != 0.0))
         self.refs: list[Reference | None] = [None] * n
-        self.noise: list[np.ndarray | None] = [None] * n
-        self.pos = np.zeros(n, np.int64)       # next tick of each stage's episode
-        self.length = np.zeros(n, np.int64)    # ticks of each stage's reference
+        #: per-stage integers (``step_kernel.I_*``): position, reference length, decision period, ...
+        self.I = np.zeros((n, NI), np.int64)
+        self.seg_gains = np.zeros((n, 1, NG))
+        self.record = False
+        self.cap = 0
+        #: counts reallocations of the episode arrays (callers that keep references compare it)
+        self.version = 0
+        self._grow(1)
 
-    # the state (shared by the recording batch): accumulators, plant and controller state
+    # the state: accumulators, plant and controller state
     m = property(lambda self: self.kb.m)
     fs = property(lambda self: self.kb.fs)
     cs = property(lambda self: self.kb.cs)
+    pos = property(lambda self: self.I[:, I_POS], doc="int64[n] next tick of each stage's episode (a view)")
+    length = property(lambda self: self.I[:, I_LEN], doc="int64[n] ticks of each stage's reference (a view)")
+
+    def _grow(self, cap: int) -> None:
+        """Room for episodes of ``cap`` ticks (the rows written so far kept)."""
+        old = self.cap
+        R, NZ, MK = np.zeros((self.n, cap)), np.zeros((self.n, cap, L.NNOISE)), np.zeros((self.n, cap), np.uint8)
+        if old:
+            R[:, :old], NZ[:, :old], MK[:, :old] = self.R, self.NZ, self.MK
+        self.R, self.NZ, self.MK = R, NZ, MK
+        self.UFF = np.zeros((cap, 2))          # no feed-forward: one zero row per tick, shared by all stages
+        self.cap = cap
+        self._alloc_out()
+
+    def _alloc_out(self) -> None:
+        self.version += 1
+        self.OUT = np.zeros((self.n, self.cap if self.record else 1, L.NSIG))
+
+    def set_record(self, record: bool) -> None:
+        """Record the signals of the ticks run from now on (``OUT[s, k]`` at the episode's tick k)."""
+        if bool(record) != self.record:
+            self.record = bool(record)
+            self._alloc_out()
 
     # -- episodes -------------------------------------------------------
     def start(self, s: int, reference: Reference, noise_seed: int) -> None:
@@ -60,11 +85,16 @@ class StageBatch:
             raise ValueError(f"reference {reference.name!r} is a {reference.kind} reference; the env tracks positions (µm)")
         if abs(reference.sample_rate_hz - 1.0 / self.sim.ts) > 1e-9:
             raise ValueError(f"reference {reference.name} is sampled at {reference.sample_rate_hz} Hz, the twin at {1 / self.sim.ts} Hz")
+        n_t = reference.n
+        if n_t > self.cap:
+            self._grow(n_t)
         self.kb.reset(s)
         self.refs[s] = reference
-        self.noise[s] = self.sim.noise(reference.n, noise_seed)
-        self.pos[s] = 0
-        self.length[s] = reference.n
+        self.R[s, :n_t] = reference.values
+        self.NZ[s, :n_t] = self.sim.noise(n_t, noise_seed)
+        self.MK[s, :n_t] = reference.mask
+        self.I[s, I_POS] = 0
+        self.I[s, I_LEN] = n_t
 
     def remaining(self) -> np.ndarray:
         return self.length - self.pos
@@ -72,53 +102,43 @@ class StageBatch:
     def diverged(self) -> np.ndarray:
         return self.kb.diverged()
 
-    def _batch(self, nt: int, record: bool) -> KernelBatch:
-        """The kernel batch of this chunk (the recording one shares the state arrays)."""
-        kb = self._kb[record]
-        if kb is None:
-            kb = self._kb[True] = KernelBatch(self.sim, self.n, nt, record=True)
-            plain = self._kb[False]
-            kb.fs, kb.cs, kb.stk, kb.pre, kb.meta, kb.m = plain.fs, plain.cs, plain.stk, plain.pre, plain.meta, plain.m
-        kb.resize(nt)
-        self.kb = kb
-        return kb
+    def run_period(self, n_ticks: int) -> None:
+        """Advance every stage one period of up to ``n_ticks`` ticks with the gains in ``seg_gains[:, 0]``
+        (:func:`~piezo_env.envs.step_kernel.advance_stages`)."""
+        kb, sim = self.kb, self.sim
+        if any(r is None for r in self.refs):
+            raise RuntimeError(f"stage {self.refs.index(None)} has no episode: call start() first")
+        run = advance_stages if (self.record or self.fx) else advance_plain
+        run(kb.P, kb.B, kb.A, sim.hkind, kb.hcoef, sim.htable, kb.ccoef, kb.ctable, self.R, self.UFF,
+                       self.NZ, self.MK, self.OUT, self.record, self.seg_gains, kb.fs, kb.cs, kb.stk, kb.pre, kb.meta,
+                       kb.m, self.I, int(n_ticks))
 
     def advance(self, gains: np.ndarray, n_ticks: int, record: bool = False):
         """Run every stage for ``min(n_ticks, its remaining ticks)`` ticks with ``gains[s]``.
 
-        Stages with fewer remaining ticks than the chunk get their last reference sample
+        Stages with fewer remaining ticks than the period get their last reference sample
         held, zero noise and an unscored mask for the padding; their position stops at
         their reference's end.
 
         :param gains: float64[n, NG] gain vectors (``Gains.vector()`` layout).
-        :returns: (accumulators float64[n, NM] of this chunk (a copy), ticks advanced int64[n],
-            signals float64[n, L, NSIG] or None).
+        :returns: (accumulators float64[n, NM] of this period (a copy), ticks advanced int64[n],
+            signals float64[n, L, NSIG] (the ticks advanced; zeros after them), or None).
         """
         gains = np.asarray(gains, dtype=np.float64)
         if gains.shape != (self.n, NG):
             raise ValueError(f"gains must be float64[{self.n}, {NG}], got shape {gains.shape}")
-        nt = int(min(n_ticks, max(int(self.remaining().max()), 1)))
-        kb = self._batch(nt, record)
-        r, nz, mask = kb.r, kb.noise, kb.mask
-        steps = np.minimum(self.remaining(), nt)
-        for s in range(self.n):
-            ref, k, q = self.refs[s], int(self.pos[s]), int(steps[s])
-            if ref is None:
-                raise RuntimeError(f"stage {s} has no episode: call start() first")
-            r[s, :q] = ref.values[k:k + q]
-            nz[s, :q] = self.noise[s][k:k + q]
-            mask[s, :q] = ref.mask[k:k + q]
-            if q < nt:
-                r[s, q:] = ref.values[-1]
-                nz[s, q:] = 0.0
-                mask[s, q:] = 0
-        kb.m[:, _CHUNK_COLS] = new_accumulators(self.n)[:, _CHUNK_COLS]
-        kb.set_gains(gains)
-        was_ok = ~self.diverged()
-        stop = kb.advance(0, nt)
-        # the kernel's stop tick is relative to the chunk: make it the episode's tick
-        newly = was_ok & self.diverged()
-        kb.m[newly, L.M_STOP_TICK] = self.pos[newly] + stop[newly]
-        adv = np.where(was_ok, np.minimum(stop, steps), 0)
-        self.pos += np.where(was_ok, steps, 0)
-        return kb.m.copy(), adv, (kb.out.copy() if record else None)
+        if int(n_ticks) < 1:
+            raise ValueError(f"n_ticks = {n_ticks}: need at least one tick")
+        self.set_record(record)
+        start = self.pos.copy()
+        self.seg_gains[:, 0, :] = gains
+        self.run_period(n_ticks)
+        adv = self.I[:, I_ADV].copy()
+        sig = None
+        if record:
+            nt = int(min(n_ticks, max(int((self.length - start).max()), 1)))
+            sig = np.zeros((self.n, nt, L.NSIG))
+            for s in range(self.n):
+                k, q = int(start[s]), int(adv[s])
+                sig[s, :q] = self.OUT[s, k:k + q]
+        return self.kb.m.copy(), adv, sig

@@ -20,11 +20,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from ..control.gains import BETA_F, KI, KP, SYNC_KI, SYNC_KP, SYNC_MODE, SYNC_MODES, Gains
 from .core import EnvOptionError
 from .. import layout as L
-from ..metrics import new_accumulators, summarize
+from ..metrics import new_accumulators
 from ..params import TwinParams
 from ..simulator import Simulator
-from .core import GAIN_SPECS, EnvConfig, merge_accumulators
+from .core import GAIN_SPECS, EnvConfig
 from .episode import StageBatch
+from . import step_kernel as K
 
 #: "sim": the numba twin, whole chunks in one kernel call (the default; the vector env's only one);
 #: the others run the same controller tick by tick through piezo_env.hardware's real-time loop
@@ -82,22 +83,52 @@ class _RobustMargins:
         return out
 
 
+#: ``info["termination"]`` by termination code (``step_kernel.WHY``)
+_WHY = np.array(K.WHY, dtype=object)
+#: the gains of ``info["gains"]`` that an action can move, and their columns in the gain vector
+_GAIN_NAMES = tuple(GAIN_SPECS)
+_GAIN_COLS = np.array([GAIN_SPECS[g][0] for g in _GAIN_NAMES], np.int64)
+
+
 class _Stages:
-    """Episodes of n stages: references, gains, safety state, observation and reward."""
+    """Episodes of n stages: references, gains, safety state, observation and reward.
+
+    The step itself is one compiled call (:func:`~piezo_env.envs.step_kernel.env_step`); the
+    per-stage numbers live in the arrays it reads and writes: ``I`` (the batch's integers),
+    ``F`` (EMA, frequency, amplitude), ``C`` (the constants), ``gainvec``, ``action``, ``episode_m``.
+    """
 
     def __init__(self, sim: Simulator, cfg: EnvConfig, n: int):
         self.sim, self.cfg, self.n = sim, cfg, n
         self.batch = StageBatch(sim, n)
-        self.freq = np.zeros(n)
-        self.amp = np.zeros(n)
-        self.ema = np.zeros(n)
+        self.I = self.batch.I
+        self.F = np.zeros((n, K.NF))
         self.noise_seed = np.zeros(n, np.int64)
         self.names = [""] * n
         self.gainvec = np.repeat(cfg.base_vector()[None], n, axis=0)
         self.action = np.zeros((n, len(cfg.action_gains)))
         self.episode_m = new_accumulators(n)
-        self.period = np.zeros(n, np.int64)
-        self.obs_p = (sim.P[L.P_OBS_CP], sim.P[L.P_OBS_CE], sim.P[L.P_OBS_TEM])
+        #: the margin gains of each stage at its last step (NaN: compare as changed)
+        self.mkey = np.full((n, K.MARGIN_COLS.size), np.nan)
+        P, w = sim.P, cfg.weights
+        self.C = np.array([sim.ts, cfg.sat_tau_s, cfg.sat_limit, cfg.safety_penalty, w["max"], w["a"], w["b"],
+                           w["sync"], w["effort"], P[L.P_OBS_CP], P[L.P_OBS_CE], P[L.P_OBS_TEM], 0.0])
+        self.OB = np.stack(cfg.obs_bounds()).astype(np.float32)          # observation box: lo, hi
+        self.olo, self.ohi = self.OB[0], self.OB[1]
+        self.AM = np.stack([cfg.idx.astype(np.float64), cfg.lo, cfg.hi])  # action j → gain column, lo, hi
+        self.S = np.full((K.NS, n), np.nan)
+        #: episodes started so far (a cache of the episodes' constants compares it)
+        self.started = 0
+        self.n_done = self.n_changed = 0
+        self._args_key = None
+        self._obs_shape, self._rs_shape = (n, cfg.n_obs), (1 + K.NS, n)
+        na = len(cfg.action_gains)
+        self._shape1, self._shape_n, self._shape_2d = (na,), (n, na), (n, na)
+
+    freq = property(lambda self: self.F[:, K.F_FREQ], doc="float64[n] reference frequency [Hz] (0 = stair)")
+    amp = property(lambda self: self.F[:, K.F_AMP], doc="float64[n] reference amplitude [µm]")
+    ema = property(lambda self: self.F[:, K.F_EMA], doc="float64[n] averaged amplifier-limit fraction")
+    period = property(lambda self: self.I[:, K.I_PERIOD], doc="int64[n] ticks of a decision period")
 
     def start(self, s: int, rng: np.random.Generator, options: dict | None) -> None:
         options = dict(options or {})
@@ -112,55 +143,91 @@ class _Stages:
         seed = int(rng.integers(0, 2**63 - 1))
         if options.get("noise_seed") is not None:
             seed = int(options["noise_seed"])
-        self.batch.start(s, ref, seed)
-        self.freq[s], self.amp[s], self.noise_seed[s], self.names[s] = f, a, seed, ref.name
-        self.ema[s] = 0.0
-        self.period[s] = self.cfg.period_ticks(ref.n)
         g = options.get("gains", self.cfg.base_gains)
         if g is None:
             g = self.cfg.base_gains
         if not isinstance(g, (Gains, dict)):
             raise EnvOptionError(f"reset options['gains'] = {g!r}: expected a Gains or a dict of gains")
         g = g if isinstance(g, Gains) else Gains.from_dict(dict(g))
+        self.batch.start(s, ref, seed)
+        self.F[s, K.F_FREQ], self.F[s, K.F_AMP], self.F[s, K.F_EMA] = f, a, 0.0
+        self.noise_seed[s], self.names[s] = seed, ref.name
+        self.I[s, K.I_PERIOD] = self.cfg.period_ticks(ref.n)
+        self.I[s, K.I_STEPS] = 0
+        self.started += 1
         self.gainvec[s] = g.vector()
         self.action[s] = np.clip(self.cfg.values_to_action(self.gainvec[s, self.cfg.idx]), -1.0, 1.0)
         self.episode_m[s] = new_accumulators(1)[0]
+        self.mkey[s] = np.nan
 
     def first_obs(self, idx) -> np.ndarray:
+        """float32[len(idx), n_obs]: the observations of stages ``idx`` at the start of their episode."""
         b = self.batch
-        m0 = new_accumulators(len(idx))
-        return self.cfg.observe(m0, np.zeros(len(idx)), self.freq[idx], self.amp[idx], self.ema[idx],
-                                np.zeros(len(idx)), b.cs[idx], b.fs[idx], self.obs_p, self.action[idx])
+        obs = np.zeros((self.n, self.cfg.n_obs), np.float32)
+        idx = np.asarray(idx, np.int64)
+        K.first_obs(idx, self.episode_m, self.I, self.F, b.cs, b.fs, self.C, self.action, self.olo, self.ohi, obs)
+        return obs[idx]
 
-    def apply(self, actions: np.ndarray) -> np.ndarray:
-        """Clip-check actions [n, n_act] and write them into the gain vectors; returns clipped counts."""
-        a, clipped = self.cfg.check_action(actions, self.n)
-        self.action[:] = a
-        self.gainvec[:, self.cfg.idx] = self.cfg.action_to_values(a)
-        return clipped
+    def actions64(self, action, n: int | None) -> np.ndarray:
+        """The action(s) as float64[n, n_act] (shape checked as ``EnvConfig.check_action`` does)."""
+        a = action if (type(action) is np.ndarray and action.dtype == np.float64) else np.asarray(action, np.float64)
+        if a.shape != (self._shape1 if n is None else self._shape_n):
+            self.cfg.check_action(action, n)   # raises, naming the shape
+        return a.reshape(self._shape_2d)
 
-    def finish_chunk(self, m: np.ndarray, ticks: np.ndarray):
-        """Observation, reward, terminated, truncated and termination reasons after a chunk."""
-        cfg, b = self.cfg, self.batch
-        merge_accumulators(self.episode_m, m)
-        frac = np.where(ticks > 0, m[:, L.M_AMP_HIT] / (2.0 * np.maximum(ticks, 1)), 0.0)
-        a = np.exp(-ticks * self.sim.ts / cfg.sat_tau_s)
-        self.ema = a * self.ema + (1.0 - a) * frac
-        diverged = m[:, L.M_STATUS] != L.STATUS_OK
-        travel = m[:, L.M_TRAVEL] > 0
-        saturated = self.ema > cfg.sat_limit
-        safety = diverged | travel | saturated
-        ended = (b.remaining() <= 0) & ~safety
-        # a whole-reference decision (the bandit) is the task's only step: its end is a true end
-        bandit = self.period >= b.length
-        terminated = safety | (ended & bandit)
-        truncated = ended & ~bandit
-        progress = b.pos / np.maximum(b.length, 1)
-        obs = cfg.observe(m, ticks, self.freq, self.amp, self.ema, progress, b.cs, b.fs, self.obs_p, self.action)
-        reward = cfg.reward(obs, m[:, L.M_N] > 0, safety)
-        reasons = np.where(diverged, "diverged", np.where(travel, "travel_limit", np.where(
-            saturated, "amplifier_saturation", np.where(ended, "reference_end", ""))))
-        return obs, reward, terminated, truncated, reasons
+    def _kernel_args(self):
+        """The compiled step's persistent arrays, in its argument order (rebuilt when the batch
+        reallocates its episode arrays): ``fn(a, *args, obs, RS)``."""
+        b, kb, sim = self.batch, self.batch.kb, self.sim
+        if self._args_key != b.version:   # set_record and a longer episode reallocate (and count)
+            self._args_key = b.version
+            self._fn = K.env_step_any if (b.record or b.fx) else K.env_step
+            self._args = (self.action, self.gainvec, self.AM, self.mkey, kb.P, kb.B, kb.A, sim.hkind, kb.hcoef,
+                          sim.htable, kb.ccoef, kb.ctable, b.R, b.UFF, b.NZ, b.MK, b.OUT, b.record, b.seg_gains,
+                          kb.fs, kb.cs, kb.stk, kb.pre, kb.meta, kb.m, self.episode_m, self.I, self.F, self.C,
+                          self.OB)
+        return self._fn, self._args
+
+    def step(self, action, n: int | None, record: bool = False):
+        """Apply the actions and run one decision period of every stage on the twin (one compiled call).
+
+        :returns: (observations float32[n, n_obs], rewards float64[n]); the period's accumulators are
+            in ``batch.m``, the flags in ``I``, the period's statistics in ``S``.
+        """
+        a = self.actions64(action, n)
+        if record != self.batch.record:
+            self.batch.set_record(record)
+        fn, args = self._kernel_args()
+        obs = np.empty(self._obs_shape, np.float32)
+        rs = np.empty(self._rs_shape)
+        self.S = rs[1:]
+        bad, self.n_done, self.n_changed = fn(a, *args, obs, rs)
+        if bad >= 0:
+            self.cfg.check_action(a if n is not None else a[0], n)   # raises, naming the component
+            raise AssertionError("unreachable: env_step refused a finite action")  # pragma: no cover
+        return obs, rs[0]
+
+    def apply(self, action, n: int | None) -> None:
+        """Check the actions and write them into the gain vectors (the real-time backends' step)."""
+        a = self.actions64(action, n)
+        if K.check_actions(a) >= 0:
+            self.cfg.check_action(a if n is not None else a[0], n)
+        K.apply_actions(a, self.action, self.gainvec, self.AM, self.I, self.mkey)
+
+    def finish(self, m: np.ndarray, ticks: np.ndarray):
+        """Observation and reward after a period a real-time backend ran (accumulators ``m``)."""
+        b = self.batch
+        b.kb.m[:] = m
+        self.I[:, K.I_ADV] = ticks
+        obs = np.empty((self.n, self.cfg.n_obs), np.float32)
+        rew = np.empty(self.n)
+        self.S = np.empty((K.NS, self.n))
+        K.finish_batch(b.kb.m, self.episode_m, self.I, self.F, b.cs, b.fs, self.C, self.action, self.olo, self.ohi,
+                       obs, rew, self.S)
+        return obs, rew
+
+    def why(self, s: int) -> str:
+        return K.WHY[int(self.I[s, K.I_WHY])]
 
 
 def _spaces(cfg: EnvConfig):
@@ -350,7 +417,7 @@ class PiezoStageEnv(gym.Env):
         gymnasium.make("piezo_env/PiezoStage-v0", render_mode=None, params=None, decision_period=100,
                        action_gains=("k_a0", "k_a1", "beta_f1", "sync_kp", "sync_ki"), gain_ranges=None,
                        base_gains=None, reference_dist=None, reward_weights=None, safety_penalty=10.0,
-                       sat_limit=0.5, sat_tau_s=0.05, backend="sim", robust_margin=True)
+                       sat_limit=0.5, sat_tau_s=0.05, backend="sim", robust_margin=True, period_info=True)
 
     * `params`: `TwinParams` (or a path to a TOML/JSON file) of the twin; default the calibrated twin.
     * `decision_period`: ticks per step (1 tick = 0.2 ms; default 100 = 20 ms) or `"episode"`.
@@ -367,6 +434,10 @@ class PiezoStageEnv(gym.Env):
     * `robust_margin`: put the robust margin of the gains in force into `info` (default True;
       ~4 ms for each new set of Kp, Ki, β_f, Dp, Di, so an agent that moves Dp/Di every step
       pays that per step: False leaves the key out).
+    * `period_info`: put the period's `metrics` and `gains` dicts into every step's `info`
+      (default True). At `decision_period=1` they describe one tick and cost most of a step
+      (~6 of ~16 µs): `PiezoStageScheduling-v0` registers False; `reset` and the episode's
+      end still give them (`gains`, `episode_metrics`).
 
     `info` (a fresh dict every step): `metrics` (the `piezo_env.metrics.summarize` dict of the
     period; statistics are `None` instead of NaN for a period without scored ticks), `episode_metrics` (of the episode so far, at its end), `gains` (dict), `action_clipped`,
@@ -389,8 +460,9 @@ class PiezoStageEnv(gym.Env):
                  base_gains: Gains | dict | None = None, reference_dist: dict | None = None,
                  reward_weights: dict | None = None, safety_penalty: float = 10.0, sat_limit: float = 0.5,
                  sat_tau_s: float = 0.05, backend: str = "sim", backend_options: dict | None = None,
-                 robust_margin: bool = True):
+                 robust_margin: bool = True, period_info: bool = True):
         _check_backend(backend)
+        self.period_info = bool(period_info)
         self.backend = backend if isinstance(backend, str) else "custom"
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode = {render_mode!r}: supported {self.metadata['render_modes']} or None")
@@ -404,6 +476,7 @@ class PiezoStageEnv(gym.Env):
         self._started = False
         self._signals: list[np.ndarray] = []
         self._hw = self._session = None
+        self._margin = None
         if self.backend != "sim":
             from ..hardware import make_backend
 
@@ -411,26 +484,33 @@ class PiezoStageEnv(gym.Env):
             opts = {} if self.backend == "nidaqmx" else {"sim": self.sim}
             self._hw = make_backend(self.backend, **opts, **dict(backend_options or {}))
 
-    # -- the backend step -----------------------------------------------
-    def _advance(self, gains: np.ndarray, n_ticks: int, record: bool):
-        """Advance the stage ``n_ticks`` ticks with the gain vector(s) float64[1, NG].
+    # -- the step -----------------------------------------------------
+    def _run(self, action):
+        """Apply ``action`` and run one decision period: ``(obs float32[1, n_obs], reward float64[1])``.
 
-        ``"sim"``: one call of the batch kernel. Other backends: the real-time session runs
-        the same controller tick by tick behind the safety layer; a safety stop (an unstable
-        gain set included, refused before it reaches the actuator) comes back as a diverged
-        accumulator row, so the episode terminates.
-
-        :returns: (chunk accumulators float64[1, NM], ticks advanced int64[1],
-            signals float64[1, n_ticks, NSIG] or None).
+        ``"sim"``: one compiled call (:func:`~piezo_env.envs.step_kernel.env_step`). Other backends:
+        the real-time session runs the same controller tick by tick behind the safety layer; a
+        safety stop (an unstable gain set included, refused before it reaches the actuator) comes
+        back as a diverged accumulator row, so the episode terminates.
         """
+        st = self._st
+        record = self.render_mode == "rgb_array"
         if self._session is None:
-            return self._st.batch.advance(gains, n_ticks, record)
-        b = self._st.batch
+            if not record:
+                return st.step(action, None, False)
+            start = int(st.I[0, K.I_POS])
+            obs, rew = st.step(action, None, True)
+            self._signals.append(st.batch.OUT[0, start:start + int(st.I[0, K.I_ADV])].copy())
+            return obs, rew
+        st.apply(action, None)
+        b = st.batch
         ref, k = b.refs[0], int(b.pos[0])
-        q = int(min(n_ticks, ref.n - k))
-        m, ticks, sig = self._session.advance_kernel(gains[0], ref.values[k:k + q], ref.mask[k:k + q], record)
+        q = int(min(int(st.period[0]), ref.n - k))
+        m, ticks, sig = self._session.advance_kernel(st.gainvec[0], ref.values[k:k + q], ref.mask[k:k + q], record)
         b.pos[0] += q
-        return m, ticks, sig
+        if record:
+            self._signals.append(sig[0, :int(ticks[0])])
+        return st.finish(m, ticks)
 
     # -- gymnasium API -------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -445,41 +525,42 @@ class PiezoStageEnv(gym.Env):
                                          seed=int(self._st.noise_seed[0]))
         self._started = True
         self._signals = []
+        self._margin = None
         return self._st.first_obs([0])[0], self._info(None, 0, "")
 
     def step(self, action):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         st = self._st
-        self.cfg.check_action(action, None)  # validate first: errors name the single env's shape
-        clipped = st.apply(np.asarray(action, np.float64).reshape(1, -1))
-        record = self.render_mode == "rgb_array"
-        m, ticks, sig = self._advance(st.gainvec, int(st.period[0]), record)
-        if record:
-            self._signals.append(sig[0, :int(ticks[0])])
-        obs, rew, term, trunc, why = st.finish_chunk(m, ticks)
-        done = bool(term[0] or trunc[0])
-        if done:
+        obs, rew = self._run(action)
+        i = st.I[0].tolist()
+        term, trunc = i[K.I_TERM], i[K.I_TRUNC]
+        info = self._info(st.batch.kb.m[0], i[K.I_CLIPPED], K.WHY[i[K.I_WHY]], i[K.I_MCHG])
+        if term or trunc:
             self._started = False
-        info = self._info(m[0], int(clipped[0]), str(why[0]))
-        if done:
             info["episode_metrics"] = _metrics(st.episode_m[0])
-        return obs[0], float(rew[0]), bool(term[0]), bool(trunc[0]), info
+        return obs[0], float(rew[0]), term != 0, trunc != 0, info
 
-    def _info(self, m, clipped: int, why: str) -> dict:
+    def _info(self, m, clipped: int, why: str, margin_changed: bool = True) -> dict:
         st = self._st
-        if getattr(self, "_base_dict", None) is None:
+        if m is None:   # at reset: the episode's constants, once
+            self._static = {"reference": st.names[0], "frequency_hz": float(st.F[0, K.F_FREQ]),
+                            "amplitude_um": float(st.F[0, K.F_AMP]), "noise_seed": int(st.noise_seed[0])}
             self._base_dict = self.cfg.base_gains.as_dict()
-        g = dict(self._base_dict)
-        vec = st.gainvec[0]
-        for name, (i, _, _) in GAIN_SPECS.items():
-            g[name] = float(vec[i])
-        info = {"metrics": _metrics(m) if m is not None else None, "gains": g, "action_clipped": clipped,
-                "tick": int(st.batch.pos[0]), "reference": st.names[0], "frequency_hz": float(st.freq[0]),
-                "amplitude_um": float(st.amp[0]), "noise_seed": int(st.noise_seed[0]),
-                "termination": why or None}
+        info = {"metrics": None, "gains": None} if self.period_info or m is None else {}
+        if "gains" in info:
+            info["gains"] = g = dict(self._base_dict)
+            g.update(zip(_GAIN_NAMES, st.gainvec[0, _GAIN_COLS].tolist()))
+        if m is not None and self.period_info:
+            info["metrics"] = _metrics(m)
+        info["action_clipped"] = clipped
+        info["tick"] = int(st.I[0, K.I_POS])
+        info.update(self._static)
+        info["termination"] = why or None
         if self._margins is not None:
-            info["robust_margin"] = float(self._margins(st.gainvec[:1])[0])
+            if margin_changed or self._margin is None:
+                self._margin = float(self._margins(st.gainvec[:1])[0])
+            info["robust_margin"] = self._margin
         return info
 
     def render(self):
@@ -498,19 +579,44 @@ class PiezoStageEnv(gym.Env):
             self._hw = None
 
 
-def _nan_to_none(x):
-    if isinstance(x, dict):
-        return {k: _nan_to_none(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_nan_to_none(v) for v in x]
-    if isinstance(x, float) and x != x:
-        return None
-    return x
+def _nn(x: float):
+    return x if x == x else None
 
 
 def _metrics(m: np.ndarray) -> dict:
-    """``summarize`` with NaN (a period without scored ticks) as None, so that infos compare equal."""
-    return _nan_to_none(summarize(m))
+    """``piezo_env.metrics.summarize`` of one accumulator row with NaN (a period without scored ticks) as
+    None, so that infos compare equal. Built from the row's numbers directly (the per-step info of a
+    ``decision_period=1`` env; ``tests/test_env_speed.py`` compares it with ``summarize``)."""
+    v = m.tolist()
+    n = v[L.M_N]
+    st = []
+    for s, s2, lo, hi in ((L.M_SA, L.M_SA2, L.M_MINA, L.M_MAXA), (L.M_SB, L.M_SB2, L.M_MINB, L.M_MAXB),
+                          (L.M_SS, L.M_SS2, L.M_MINS, L.M_MAXS)):
+        if n:
+            mean = v[s] / n
+            var = max(v[s2] / n - mean * mean, 0.0)
+            st.append((_nn(1e3 * math.sqrt(var)), _nn(1e3 * math.sqrt(v[s2] / n)), _nn(1e3 * mean),
+                       [_nn(1e3 * v[lo]), _nn(1e3 * v[hi])]))
+        else:
+            st.append((None, None, None, [None, None]))
+    a, b, y = st
+    diverged = v[L.M_STATUS] != L.STATUS_OK
+    return {
+        "error_std_nm": {"a": a[0], "b": b[0]},
+        "error_rms_nm": {"a": a[1], "b": b[1]},
+        "error_mean_nm": {"a": a[2], "b": b[2]},
+        "error_range_nm": {"a": a[3], "b": b[3]},
+        "sync_std_nm": y[0],
+        "sync_range_nm": y[3],
+        "effort_rms_v": {"u0": _nn(math.sqrt(v[L.M_U0SQ] / n)) if n else None,
+                         "u1": _nn(math.sqrt(v[L.M_U1SQ] / n)) if n else None},
+        "counts": {"daq_out_clip": int(v[L.M_AO_CLIP]), "amplifier_limit": int(v[L.M_AMP_HIT]),
+                   "daq_in_clip": int(v[L.M_AI_CLIP]), "travel_limit": int(v[L.M_TRAVEL])},
+        "scored_ticks": int(n),
+        "ticks": int(v[L.M_TICKS]),
+        "diverged": diverged,
+        "stop_tick": int(v[L.M_STOP_TICK]) if diverged else None,
+    }
 
 
 def _make_config(decision_period, action_gains, gain_ranges, base_gains, reference_dist, reward_weights,
@@ -579,7 +685,10 @@ class PiezoStageVectorEnv(VectorEnv):
     [Hz], ``amplitude_um`` [µm], ``noise_seed``, ``tick``, ``reference``, ``termination`` (""
     while running) and ``robust_margin`` (as :class:`PiezoStageEnv`'s; left out with
     ``robust_margin=False``). ``final_info`` holds the same keys with masks True for the stages
-    that ended. No rendering.
+    that ended. The masks of one ``info`` are one shared read-only array, and ``reference``,
+    ``frequency_hz``, ``amplitude_um`` and ``noise_seed`` are read-only arrays shared by the steps
+    of an episode (copy them to change them). ``period_info`` is accepted (the registered ids
+    pass it) and has nothing to leave out: this ``info`` has no per-period dicts. No rendering.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
@@ -589,8 +698,9 @@ class PiezoStageVectorEnv(VectorEnv):
                  gain_ranges: dict | None = None, base_gains: Gains | dict | None = None,
                  reference_dist: dict | None = None, reward_weights: dict | None = None,
                  safety_penalty: float = 10.0, sat_limit: float = 0.5, sat_tau_s: float = 0.05, backend: str = "sim",
-                 robust_margin: bool = True):
+                 robust_margin: bool = True, period_info: bool = True):
         _check_backend(backend, vector=True)
+        self.period_info = bool(period_info)   # the single env's option (its registered ids pass it); no dicts here
         if render_mode is not None:
             raise ValueError("PiezoStageVectorEnv does not render; use PiezoStageEnv(render_mode='rgb_array')")
         if int(num_envs) < 1:
@@ -607,12 +717,14 @@ class PiezoStageVectorEnv(VectorEnv):
         self._st = _Stages(self.sim, self.cfg, self.num_envs)
         self._margins = _RobustMargins(self.sim) if robust_margin else None
         self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
-        self._steps = np.zeros(self.num_envs, np.int64)
+        if max_episode_steps is not None:
+            if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) \
+                    or max_episode_steps < 1:
+                raise ValueError(f"max_episode_steps = {max_episode_steps!r}: an integer >= 1 or None")
+            self._st.C[K.C_MAX_STEPS] = float(max_episode_steps)
+        self._all = np.ones(self.num_envs, bool)
+        self._mval = None
         self._started = False
-
-    def _advance(self, gains: np.ndarray, n_ticks: int, record: bool):
-        """Advance every stage ``n_ticks`` ticks with gains float64[n, NG] (see :meth:`PiezoStageEnv._advance`)."""
-        return self._st.batch.advance(gains, n_ticks, record)
 
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
         if seed is not None:
@@ -622,34 +734,75 @@ class PiezoStageVectorEnv(VectorEnv):
             self._rngs = [seeding.np_random(s)[0] for s in seeds]
         for s in range(self.num_envs):
             self._st.start(s, self._rngs[s], options)
-        self._steps[:] = 0
         self._started = True
         n = self.num_envs
-        info = self._info(new_accumulators(n), np.zeros(n, np.int64), np.full(n, "", dtype=object))
+        if self._margins is not None:
+            self._mval = self._margins(self._st.gainvec)
+        info = self._fresh_info()
         return self._st.first_obs(np.arange(n)), info
 
-    def _info(self, m: np.ndarray, clipped: np.ndarray, why: np.ndarray) -> dict[str, Any]:
-        """The batched info of a period's accumulators, each key with its ``_key`` mask."""
-        info = _batch_info(m, clipped, self._st)
-        info["termination"] = why
-        if self._margins is not None:
-            info["robust_margin"] = self._margins(self._st.gainvec)
-        return _with_masks(info, np.ones(self.num_envs, bool))
+    def _constants(self) -> tuple:
+        """The episodes' constants of ``info`` (reference, frequency, amplitude, noise seed), read-only
+        arrays rebuilt only after an episode started."""
+        st = self._st
+        if getattr(self, "_const_at", None) != st.started:
+            self._const_at = st.started
+            arrs = (np.array(st.names, dtype=object), st.F[:, K.F_FREQ].copy(), st.F[:, K.F_AMP].copy(),
+                    st.noise_seed.copy())
+            for x in arrs:
+                x.flags.writeable = False
+            self._const = arrs
+        return self._const
+
+    def _info(self, S, m, It, margins) -> dict[str, Any]:
+        """The batched info of a period (statistics ``S``, accumulators ``m``, the transposed integers
+        ``It`` of ``_Stages.I``), each key with its ``_key`` mask. The episodes' constants (reference,
+        frequency, amplitude, noise seed) are read-only arrays shared by the steps of an episode."""
+        names, freq, amp, seeds = self._constants()
+        info = {
+            "error_std_nm_a": S[K.S_STD_A],
+            "error_std_nm_b": S[K.S_STD_B],
+            "sync_std_nm": S[K.S_STD_SYNC],
+            "effort_rms_v_u0": S[K.S_EFF0],
+            "effort_rms_v_u1": S[K.S_EFF1],
+            "amplifier_limit": m[:, L.M_AMP_HIT].astype(np.int64),
+            "diverged": m[:, L.M_STATUS] != L.STATUS_OK,
+            "action_clipped": It[K.I_CLIPPED],
+            "frequency_hz": freq,
+            "amplitude_um": amp,
+            "noise_seed": seeds,
+            "tick": It[K.I_POS],
+            "reference": names,
+            "termination": _WHY[It[K.I_WHY]],
+        }
+        if margins is not None:
+            info["robust_margin"] = margins
+        return _with_masks(info, self._all)
+
+    def _fresh_info(self) -> dict[str, Any]:
+        """The info of stages at the start of their episode (after ``reset``)."""
+        n = self.num_envs
+        It = np.zeros((K.NI, n), np.int64)
+        It[K.I_POS] = self._st.I[:, K.I_POS]
+        return self._info(np.full((K.NS, n), np.nan), new_accumulators(n), It,
+                          None if self._mval is None else self._mval.copy())
 
     def step(self, actions):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         st = self._st
-        clipped = st.apply(actions)
-        period = int(st.period.max())
-        m, ticks, _ = self._advance(st.gainvec, period, False)
-        obs, rew, term, trunc, why = st.finish_chunk(m, ticks)
-        self._steps += 1
-        if self.max_episode_steps is not None:
-            trunc = trunc | ((self._steps >= self.max_episode_steps) & ~term)
-        info = self._info(m, clipped, why.astype(object))
-        done = term | trunc
-        if done.any():
+        obs, rew = st.step(actions, self.num_envs)
+        It = st.I.T.copy()
+        term, trunc = It[K.I_TERM] != 0, It[K.I_TRUNC] != 0
+        margins = None
+        if self._margins is not None:
+            if st.n_changed:
+                chg = It[K.I_MCHG] != 0
+                self._mval[chg] = self._margins(st.gainvec[chg])
+            margins = self._mval.copy()
+        info = self._info(st.S, st.batch.kb.m, It, margins)
+        if st.n_done:
+            done = term | trunc
             idx = np.flatnonzero(done)
             final_obs = np.full(self.num_envs, None, dtype=object)
             for i in idx:
@@ -660,49 +813,35 @@ class PiezoStageVectorEnv(VectorEnv):
             info["_final_obs"] = done.copy()
             for i in idx:
                 st.start(int(i), self._rngs[i], None)
-                self._steps[i] = 0
             obs[idx] = st.first_obs(idx)
             # same-step autoreset: the reset stages' entries are their reset info (Gymnasium's rule)
-            fresh = self._info(new_accumulators(self.num_envs), np.zeros(self.num_envs, np.int64),
-                               np.full(self.num_envs, "", dtype=object))
+            if self._margins is not None:
+                self._mval[idx] = self._margins(st.gainvec[idx])
+            fresh = self._fresh_info()
             for k, v in fresh.items():
                 if not k.startswith("_"):
+                    if not info[k].flags.writeable:
+                        info[k] = info[k].copy()
                     info[k][idx] = v[idx]
-        return obs, rew.astype(np.float64), term, trunc, info
+        return obs, rew, term, trunc, info
 
     def close_extras(self, **kwargs):
         pass
 
 
+_MASK_NAMES: dict[str, str] = {}
+
+
 def _with_masks(info: dict, mask: np.ndarray) -> dict:
-    """``info`` with a boolean mask ``_key`` (a copy of ``mask``) after each key."""
+    """``info`` with a boolean mask ``_key`` after each key: one read-only copy of ``mask``, shared."""
+    mask = mask.copy()
+    mask.flags.writeable = False
+    names = _MASK_NAMES
     out = {}
     for k, v in info.items():
         out[k] = v
-        out[f"_{k}"] = mask.copy()
+        mk = names.get(k)
+        if mk is None:
+            mk = names[k] = "_" + k
+        out[mk] = mask
     return out
-
-
-def _batch_info(m: np.ndarray, clipped: np.ndarray, st: _Stages) -> dict[str, Any]:
-    n = np.maximum(m[:, L.M_N], 1.0)
-    has = m[:, L.M_N] > 0
-
-    def std(s, s2):
-        mean = m[:, s] / n
-        return np.where(has, 1e3 * np.sqrt(np.maximum(m[:, s2] / n - mean * mean, 0.0)), np.nan)
-
-    return {
-        "error_std_nm_a": std(L.M_SA, L.M_SA2),
-        "error_std_nm_b": std(L.M_SB, L.M_SB2),
-        "sync_std_nm": std(L.M_SS, L.M_SS2),
-        "effort_rms_v_u0": np.where(has, np.sqrt(m[:, L.M_U0SQ] / n), np.nan),
-        "effort_rms_v_u1": np.where(has, np.sqrt(m[:, L.M_U1SQ] / n), np.nan),
-        "amplifier_limit": m[:, L.M_AMP_HIT].astype(np.int64),
-        "diverged": m[:, L.M_STATUS] != L.STATUS_OK,
-        "action_clipped": np.asarray(clipped, np.int64),
-        "frequency_hz": st.freq.copy(),
-        "amplitude_um": st.amp.copy(),
-        "noise_seed": st.noise_seed.copy(),
-        "tick": st.batch.pos.copy(),
-        "reference": np.array(st.names, dtype=object),
-    }

@@ -255,3 +255,9 @@ def batch_kernel(P):
     """The batch entry point for stage vectors ``P`` float64[n, NP]: :func:`run_batch_fx` if any
     stage has effects on, else :func:`run_batch` (a Python-level choice, outside the loop)."""
     return run_batch_fx if np.any(np.asarray(P)[..., P_FX] != 0.0) else run_batch
+
+
+#: the four compiled variants of :func:`run_stage` under public names: the envs' step
+#: (``envs/step_kernel.py``) calls them stage by stage on the episodes' own arrays
+run_stage_rec, run_stage_norec, run_stage_fx_rec, run_stage_fx_norec = (_run_stage_rec, _run_stage_norec,
+                                                                        _run_stage_fx_rec, _run_stage_fx_norec)
