@@ -276,6 +276,19 @@ class EnvConfig:
             return ref, 0.0, amp
         return ref, float(ref.freq_hz), float(ref.meta.get("amplitude_um", (ref.values.max() - ref.values.min()) / 2))
 
+    def draw_episode(self, rng: np.random.Generator, options: dict) -> tuple[R.Reference, float, float, int]:
+        """An episode's reference and noise seed: (reference, frequency [Hz] (0 = stair), amplitude [µm],
+        noise seed). The draw order is fixed (reference, then noise seed) so that a seed reproduces
+        the episode; ``options`` may fix the reference (:meth:`fixed_reference`) and ``noise_seed``."""
+        if options.get("reference") is not None or options.get("frequency_hz") is not None:
+            ref, f, a = self.fixed_reference(options)
+        else:
+            ref, f, a = self.draw_reference(rng, options)
+        seed = int(rng.integers(0, 2**63 - 1))
+        if options.get("noise_seed") is not None:
+            seed = int(options["noise_seed"])
+        return ref, f, a, seed
+
     def period_ticks(self, ref_ticks: int) -> int:
         return ref_ticks if self.decision_period == "episode" else int(self.decision_period)
 

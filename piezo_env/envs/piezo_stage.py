@@ -135,14 +135,7 @@ class _Stages:
         unknown = set(options) - _OPTION_KEYS
         if unknown:
             raise EnvOptionError(f"reset options: unknown key(s) {sorted(unknown)}; known: {sorted(_OPTION_KEYS)}")
-        # draw order is fixed (reference, then noise seed) so that a seed reproduces the episode
-        if options.get("reference") is not None or options.get("frequency_hz") is not None:
-            ref, f, a = self.cfg.fixed_reference(options)
-        else:
-            ref, f, a = self.cfg.draw_reference(rng, options)
-        seed = int(rng.integers(0, 2**63 - 1))
-        if options.get("noise_seed") is not None:
-            seed = int(options["noise_seed"])
+        ref, f, a, seed = self.cfg.draw_episode(rng, options)
         g = options.get("gains", self.cfg.base_gains)
         if g is None:
             g = self.cfg.base_gains

@@ -110,13 +110,7 @@ class RefStages:
 
     def start(self, s, rng, options=None):
         options = dict(options or {})
-        if options.get("reference") is not None or options.get("frequency_hz") is not None:
-            ref, f, a = self.cfg.fixed_reference(options)
-        else:
-            ref, f, a = self.cfg.draw_reference(rng, options)
-        seed = int(rng.integers(0, 2**63 - 1))
-        if options.get("noise_seed") is not None:
-            seed = int(options["noise_seed"])
+        ref, f, a, seed = self.cfg.draw_episode(rng, options)   # the draws did not change
         self.kb.reset(s)
         self.noise_seed[s] = seed
         self.refs[s], self.noise[s] = ref, self.sim.noise(ref.n, seed)
