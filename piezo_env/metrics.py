@@ -105,21 +105,33 @@ def accumulate_rows(m, r, y0m, y1m, u0, u1):
     metrics_store(m, acc)
 
 
-def _stats(n, s, s2, lo, hi):
+def _same(x):
+    return x
+
+
+def _none_if_nan(x):
+    return None if x != x else x
+
+
+def _stats(n, s, s2, lo, hi, c=_same):
     if n == 0:
-        return dict(std_nm=math.nan, rms_nm=math.nan, mean_nm=math.nan, range_nm=[math.nan, math.nan])
+        return dict(std_nm=c(math.nan), rms_nm=c(math.nan), mean_nm=c(math.nan), range_nm=[c(math.nan), c(math.nan)])
     mean = s / n
     var = max(s2 / n - mean * mean, 0.0)
-    return dict(std_nm=1e3 * math.sqrt(var), rms_nm=1e3 * math.sqrt(s2 / n), mean_nm=1e3 * mean,
-                range_nm=[1e3 * lo, 1e3 * hi])
+    return dict(std_nm=c(1e3 * math.sqrt(var)), rms_nm=c(1e3 * math.sqrt(s2 / n)), mean_nm=c(1e3 * mean),
+                range_nm=[c(1e3 * lo), c(1e3 * hi)])
 
 
-def summarize(m: np.ndarray) -> dict:
-    """Metrics dict of one stage's accumulator row."""
+def summarize(m, nan_as_none: bool = False) -> dict:
+    """Metrics dict of one stage's accumulator row ``m`` (float64[NM], or its ``tolist()``: the same
+    numbers as Python floats, faster to index). ``nan_as_none``: every NaN statistic (a period
+    without scored ticks, a diverged sum) is None, so that dicts of such periods compare equal
+    (the envs' ``info``)."""
+    c = _none_if_nan if nan_as_none else _same
     n = m[M_N]
-    a = _stats(n, m[M_SA], m[M_SA2], m[M_MINA], m[M_MAXA])
-    b = _stats(n, m[M_SB], m[M_SB2], m[M_MINB], m[M_MAXB])
-    s = _stats(n, m[M_SS], m[M_SS2], m[M_MINS], m[M_MAXS])
+    a = _stats(n, m[M_SA], m[M_SA2], m[M_MINA], m[M_MAXA], c)
+    b = _stats(n, m[M_SB], m[M_SB2], m[M_MINB], m[M_MAXB], c)
+    s = _stats(n, m[M_SS], m[M_SS2], m[M_MINS], m[M_MAXS], c)
     return {
         "error_std_nm": {"a": a["std_nm"], "b": b["std_nm"]},
         "error_rms_nm": {"a": a["rms_nm"], "b": b["rms_nm"]},
@@ -127,8 +139,8 @@ def summarize(m: np.ndarray) -> dict:
         "error_range_nm": {"a": a["range_nm"], "b": b["range_nm"]},
         "sync_std_nm": s["std_nm"],
         "sync_range_nm": s["range_nm"],
-        "effort_rms_v": {"u0": math.sqrt(m[M_U0SQ] / n) if n else math.nan,
-                         "u1": math.sqrt(m[M_U1SQ] / n) if n else math.nan},
+        "effort_rms_v": {"u0": c(math.sqrt(m[M_U0SQ] / n) if n else math.nan),
+                         "u1": c(math.sqrt(m[M_U1SQ] / n) if n else math.nan)},
         "counts": {"daq_out_clip": int(m[M_AO_CLIP]), "amplifier_limit": int(m[M_AMP_HIT]),
                    "daq_in_clip": int(m[M_AI_CLIP]), "travel_limit": int(m[M_TRAVEL])},
         "scored_ticks": int(n),

@@ -109,9 +109,9 @@ class StageBatch:
         if any(r is None for r in self.refs):
             raise RuntimeError(f"stage {self.refs.index(None)} has no episode: call start() first")
         run = advance_stages if (self.record or self.fx) else advance_plain
-        run(kb.P, kb.B, kb.A, sim.hkind, kb.hcoef, sim.htable, kb.ccoef, kb.ctable, self.R, self.UFF,
-                       self.NZ, self.MK, self.OUT, self.record, self.seg_gains, kb.fs, kb.cs, kb.stk, kb.pre, kb.meta,
-                       kb.m, self.I, int(n_ticks))
+        run(kb.P, kb.B, kb.A, sim.hkind, kb.hcoef, sim.htable, kb.ccoef, kb.ctable, self.R, self.UFF, self.NZ,
+            self.MK, self.OUT, self.record, self.seg_gains, kb.fs, kb.cs, kb.stk, kb.pre, kb.meta, kb.m, self.I,
+            int(n_ticks))
 
     def advance(self, gains: np.ndarray, n_ticks: int, record: bool = False):
         """Run every stage for ``min(n_ticks, its remaining ticks)`` ticks with ``gains[s]``.

@@ -20,7 +20,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from ..control.gains import BETA_F, KI, KP, SYNC_KI, SYNC_KP, SYNC_MODE, SYNC_MODES, Gains
 from .core import EnvOptionError
 from .. import layout as L
-from ..metrics import new_accumulators
+from ..metrics import new_accumulators, summarize
 from ..params import TwinParams
 from ..simulator import Simulator
 from .core import GAIN_SPECS, EnvConfig
@@ -123,7 +123,7 @@ class _Stages:
         self._args_key = None
         self._obs_shape, self._rs_shape = (n, cfg.n_obs), (1 + K.NS, n)
         na = len(cfg.action_gains)
-        self._shape1, self._shape_n, self._shape_2d = (na,), (n, na), (n, na)
+        self._shape1, self._shape_n = (na,), (n, na)
 
     freq = property(lambda self: self.F[:, K.F_FREQ], doc="float64[n] reference frequency [Hz] (0 = stair)")
     amp = property(lambda self: self.F[:, K.F_AMP], doc="float64[n] reference amplitude [µm]")
@@ -166,7 +166,7 @@ class _Stages:
         a = action if (type(action) is np.ndarray and action.dtype == np.float64) else np.asarray(action, np.float64)
         if a.shape != (self._shape1 if n is None else self._shape_n):
             self.cfg.check_action(action, n)   # raises, naming the shape
-        return a.reshape(self._shape_2d)
+        return a.reshape(self._shape_n)
 
     def _kernel_args(self):
         """The compiled step's persistent arrays, in its argument order (rebuilt when the batch
@@ -212,15 +212,12 @@ class _Stages:
         b = self.batch
         b.kb.m[:] = m
         self.I[:, K.I_ADV] = ticks
-        obs = np.empty((self.n, self.cfg.n_obs), np.float32)
-        rew = np.empty(self.n)
-        self.S = np.empty((K.NS, self.n))
+        obs = np.empty(self._obs_shape, np.float32)
+        rs = np.empty(self._rs_shape)
+        self.S = rs[1:]
         K.finish_batch(b.kb.m, self.episode_m, self.I, self.F, b.cs, b.fs, self.C, self.action, self.olo, self.ohi,
-                       obs, rew, self.S)
-        return obs, rew
-
-    def why(self, s: int) -> str:
-        return K.WHY[int(self.I[s, K.I_WHY])]
+                       obs, rs[0], self.S)
+        return obs, rs[0]
 
 
 def _spaces(cfg: EnvConfig):
@@ -572,44 +569,10 @@ class PiezoStageEnv(gym.Env):
             self._hw = None
 
 
-def _nn(x: float):
-    return x if x == x else None
-
-
 def _metrics(m: np.ndarray) -> dict:
-    """``piezo_env.metrics.summarize`` of one accumulator row with NaN (a period without scored ticks) as
-    None, so that infos compare equal. Built from the row's numbers directly (the per-step info of a
-    ``decision_period=1`` env; ``tests/test_env_speed.py`` compares it with ``summarize``)."""
-    v = m.tolist()
-    n = v[L.M_N]
-    st = []
-    for s, s2, lo, hi in ((L.M_SA, L.M_SA2, L.M_MINA, L.M_MAXA), (L.M_SB, L.M_SB2, L.M_MINB, L.M_MAXB),
-                          (L.M_SS, L.M_SS2, L.M_MINS, L.M_MAXS)):
-        if n:
-            mean = v[s] / n
-            var = max(v[s2] / n - mean * mean, 0.0)
-            st.append((_nn(1e3 * math.sqrt(var)), _nn(1e3 * math.sqrt(v[s2] / n)), _nn(1e3 * mean),
-                       [_nn(1e3 * v[lo]), _nn(1e3 * v[hi])]))
-        else:
-            st.append((None, None, None, [None, None]))
-    a, b, y = st
-    diverged = v[L.M_STATUS] != L.STATUS_OK
-    return {
-        "error_std_nm": {"a": a[0], "b": b[0]},
-        "error_rms_nm": {"a": a[1], "b": b[1]},
-        "error_mean_nm": {"a": a[2], "b": b[2]},
-        "error_range_nm": {"a": a[3], "b": b[3]},
-        "sync_std_nm": y[0],
-        "sync_range_nm": y[3],
-        "effort_rms_v": {"u0": _nn(math.sqrt(v[L.M_U0SQ] / n)) if n else None,
-                         "u1": _nn(math.sqrt(v[L.M_U1SQ] / n)) if n else None},
-        "counts": {"daq_out_clip": int(v[L.M_AO_CLIP]), "amplifier_limit": int(v[L.M_AMP_HIT]),
-                   "daq_in_clip": int(v[L.M_AI_CLIP]), "travel_limit": int(v[L.M_TRAVEL])},
-        "scored_ticks": int(n),
-        "ticks": int(v[L.M_TICKS]),
-        "diverged": diverged,
-        "stop_tick": int(v[L.M_STOP_TICK]) if diverged else None,
-    }
+    """``piezo_env.metrics.summarize`` of one accumulator row, NaN as None (from the row's ``tolist()``:
+    Python floats, the per-step info of a ``decision_period=1`` env)."""
+    return summarize(m.tolist(), nan_as_none=True)
 
 
 def _make_config(decision_period, action_gains, gain_ranges, base_gains, reference_dist, reward_weights,

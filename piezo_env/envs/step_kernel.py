@@ -5,12 +5,13 @@ reward and episode end (``docs/ENV.md``, "Speed").
 simulated envs (``PiezoStageEnv`` with ``backend="sim"`` and ``PiezoStageVectorEnv``): it checks
 and applies the actions, advances every stage one decision period through the kernel's own stage
 loop (``loop/kernel.py``, reading each stage's whole-episode reference, noise and mask in place,
-no per-period copies), and then does :func:`finish_stage` for each. :func:`finish_batch` is that last part alone, for a period the real-time backends ran.
+no per-period copies), and then does :func:`finish_stage` for each. :func:`finish_batch` is that
+last part alone, for a period the real-time backends ran.
 The Python around it only converts the action and builds ``info``: at ``decision_period=1`` the
 step's cost is the kernel's call plus that (``scripts/bench_env.py``).
 
 The arithmetic is that of the NumPy implementation these functions replaced, operation for
-operation (``tests/env_reference.py`` keeps it, and ``tests/test_env_speed.py`` compares both
+operation (``piezo_env/envs/reference.py`` keeps it, and ``tests/test_env_speed.py`` compares both
 bit for bit on fixed seeds): the observation is computed in float64, made finite, clipped to the
 observation box and rounded to float32, and the reward is computed from those float32 values.
 
