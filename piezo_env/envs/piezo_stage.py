@@ -470,6 +470,11 @@ class PiezoStageEnv(gym.Env):
         if self.backend != "sim":
             from ..hardware import make_backend
 
+            # compile (or load) the step's compiled parts before any session's clock runs: on scratch
+            # stages, so that a first step does not stall a running sample clock
+            scratch = _Stages(self.sim, self.cfg, 1)
+            scratch.apply(np.zeros(len(self.cfg.action_gains)), None)
+            scratch.finish(new_accumulators(1), np.zeros(1, np.int64))
             # one backend for the env's lifetime (an emulator takes ~1 s to start), a session per episode
             opts = {} if self.backend == "nidaqmx" else {"sim": self.sim}
             self._hw = make_backend(self.backend, **opts, **dict(backend_options or {}))

@@ -157,6 +157,7 @@ class RealtimeSession:
         from ..metrics import new_accumulators
 
         self._acc = new_accumulators(1)[0]
+        _accumulate(new_accumulators(1)[0], np.zeros((1, len(SIGNAL_NAMES))))  # and the scoring, on a scratch row
         self._counts = {"daq_out_clip": 0, "daq_in_clip": 0, "travel_limit": 0}
         if record is not None:
             from ..recording import FORMAT, RecordingWriter
