@@ -9,7 +9,7 @@ pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
 from baselines.policy import ThesisPolicy  # noqa: E402
-from piezo_env.envs.core import GAIN_SPECS, DEFAULT_ACTION_GAINS  # noqa: E402
+from piezo_env.envs.core import GAIN_SPECS  # noqa: E402
 from tuners.gaintable import GainTable  # noqa: E402
 from tuners.rl import (DEFAULT_ACTION_GAINS, OUTER_RANGES, RLError, default_env_kwargs, evaluate_gains,  # noqa: E402
                        export_table, make_env, model_predictor, policy_gains, save_weights, train)
@@ -498,3 +498,17 @@ def test_shipped_ppo_weights_reproduce_the_table():
     assert back.breakpoints_hz == t.breakpoints_hz and back.provenance["projected"] == {}
     for g0, g1 in zip(t.gains, back.gains):
         assert np.allclose(g0.vector(), g1.vector(), rtol=1e-6)
+
+
+def test_training_leaves_nothing_in_the_temp_dir(tmp_path, monkeypatch):
+    """SB3's default logger makes an empty ``SB3-<date>`` folder in the temp directory on every
+    ``learn()``; training without TensorBoard must not (torch may keep its own caches there)."""
+    import tempfile
+
+    monkeypatch.setenv("TMPDIR", str(tmp_path))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    monkeypatch.setattr(tempfile, "tempdir", None)   # re-read TMPDIR
+    assert tempfile.gettempdir() == str(tmp_path)
+    res = train("ppo", 64, seed=3, n_envs=2, algo_kwargs=PPO_KW, env_kwargs=SMALL_BOX)
+    assert res.timesteps == 64
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith("SB3-")] == []

@@ -244,6 +244,11 @@ def tensorboard_run_dir(log_dir, run_name: str) -> Path:
     return log_dir / f"{run_name}_{max(ks, default=0) + 1}"
 
 
+def silent_logger() -> Logger:
+    """An SB3 ``Logger`` with no output and no folder (SB3's default makes a temp folder per ``learn``)."""
+    return Logger(folder=None, output_formats=[])
+
+
 def tensorboard_logger(run_dir, purge_step: int | None = None) -> Logger:
     """An SB3 ``Logger`` that writes TensorBoard event files into ``run_dir`` (and nothing to stdout)."""
     Path(run_dir).mkdir(parents=True, exist_ok=True)

@@ -182,7 +182,7 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
     from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.utils import set_random_seed
 
-    from .rl_callbacks import (HeldOutEval, PeriodicCheckpoint, TrainingMonitor, tensorboard_logger,
+    from .rl_callbacks import (HeldOutEval, PeriodicCheckpoint, TrainingMonitor, silent_logger, tensorboard_logger,
                                tensorboard_run_dir)
 
     start = int(manifest["timesteps"]) if manifest is not None else 0
@@ -238,6 +238,10 @@ def train(algo: str = "sac", timesteps: int = 5000, seed: int = 0, n_envs: int =
         else:
             run_dir, purge = tensorboard_run_dir(tb, run_name or algo), None
         model.set_logger(tensorboard_logger(run_dir, purge))
+    else:
+        # SB3's default logger creates an empty SB3-<date> folder in the system's temp directory on every
+        # learn() even when it writes nothing: a silent logger without a folder leaves nothing behind
+        model.set_logger(silent_logger())
 
     monitor = TrainingMonitor(progress_every, history, progress)
     periodic = notify if progress is not None else None   # checkpoint and evaluation lines: as progress lines
