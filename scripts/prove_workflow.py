@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import subprocess
 import sys
 import time
@@ -44,8 +45,9 @@ def hf_content(csv: Path, f_ref_hz: float | None, highpass_hz: float = 400.0) ->
     """Of a recorded run's second half, the worse path: RMS [nm] of the tracking error above
     ``highpass_hz`` (4th-order Butterworth, zero phase; 20 ms after each stair edge left out), the
     frequency [Hz] of its spectral peak above ``highpass_hz``, and whether that peak is a harmonic of
-    the reference (within 1.5 frequency bins, about 3.7 Hz, of a multiple of ``f_ref_hz``): a forced response to the reference,
-    not an oscillation of the loop's own."""
+    the reference (within 1.5 frequency bins, about 3.7 Hz, of a multiple of ``f_ref_hz``; never when the bins
+    are wider than 5 Hz or the peak is above 0.45 fs): a forced response to the reference, not an oscillation of
+    the loop's own."""
     import numpy as np
     from scipy.signal import butter, sosfiltfilt, welch
 
@@ -68,7 +70,10 @@ def hf_content(csv: Path, f_ref_hz: float | None, highpass_hz: float = 400.0) ->
         f, p = welch(seg, fs=5000.0, nperseg=min(2048, seg.size))
         f_pk = float(f[np.argmax(np.where(f > highpass_hz, p, 0.0))])
         tol = 1.5 * (f[1] - f[0])                                  # 1.5 frequency bins
-        harmonic = bool(f_ref_hz and abs(f_pk - f_ref_hz * round(f_pk / f_ref_hz)) <= tol)
+        # a harmonic only where the bins can tell one (<= 5 Hz apart) and below 0.45 fs: an alternation at
+        # Nyquist (2.5 kHz) divides by every reference frequency that divides 2500 Hz, but it is the loop's own
+        harmonic = bool(f_ref_hz and f[1] - f[0] <= 5.0 and f_pk < 0.45 * 5000.0
+                        and abs(f_pk - f_ref_hz * round(f_pk / f_ref_hz)) <= tol)
         if rms > worst[0]:
             worst = (rms, f_pk, harmonic)
     return worst
@@ -118,6 +123,8 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=240)
     ap.add_argument("--out", default="out/workflow")
     ap.add_argument("--json", default="out/workflow.json")
+    ap.add_argument("--tune-args", default="",
+                    help="extra arguments of the tune step, e.g. \"--ensemble 4 --delay-uncertainty 1 --gain-uncertainty 0.15\"")
     ap.add_argument("--check-stops-only", action="store_true",
                     help="only re-run, without the oscillation stop, the runs it ended in an earlier run's --out")
     a = ap.parse_args(argv)
@@ -141,7 +148,7 @@ def main(argv=None) -> int:
             continue
         rc = sh(["tune", "--preset", "demo", "--params", str(d / "twin.toml"), "--trials", str(a.trials), "--batch", "24",
                  "--storage", f"sqlite:///{d / 'tune.db'}", "--out", str(d / "table.json"), "--overwrite",
-                 "--no-progress"], d / "tune.log")
+                 "--no-progress"] + shlex.split(a.tune_args), d / "tune.log")
         if rc != 0:
             res[seed] = {"error": f"tune exit {rc}: see {d / 'tune.log'}"}
             print(seed, res[seed], flush=True)

@@ -902,8 +902,12 @@ def best_feasible(study):
     trials = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))]
     feas = [t for t in trials if is_feasible(t)]
     if not feas:
+        margins = [t.user_attrs["margin"] for t in trials if isinstance(t.user_attrs.get("margin"), (int, float))]
+        best = f" (the largest margin reached: {max(margins):.3f})" if margins else ""
         raise TuneError(f"study {study.study_name}: none of the {len(trials)} complete trials satisfies the "
-                        "robust-stability constraint; lower --min-margin or run more trials")
+                        f"robust-stability constraint{best}; lower --min-margin or run more trials; with "
+                        "--delay-uncertainty or --gain-uncertainty, lower them (one extra sample of delay can need the "
+                        "outer PI at a half to a fifth of the thesis's gains: docs/TUNING.md)")
     return min(feas, key=lambda t: t.user_attrs.get("objective_nm", t.value))
 
 
