@@ -22,7 +22,7 @@ from .. import layout as L
 from ..loop.batch import KernelBatch
 from ..references import Reference
 from ..simulator import Simulator
-from .step_kernel import I_ADV, I_LEN, I_POS, NI, advance_plain, advance_stages
+from .step_kernel import I_ADV, I_LEN, I_POS, NI, advance_plain, advance_stages, pack
 
 
 class StageBatch:
@@ -69,8 +69,13 @@ class StageBatch:
         self._alloc_out()
 
     def _alloc_out(self) -> None:
+        """(Re)allocate the recording and pack the episode arrays: ``R``, ``NZ``, ``UFF`` and ``OUT`` are
+        views of one float64 buffer ``EB`` (layout ``elay``, rows of ``step_kernel``'s ``LAY``), so
+        that the compiled env step takes one array for them."""
         self.version += 1
-        self.OUT = np.zeros((self.n, self.cap if self.record else 1, L.NSIG))
+        OUT = np.zeros((self.n, self.cap if self.record else 1, L.NSIG))
+        self.EB, (self.R, self.NZ, self.UFF, self.OUT), self.elay = pack([self.R, self.NZ, self.UFF, OUT],
+                                                                          np.float64)
 
     def set_record(self, record: bool) -> None:
         """Record the signals of the ticks run from now on (``OUT[s, k]`` at the episode's tick k)."""

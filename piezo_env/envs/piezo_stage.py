@@ -122,8 +122,26 @@ class _Stages:
         self.n_done = self.n_changed = 0
         self._args_key = None
         self._obs_shape, self._rs_shape = (n, cfg.n_obs), (1 + K.NS, n)
+        self._vi_shape, self._vb_shape = (K.NVI, n), (K.NVB, n)
+        #: the single env's scratch for the vector info (the vector env allocates it per step)
+        self._vi, self._vb = np.empty(self._vi_shape, np.int64), np.empty(self._vb_shape, bool)
         na = len(cfg.action_gains)
         self._shape1, self._shape_n = (na,), (n, na)
+        self._pack()
+
+    def _pack(self) -> None:
+        """Move the persistent arrays of the step (this object's and the batch's) into the two buffers
+        of the compiled step, ``FB`` float64 and ``IB`` int64 (``step_kernel.pack``); the attributes
+        become views of them (same shapes and values; the batch's ``kb.P`` etc. too)."""
+        b, kb = self.batch, self.batch.kb
+        self.FB, views, flay = K.pack([self.action, self.gainvec, self.AM, self.mkey, kb.P, kb.B, kb.A, kb.hcoef,
+                                       self.sim.htable, kb.ccoef, kb.ctable, b.seg_gains, kb.fs, kb.cs, kb.stk,
+                                       kb.pre, kb.m, self.episode_m, self.F, self.C], np.float64)
+        (self.action, self.gainvec, self.AM, self.mkey, kb.P, kb.B, kb.A, kb.hcoef, _, kb.ccoef, kb.ctable,
+         b.seg_gains, kb.fs, kb.cs, kb.stk, kb.pre, kb.m, self.episode_m, self.F, self.C) = views
+        self.IB, (kb.meta, b.I), ilay = K.pack([kb.meta, b.I], np.int64)
+        self.I = b.I
+        self._lay_fixed = np.concatenate([flay, ilay])
 
     freq = property(lambda self: self.F[:, K.F_FREQ], doc="float64[n] reference frequency [Hz] (0 = stair)")
     amp = property(lambda self: self.F[:, K.F_AMP], doc="float64[n] reference amplitude [µm]")
@@ -169,32 +187,35 @@ class _Stages:
         return a.reshape(self._shape_n)
 
     def _kernel_args(self):
-        """The compiled step's persistent arrays, in its argument order (rebuilt when the batch
-        reallocates its episode arrays): ``fn(a, *args, obs, RS)``."""
-        b, kb, sim = self.batch, self.batch.kb, self.sim
+        """The compiled step and its persistent arguments (rebuilt when the batch reallocates its
+        episode arrays): ``fn(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB)``."""
+        b = self.batch
         if self._args_key != b.version:   # set_record and a longer episode reallocate (and count)
             self._args_key = b.version
             self._fn = K.env_step_any if (b.record or b.fx) else K.env_step
-            self._args = (self.action, self.gainvec, self.AM, self.mkey, kb.P, kb.B, kb.A, sim.hkind, kb.hcoef,
-                          sim.htable, kb.ccoef, kb.ctable, b.R, b.UFF, b.NZ, b.MK, b.OUT, b.record, b.seg_gains,
-                          kb.fs, kb.cs, kb.stk, kb.pre, kb.meta, kb.m, self.episode_m, self.I, self.F, self.C,
-                          self.OB)
-        return self._fn, self._args
+            lay = np.concatenate([self._lay_fixed, b.elay]).ravel()
+            assert lay.size == 4 * K.NSL
+            self._lay = np.concatenate([lay, [self.sim.hkind, int(b.record)]]).astype(np.int64)
+        return self._fn, self._lay
 
-    def step(self, action, n: int | None, record: bool = False):
+    def step(self, action, n: int | None, record: bool = False, vi=None, vb=None):
         """Apply the actions and run one decision period of every stage on the twin (one compiled call).
 
+        :param vi, vb: int64[NVI, n] and bool[NVB, n] that receive the vector info's integers and flags
+            (``step_kernel.VI_*``, ``VB_*``; default: a scratch of this object).
         :returns: (observations float32[n, n_obs], rewards float64[n]); the period's accumulators are
             in ``batch.m``, the flags in ``I``, the period's statistics in ``S``.
         """
         a = self.actions64(action, n)
-        if record != self.batch.record:
-            self.batch.set_record(record)
-        fn, args = self._kernel_args()
+        b = self.batch
+        if record != b.record:
+            b.set_record(record)
+        fn, lay = self._kernel_args() if self._args_key != b.version else (self._fn, self._lay)
         obs = np.empty(self._obs_shape, np.float32)
         rs = np.empty(self._rs_shape)
         self.S = rs[1:]
-        bad, self.n_done, self.n_changed = fn(a, *args, obs, rs)
+        bad, self.n_done, self.n_changed = fn(a, lay, self.FB, self.IB, b.EB, self.OB, b.MK, obs, rs,
+                                              self._vi if vi is None else vi, self._vb if vb is None else vb)
         if bad >= 0:
             self.cfg.check_action(a if n is not None else a[0], n)   # raises, naming the component
             raise AssertionError("unreachable: env_step refused a finite action")  # pragma: no cover
@@ -715,53 +736,57 @@ class PiezoStageVectorEnv(VectorEnv):
             self._const = arrs
         return self._const
 
-    def _info(self, S, m, It, margins) -> dict[str, Any]:
-        """The batched info of a period (statistics ``S``, accumulators ``m``, the transposed integers
-        ``It`` of ``_Stages.I``), each key with its ``_key`` mask. The episodes' constants (reference,
-        frequency, amplitude, noise seed) are read-only arrays shared by the steps of an episode."""
+    def _info(self, S, VI, VB, margins) -> dict[str, Any]:
+        """The batched info of a period (statistics ``S``, the step's integers ``VI`` and flags ``VB``,
+        ``step_kernel.VI_*``, ``VB_*``), each key with its ``_key`` mask (one shared read-only array).
+        The episodes' constants (reference, frequency, amplitude, noise seed) are read-only arrays
+        shared by the steps of an episode; every other array is this step's own."""
         names, freq, amp, seeds = self._constants()
+        mask = self._all.copy()
+        mask.flags.writeable = False
         info = {
-            "error_std_nm_a": S[K.S_STD_A],
-            "error_std_nm_b": S[K.S_STD_B],
-            "sync_std_nm": S[K.S_STD_SYNC],
-            "effort_rms_v_u0": S[K.S_EFF0],
-            "effort_rms_v_u1": S[K.S_EFF1],
-            "amplifier_limit": m[:, L.M_AMP_HIT].astype(np.int64),
-            "diverged": m[:, L.M_STATUS] != L.STATUS_OK,
-            "action_clipped": It[K.I_CLIPPED],
-            "frequency_hz": freq,
-            "amplitude_um": amp,
-            "noise_seed": seeds,
-            "tick": It[K.I_POS],
-            "reference": names,
-            "termination": _WHY[It[K.I_WHY]],
+            "error_std_nm_a": S[K.S_STD_A], "_error_std_nm_a": mask,
+            "error_std_nm_b": S[K.S_STD_B], "_error_std_nm_b": mask,
+            "sync_std_nm": S[K.S_STD_SYNC], "_sync_std_nm": mask,
+            "effort_rms_v_u0": S[K.S_EFF0], "_effort_rms_v_u0": mask,
+            "effort_rms_v_u1": S[K.S_EFF1], "_effort_rms_v_u1": mask,
+            "amplifier_limit": VI[K.VI_AMP], "_amplifier_limit": mask,
+            "diverged": VB[K.VB_DIVERGED], "_diverged": mask,
+            "action_clipped": VI[K.VI_CLIPPED], "_action_clipped": mask,
+            "frequency_hz": freq, "_frequency_hz": mask,
+            "amplitude_um": amp, "_amplitude_um": mask,
+            "noise_seed": seeds, "_noise_seed": mask,
+            "tick": VI[K.VI_TICK], "_tick": mask,
+            "reference": names, "_reference": mask,
+            "termination": _WHY[VI[K.VI_WHY]], "_termination": mask,
         }
         if margins is not None:
             info["robust_margin"] = margins
-        return _with_masks(info, self._all)
+            info["_robust_margin"] = mask
+        return info
 
     def _fresh_info(self) -> dict[str, Any]:
         """The info of stages at the start of their episode (after ``reset``)."""
         n = self.num_envs
-        It = np.zeros((K.NI, n), np.int64)
-        It[K.I_POS] = self._st.I[:, K.I_POS]
-        return self._info(np.full((K.NS, n), np.nan), new_accumulators(n), It,
+        VI = np.zeros((K.NVI, n), np.int64)
+        VI[K.VI_TICK] = self._st.I[:, K.I_POS]
+        return self._info(np.full((K.NS, n), np.nan), VI, np.zeros((K.NVB, n), bool),
                           None if self._mval is None else self._mval.copy())
 
     def step(self, actions):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         st = self._st
-        obs, rew = st.step(actions, self.num_envs)
-        It = st.I.T.copy()
-        term, trunc = It[K.I_TERM] != 0, It[K.I_TRUNC] != 0
+        VI, VB = np.empty(st._vi_shape, np.int64), np.empty(st._vb_shape, bool)
+        obs, rew = st.step(actions, self.num_envs, False, VI, VB)
+        term, trunc = VB[K.VB_TERM], VB[K.VB_TRUNC]
         margins = None
         if self._margins is not None:
             if st.n_changed:
-                chg = It[K.I_MCHG] != 0
+                chg = st.I[:, K.I_MCHG] != 0
                 self._mval[chg] = self._margins(st.gainvec[chg])
             margins = self._mval.copy()
-        info = self._info(st.S, st.batch.kb.m, It, margins)
+        info = self._info(st.S, VI, VB, margins)
         if st.n_done:
             done = term | trunc
             idx = np.flatnonzero(done)

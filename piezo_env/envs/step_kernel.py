@@ -408,33 +408,130 @@ def step_begin(a, act, gainvec, AM, mkey, seg_gains, I):
     return -1, period
 
 
+# ---- the packed arguments of env_step / env_step_any (docs/ENV.md, "Speed") ----
+# Passing an array to a compiled function costs ~50 ns of unboxing, and the step had 33 of them
+# (~3 µs of a ~9 µs single-env step). The persistent arrays therefore live in four contiguous
+# buffers that Python allocates once (``pack``); their public attributes are views into them, and
+# the step takes the buffers and a layout table ``LAY`` (int64: per slot offset, up to three
+# dimensions; then the Preisach kind and the recording flag) and makes the same views inside.
+#: slots of the float64 buffer ``FB`` (_Stages: fixed for the env's lifetime)
+(SL_ACT, SL_GAINVEC, SL_AM, SL_MKEY, SL_P, SL_B, SL_A, SL_HCOEF, SL_HTABLE, SL_CCOEF, SL_CTABLE, SL_SEG_GAINS,
+ SL_FS, SL_CS, SL_STK, SL_PRE, SL_M, SL_EPM, SL_F, SL_C) = range(20)
+#: slots of the int64 buffer ``IB``
+SL_META, SL_I = 20, 21
+#: slots of the float64 episode buffer ``EB`` (StageBatch: reallocated with a longer episode or recording)
+SL_R, SL_NZ, SL_UFF, SL_OUT = 22, 23, 24, 25
+NSL = 26
+LAY_HKIND, LAY_RECORD = 4 * NSL, 4 * NSL + 1
+NLAY = 4 * NSL + 2
+#: rows of the vector info's integers ``VI`` int64[NVI, n] and flags ``VB`` bool[NVB, n] (written by the step)
+VI_TICK, VI_CLIPPED, VI_WHY, VI_AMP = range(4)
+NVI = 4
+VB_TERM, VB_TRUNC, VB_DIVERGED = range(3)
+NVB = 3
+
+
+def pack(arrays, dtype):
+    """One contiguous buffer holding copies of ``arrays`` (each 1-3 dimensional), and C-contiguous
+    views of it in their shapes.
+
+    :returns: (buffer dtype[total], the views, layout int64[len(arrays), 4]: offset and dimensions
+        (unused dimensions 1) of each, the rows of ``LAY``).
+    """
+    sizes = [int(np.prod(a.shape)) for a in arrays]
+    buf = np.empty(sum(sizes), dtype)
+    lay = np.ones((len(arrays), 4), np.int64)
+    views, o = [], 0
+    for j, (a, size) in enumerate(zip(arrays, sizes)):
+        if not 1 <= a.ndim <= 3:
+            raise ValueError(f"pack: array {j} has {a.ndim} dimensions; 1 to 3 supported")
+        v = buf[o:o + size].reshape(a.shape)
+        v[...] = a
+        lay[j, 0] = o
+        lay[j, 1:1 + a.ndim] = a.shape
+        views.append(v)
+        o += size
+    return buf, views, lay
+
+
+@nb.njit(cache=True, inline="always")
+def _v1(buf, lay, j):
+    o = lay[4 * j]
+    return buf[o:o + lay[4 * j + 1]]
+
+
+@nb.njit(cache=True, inline="always")
+def _v2(buf, lay, j):
+    o, d0, d1 = lay[4 * j], lay[4 * j + 1], lay[4 * j + 2]
+    return buf[o:o + d0 * d1].reshape((d0, d1))
+
+
+@nb.njit(cache=True, inline="always")
+def _v3(buf, lay, j):
+    o, d0, d1, d2 = lay[4 * j], lay[4 * j + 1], lay[4 * j + 2], lay[4 * j + 3]
+    return buf[o:o + d0 * d1 * d2].reshape((d0, d1, d2))
+
+
+@nb.njit(cache=True, inline="always")
+def _vector_info(I, m, VI, VB):
+    """The vector env's per-stage integers and flags of ``info`` (fresh arrays of the caller)."""
+    for s in range(I.shape[0]):
+        VI[VI_TICK, s] = I[s, I_POS]
+        VI[VI_CLIPPED, s] = I[s, I_CLIPPED]
+        VI[VI_WHY, s] = I[s, I_WHY]
+        VI[VI_AMP, s] = np.int64(m[s, L.M_AMP_HIT])
+        VB[VB_TERM, s] = I[s, I_TERM] != 0
+        VB[VB_TRUNC, s] = I[s, I_TRUNC] != 0
+        VB[VB_DIVERGED, s] = m[s, L.M_STATUS] != L.STATUS_OK
+
+
+@nb.njit(cache=True, inline="always")
+def _unpack(LAY, FB, IB, EB):
+    """The views of the packed buffers, in the order of the kernel's stage loop's arguments."""
+    return (_v2(FB, LAY, SL_ACT), _v2(FB, LAY, SL_GAINVEC), _v2(FB, LAY, SL_AM), _v2(FB, LAY, SL_MKEY),
+            _v2(FB, LAY, SL_P), _v3(FB, LAY, SL_B), _v3(FB, LAY, SL_A), LAY[LAY_HKIND], _v3(FB, LAY, SL_HCOEF),
+            _v2(FB, LAY, SL_HTABLE), _v3(FB, LAY, SL_CCOEF), _v2(FB, LAY, SL_CTABLE), _v2(EB, LAY, SL_R),
+            _v2(EB, LAY, SL_UFF), _v3(EB, LAY, SL_NZ), _v3(EB, LAY, SL_OUT), LAY[LAY_RECORD] != 0,
+            _v3(FB, LAY, SL_SEG_GAINS), _v2(FB, LAY, SL_FS), _v2(FB, LAY, SL_CS), _v3(FB, LAY, SL_STK),
+            _v3(FB, LAY, SL_PRE), _v3(IB, LAY, SL_META), _v2(FB, LAY, SL_M), _v2(FB, LAY, SL_EPM),
+            _v2(IB, LAY, SL_I), _v2(FB, LAY, SL_F), _v1(FB, LAY, SL_C))
+
+
 @nb.njit(cache=True)
-def env_step(a, act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT,
-             record, seg_gains, fs, cs, stk, pre, meta, m, ep_m, I, F, C, OB, obs, RS):
+def env_step(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB):
     """One step of n stages without effects, not recording: :func:`step_begin`, :func:`advance_plain`
-    for the longest decision period, :func:`finish_batch` (``OB`` float32[2, n_obs]: the observation
-    box; ``RS`` float64[1 + NS, n]: the rewards, then the statistics ``S``).
+    for the longest decision period, :func:`finish_batch`, the vector info's ``VI``, ``VB``.
+
+    The persistent arrays are the packed buffers ``FB``, ``IB``, ``EB`` with their layout ``LAY``
+    (:func:`pack`, the ``SL_*`` slots); ``OB`` float32[2, n_obs] the observation box; ``MK`` the
+    scoring masks; the outputs are ``obs`` float32[n, n_obs], ``RS`` float64[1 + NS, n] (the rewards,
+    then the statistics ``S``), ``VI`` int64[NVI, n] and ``VB`` bool[NVB, n].
 
     :returns: (-1, or the flat index of the first non-finite action (then nothing was changed);
         stages whose episode ended; stages whose margin gains changed).
     """
+    (act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, OUT, record, seg_gains,
+     fs, cs, stk, pre, meta, m, ep_m, I, F, C) = _unpack(LAY, FB, IB, EB)
     bad, period = step_begin(a, act, gainvec, AM, mkey, seg_gains, I)
     if bad >= 0:
         return bad, 0, 0
     advance_plain(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
                   fs, cs, stk, pre, meta, m, I, period)
     finish_batch(m, ep_m, I, F, cs, fs, C, act, OB[0], OB[1], obs, RS[0], RS[1:])
+    _vector_info(I, m, VI, VB)
     return step_counts(I)
 
 
 @nb.njit(cache=True)
-def env_step_any(a, act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK,
-                 OUT, record, seg_gains, fs, cs, stk, pre, meta, m, ep_m, I, F, C, OB, obs, RS):
+def env_step_any(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB):
     """:func:`env_step` for any stages (effects on or off), recording or not (:func:`advance_stages`)."""
+    (act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, OUT, record, seg_gains,
+     fs, cs, stk, pre, meta, m, ep_m, I, F, C) = _unpack(LAY, FB, IB, EB)
     bad, period = step_begin(a, act, gainvec, AM, mkey, seg_gains, I)
     if bad >= 0:
         return bad, 0, 0
     advance_stages(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
                    fs, cs, stk, pre, meta, m, I, period)
     finish_batch(m, ep_m, I, F, cs, fs, C, act, OB[0], OB[1], obs, RS[0], RS[1:])
+    _vector_info(I, m, VI, VB)
     return step_counts(I)
