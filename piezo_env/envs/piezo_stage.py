@@ -116,7 +116,7 @@ class _Stages:
         self.OB = np.stack(cfg.obs_bounds()).astype(np.float32)          # observation box: lo, hi
         self.olo, self.ohi = self.OB[0], self.OB[1]
         self.AM = np.stack([cfg.idx.astype(np.float64), cfg.lo, cfg.hi])  # action j → gain column, lo, hi
-        self.S = np.full((K.NS, n), np.nan)
+        self.RS = np.full((1 + K.NS, n), np.nan)   # the last step's rewards and statistics
         #: episodes started so far (a cache of the episodes' constants compares it)
         self.started = 0
         self.n_done = self.n_changed = 0
@@ -147,6 +147,7 @@ class _Stages:
     amp = property(lambda self: self.F[:, K.F_AMP], doc="float64[n] reference amplitude [µm]")
     ema = property(lambda self: self.F[:, K.F_EMA], doc="float64[n] averaged amplifier-limit fraction")
     period = property(lambda self: self.I[:, K.I_PERIOD], doc="int64[n] ticks of a decision period")
+    S = property(lambda self: self.RS[1:], doc="float64[NS, n] the last period's statistics (``step_kernel.S_*``)")
 
     def start(self, s: int, rng: np.random.Generator, options: dict | None) -> None:
         options = dict(options or {})
@@ -180,11 +181,18 @@ class _Stages:
         return obs[idx]
 
     def actions64(self, action, n: int | None) -> np.ndarray:
-        """The action(s) as float64[n, n_act] (shape checked as ``EnvConfig.check_action`` does)."""
-        a = action if (type(action) is np.ndarray and action.dtype == np.float64) else np.asarray(action, np.float64)
+        """The action(s) as C-contiguous float64[n, n_act] (shape checked as ``EnvConfig.check_action``
+        does; a float64 array is not copied when it is already C-contiguous)."""
+        if type(action) is np.ndarray:
+            a = action if action.dtype == np.float64 else action.astype(np.float64)
+        else:
+            a = np.asarray(action, np.float64)
         if a.shape != (self._shape1 if n is None else self._shape_n):
             self.cfg.check_action(action, n)   # raises, naming the shape
-        return a.reshape(self._shape_n)
+        if n is None:
+            a = a[None]
+        # a strided or Fortran-ordered array would compile another variant of the step
+        return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
     def _kernel_args(self):
         """The compiled step and its persistent arguments (rebuilt when the batch reallocates its
@@ -203,8 +211,8 @@ class _Stages:
 
         :param vi, vb: int64[NVI, n] and bool[NVB, n] that receive the vector info's integers and flags
             (``step_kernel.VI_*``, ``VB_*``; default: a scratch of this object).
-        :returns: (observations float32[n, n_obs], rewards float64[n]); the period's accumulators are
-            in ``batch.m``, the flags in ``I``, the period's statistics in ``S``.
+        :returns: (observations float32[n, n_obs], ``RS`` float64[1 + NS, n]: the rewards ``RS[0]``, then
+            the period's statistics ``S``); the period's accumulators are in ``batch.m``, the flags in ``I``.
         """
         a = self.actions64(action, n)
         b = self.batch
@@ -212,14 +220,13 @@ class _Stages:
             b.set_record(record)
         fn, lay = self._kernel_args() if self._args_key != b.version else (self._fn, self._lay)
         obs = np.empty(self._obs_shape, np.float32)
-        rs = np.empty(self._rs_shape)
-        self.S = rs[1:]
+        self.RS = rs = np.empty(self._rs_shape)
         bad, self.n_done, self.n_changed = fn(a, lay, self.FB, self.IB, b.EB, self.OB, b.MK, obs, rs,
                                               self._vi if vi is None else vi, self._vb if vb is None else vb)
         if bad >= 0:
             self.cfg.check_action(a if n is not None else a[0], n)   # raises, naming the component
             raise AssertionError("unreachable: env_step refused a finite action")  # pragma: no cover
-        return obs, rs[0]
+        return obs, rs
 
     def apply(self, action, n: int | None) -> None:
         """Check the actions and write them into the gain vectors (the real-time backends' step)."""
@@ -229,16 +236,15 @@ class _Stages:
         K.apply_actions(a, self.action, self.gainvec, self.AM, self.I, self.mkey)
 
     def finish(self, m: np.ndarray, ticks: np.ndarray):
-        """Observation and reward after a period a real-time backend ran (accumulators ``m``)."""
+        """Observation and ``RS`` (as :meth:`step`) after a period a real-time backend ran (accumulators ``m``)."""
         b = self.batch
         b.kb.m[:] = m
         self.I[:, K.I_ADV] = ticks
         obs = np.empty(self._obs_shape, np.float32)
-        rs = np.empty(self._rs_shape)
-        self.S = rs[1:]
+        self.RS = rs = np.empty(self._rs_shape)
         K.finish_batch(b.kb.m, self.episode_m, self.I, self.F, b.cs, b.fs, self.C, self.action, self.olo, self.ohi,
-                       obs, rs[0], self.S)
-        return obs, rs[0]
+                       obs, rs[0], rs[1:])
+        return obs, rs
 
 
 def _spaces(cfg: EnvConfig):
@@ -487,7 +493,7 @@ class PiezoStageEnv(gym.Env):
         self._started = False
         self._signals: list[np.ndarray] = []
         self._hw = self._session = None
-        self._margin = None
+        self._margin = self._base_dict = None
         if self.backend != "sim":
             from ..hardware import make_backend
 
@@ -502,7 +508,8 @@ class PiezoStageEnv(gym.Env):
 
     # -- the step -----------------------------------------------------
     def _run(self, action):
-        """Apply ``action`` and run one decision period: ``(obs float32[1, n_obs], reward float64[1])``.
+        """Apply ``action`` and run one decision period: ``(obs float32[1, n_obs], RS float64[1 + NS, 1])``
+        (the reward ``RS[0, 0]``).
 
         ``"sim"``: one compiled call (:func:`~piezo_env.envs.step_kernel.env_step`). Other backends:
         the real-time session runs the same controller tick by tick behind the safety layer; a
@@ -515,9 +522,9 @@ class PiezoStageEnv(gym.Env):
             if not record:
                 return st.step(action, None, False)
             start = int(st.I[0, K.I_POS])
-            obs, rew = st.step(action, None, True)
+            obs, rs = st.step(action, None, True)
             self._signals.append(st.batch.OUT[0, start:start + int(st.I[0, K.I_ADV])].copy())
-            return obs, rew
+            return obs, rs
         st.apply(action, None)
         b = st.batch
         ref, k = b.refs[0], int(b.pos[0])
@@ -548,31 +555,35 @@ class PiezoStageEnv(gym.Env):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         st = self._st
-        obs, rew = self._run(action)
+        obs, rs = self._run(action)
         i = st.I[0].tolist()
         term, trunc = i[K.I_TERM], i[K.I_TRUNC]
-        info = self._info(st.batch.kb.m[0], i[K.I_CLIPPED], K.WHY[i[K.I_WHY]], i[K.I_MCHG])
+        info = self._info(st.batch.kb.m[0] if self.period_info else None, i[K.I_CLIPPED], K.WHY[i[K.I_WHY]],
+                          i[K.I_MCHG], i[K.I_POS])
         if term or trunc:
             self._started = False
             info["episode_metrics"] = _metrics(st.episode_m[0])
-        return obs[0], float(rew[0]), term != 0, trunc != 0, info
+        return obs[0], rs.item(0), term != 0, trunc != 0, info
 
-    def _info(self, m, clipped: int, why: str, margin_changed: bool = True) -> dict:
+    def _info(self, m, clipped: int, why: str, margin_changed: bool = True, tick: int | None = None) -> dict:
+        """The info of a step (``tick`` given; ``m`` the period's accumulators, None without
+        ``period_info``) or of ``reset`` (``tick`` and ``m`` None: the episode's constants are read
+        once, here; the base gains' dict is cached)."""
         st = self._st
-        if m is None:   # at reset: the episode's constants, once
+        reset = tick is None
+        if reset:
             self._static = {"reference": st.names[0], "frequency_hz": float(st.F[0, K.F_FREQ]),
                             "amplitude_um": float(st.F[0, K.F_AMP]), "noise_seed": int(st.noise_seed[0])}
-            self._base_dict = self.cfg.base_gains.as_dict()
-        info = {"metrics": None, "gains": None} if self.period_info or m is None else {}
-        if "gains" in info:
-            info["gains"] = g = dict(self._base_dict)
+            tick = int(st.I[0, K.I_POS])
+        if self.period_info or reset:
+            if self._base_dict is None or self._base_dict[0] is not self.cfg.base_gains:
+                self._base_dict = (self.cfg.base_gains, self.cfg.base_gains.as_dict())
+            g = dict(self._base_dict[1])
             g.update(zip(_GAIN_NAMES, st.gainvec[0, _GAIN_COLS].tolist()))
-        if m is not None and self.period_info:
-            info["metrics"] = _metrics(m)
-        info["action_clipped"] = clipped
-        info["tick"] = int(st.I[0, K.I_POS])
-        info.update(self._static)
-        info["termination"] = why or None
+            info = {"metrics": None if m is None else _metrics(m), "gains": g, "action_clipped": clipped,
+                    "tick": tick, **self._static, "termination": why or None}
+        else:
+            info = {"action_clipped": clipped, "tick": tick, **self._static, "termination": why or None}
         if self._margins is not None:
             if margin_changed or self._margin is None:
                 self._margin = float(self._margins(st.gainvec[:1])[0])
@@ -778,7 +789,8 @@ class PiezoStageVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         st = self._st
         VI, VB = np.empty(st._vi_shape, np.int64), np.empty(st._vb_shape, bool)
-        obs, rew = st.step(actions, self.num_envs, False, VI, VB)
+        obs, rs = st.step(actions, self.num_envs, False, VI, VB)
+        rew = rs[0]
         term, trunc = VB[K.VB_TERM], VB[K.VB_TRUNC]
         margins = None
         if self._margins is not None:

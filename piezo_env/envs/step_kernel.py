@@ -256,19 +256,46 @@ INLINE_TICKS = 4
 @nb.njit(cache=True, inline="always")
 def _run_plain(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
                fs, cs, stk, pre, meta, m, out, record, fx):
-    """:func:`_run` for a stage without effects, not recording.
+    """:func:`_run` for a stage without effects, not recording: the compiled ``run_stage_norec``."""
+    return run_stage_norec(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start,
+                           seg_gains, mask, fs, cs, stk, pre, meta, m, out)
+
+
+@nb.njit(cache=True, inline="always")
+def _advance_short(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, seg_gains,
+                   fs, cs, stk, pre, meta, m, I, nt):
+    """:func:`_advance` of stages without effects, not recording, for a period of ``nt`` ticks, at most
+    :data:`INLINE_TICKS` (e.g. ``decision_period=1``): the kernel's stage loop inlined.
 
     A call per stage of the compiled stage loop with its 23 array arguments costs ~0.5 µs of
-    argument passing and reference counting, ten times a tick, so short periods (at most
-    :data:`INLINE_TICKS`, e.g. ``decision_period=1``) run the stage loop inlined here. Its ticks are
-    slower (~200 ns against ~90 ns, measured with 64 stages: the loop sits inside two more loops),
-    so longer periods call the compiled ``run_stage_norec``. Both give the same numbers.
+    argument passing and reference counting, ten times a tick, so short periods run the loop
+    inlined here, on the stage's own rows; only a padded rest (a stage at its reference's end)
+    calls the compiled ``run_stage_norec``. Longer periods (:func:`_advance`) call it for every
+    stage: there the inlined loop's ticks are slower (~200 ns against ~90 ns with 64 stages).
+    Both give the same numbers as :func:`_advance`.
     """
-    if k1 - k0 <= INLINE_TICKS:
-        return run_stage(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains,
-                         mask, fs, cs, stk, pre, meta, m, out, False, False)
-    return run_stage_norec(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start,
-                            seg_gains, mask, fs, cs, stk, pre, meta, m, out)
+    seg_start = np.zeros(1, np.int64)
+    for s in range(P.shape[0]):
+        ms = m[s]
+        _clear_chunk(ms)
+        if ms[L.M_STATUS] != L.STATUS_OK:
+            I[s, I_ADV] = 0
+            continue
+        pos = I[s, I_POS]
+        q = min(I[s, I_LEN] - pos, nt)
+        stop = run_stage(pos, pos + q, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, R[s], UFF, NZ[s],
+                         seg_start, seg_gains[s], MK[s], fs[s], cs[s], stk[s], pre[s], meta[s], ms, OUT[s],
+                         False, False) - pos
+        if stop == q and q < nt:   # the padding: held reference, no noise, unscored
+            npad = nt - q
+            stop += run_stage_norec(0, npad, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable,
+                                    np.full(npad, R[s, I[s, I_LEN] - 1]), UFF, np.zeros((npad, L.NNOISE)),
+                                    seg_start, seg_gains[s], np.zeros(npad, np.uint8), fs[s], cs[s], stk[s],
+                                    pre[s], meta[s], ms, OUT[s])
+        if ms[L.M_STATUS] != L.STATUS_OK:
+            ms[L.M_STOP_TICK] = pos + stop
+        I[s, I_ADV] = min(stop, q)
+        I[s, I_POS] = pos + q
 
 
 @nb.njit(cache=True, inline="always")
@@ -335,9 +362,19 @@ def advance_stages(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK,
 @nb.njit(cache=True)
 def advance_plain(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
                   fs, cs, stk, pre, meta, m, I, n_ticks):
-    """:func:`_advance` for stages without effects, not recording."""
-    _advance(_run_plain, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
-             fs, cs, stk, pre, meta, m, I, n_ticks)
+    """:func:`_advance` for stages without effects, not recording (:func:`_advance_short` for a period of
+    at most :data:`INLINE_TICKS` ticks)."""
+    rem_max = 1
+    for s in range(P.shape[0]):
+        rem = I[s, I_LEN] - I[s, I_POS]
+        if rem > rem_max:
+            rem_max = rem
+    if min(n_ticks, rem_max) <= INLINE_TICKS:
+        _advance_short(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, seg_gains,
+                       fs, cs, stk, pre, meta, m, I, min(n_ticks, rem_max))
+    else:
+        _advance(_run_plain, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
+                 fs, cs, stk, pre, meta, m, I, n_ticks)
 
 
 @nb.njit(cache=True)
