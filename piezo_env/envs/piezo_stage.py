@@ -201,8 +201,12 @@ class _Stages:
         if self._args_key != b.version:   # set_record and a longer episode reallocate (and count)
             self._args_key = b.version
             self._fn = K.env_step_any if (b.record or b.fx) else K.env_step
-            lay = np.concatenate([self._lay_fixed, b.elay]).ravel()
-            assert lay.size == 4 * K.NSL
+            lay = np.concatenate([self._lay_fixed, b.elay])
+            # the compiled step makes its views without bounds checks: every slot inside its buffer
+            sizes = [self.FB.size] * K.SL_META + [self.IB.size] * (K.SL_R - K.SL_META) + [b.EB.size] * (K.NSL - K.SL_R)
+            if lay.shape != (K.NSL, 4) or np.any(lay[:, 0] + lay[:, 1:].prod(axis=1) > sizes) or np.any(lay < 0):
+                raise AssertionError(f"packed step arguments: a slot outside its buffer ({lay.tolist()})")
+            lay = lay.ravel()
             self._lay = np.concatenate([lay, [self.sim.hkind, int(b.record)]]).astype(np.int64)
         return self._fn, self._lay
 

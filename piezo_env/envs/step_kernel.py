@@ -24,6 +24,11 @@ Array arguments (n stages; ``layout`` and ``envs.core`` name the columns):
 * ``C`` float64[NC]: the constants (tick [s], τ of the EMA [s], saturation limit, safety penalty,
   the five reward weights, the observer's c_p, c_e, T_em, the vector env's ``max_episode_steps``
   (0: none)).
+
+:func:`env_step` itself takes these and the kernel's arrays packed (:func:`pack`, the ``SL_*``
+slots of the layout table ``LAY``): unboxing an array argument costs ~50 ns, and the 33 separate
+arguments it took were ~3 µs of a ~9 µs single-env step; now there are 11, and the views are
+made by :func:`_view` (not ``reshape``).
 """
 
 from __future__ import annotations
@@ -32,6 +37,10 @@ import math
 
 import numba as nb
 import numpy as np
+from numba.core import cgutils, types
+from numba.core.imputils import impl_ret_borrowed
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array, populate_array
 
 from .. import layout as L
 from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_SYNC
@@ -491,22 +500,48 @@ def pack(arrays, dtype):
     return buf, views, lay
 
 
+@intrinsic
+def _view(typingctx, buf, offset, shape):
+    """A C-contiguous view ``buf[offset:offset + prod(shape)]`` in ``shape`` (a tuple of ints) of a
+    1-D C-contiguous array, sharing its memory and keeping it alive, as ``reshape`` of that slice
+    gives it, but built in place: numba's ``reshape`` calls a C helper (~14 ns a view, ~1.3 µs of
+    a step's 28 views, measured). No bounds check: the offsets and shapes come from :func:`pack`
+    (``_Stages._kernel_args`` checks that every slot fits its buffer)."""
+    if not (isinstance(buf, types.Array) and buf.ndim == 1 and buf.layout == "C"
+            and isinstance(offset, types.Integer) and isinstance(shape, types.UniTuple)
+            and isinstance(shape.dtype, types.Integer)):
+        return None
+    retty = types.Array(buf.dtype, len(shape), "C")
+
+    def codegen(context, builder, sig, args):
+        src = make_array(sig.args[0])(context, builder, args[0])
+        dims = [context.cast(builder, d, shape.dtype, types.intp) for d in cgutils.unpack_tuple(builder, args[2])]
+        strides, step = [], src.itemsize
+        for d in reversed(dims):
+            strides.insert(0, step)
+            step = builder.mul(step, d)
+        off = context.cast(builder, args[1], sig.args[1], types.intp)
+        dst = make_array(retty)(context, builder)
+        populate_array(dst, data=builder.gep(src.data, [off]), shape=dims, strides=strides, itemsize=src.itemsize,
+                       meminfo=src.meminfo, parent=src.parent)
+        return impl_ret_borrowed(context, builder, retty, dst._getvalue())
+
+    return retty(buf, offset, shape), codegen
+
+
 @nb.njit(cache=True, inline="always")
 def _v1(buf, lay, j):
-    o = lay[4 * j]
-    return buf[o:o + lay[4 * j + 1]]
+    return _view(buf, lay[4 * j], (lay[4 * j + 1],))
 
 
 @nb.njit(cache=True, inline="always")
 def _v2(buf, lay, j):
-    o, d0, d1 = lay[4 * j], lay[4 * j + 1], lay[4 * j + 2]
-    return buf[o:o + d0 * d1].reshape((d0, d1))
+    return _view(buf, lay[4 * j], (lay[4 * j + 1], lay[4 * j + 2]))
 
 
 @nb.njit(cache=True, inline="always")
 def _v3(buf, lay, j):
-    o, d0, d1, d2 = lay[4 * j], lay[4 * j + 1], lay[4 * j + 2], lay[4 * j + 3]
-    return buf[o:o + d0 * d1 * d2].reshape((d0, d1, d2))
+    return _view(buf, lay[4 * j], (lay[4 * j + 1], lay[4 * j + 2], lay[4 * j + 3]))
 
 
 @nb.njit(cache=True, inline="always")
