@@ -682,9 +682,10 @@ class PiezoStageVectorEnv(VectorEnv):
     [Hz], ``amplitude_um`` [µm], ``noise_seed``, ``tick``, ``reference``, ``termination`` (""
     while running) and ``robust_margin`` (as :class:`PiezoStageEnv`'s; left out with
     ``robust_margin=False``). ``final_info`` holds the same keys with masks True for the stages
-    that ended. The masks of one ``info`` are one shared read-only array, and ``reference``,
+    that ended. The masks of ``info`` are one read-only array shared by all steps, ``reference``,
     ``frequency_hz``, ``amplitude_um`` and ``noise_seed`` are read-only arrays shared by the steps
-    of an episode (copy them to change them). ``period_info`` is accepted (the registered ids
+    of an episode, and ``termination`` of a step where no stage ended is one read-only array of
+    "" shared by such steps (copy them to change them); the other arrays are each step's own. ``period_info`` is accepted (the registered ids
     pass it) and has nothing to leave out: this ``info`` has no per-period dicts. No rendering.
     """
 
@@ -720,6 +721,9 @@ class PiezoStageVectorEnv(VectorEnv):
                 raise ValueError(f"max_episode_steps = {max_episode_steps!r}: an integer >= 1 or None")
             self._st.C[K.C_MAX_STEPS] = float(max_episode_steps)
         self._all = np.ones(self.num_envs, bool)
+        self._all.flags.writeable = False
+        self._no_why = np.full(self.num_envs, "", dtype=object)
+        self._no_why.flags.writeable = False
         self._mval = None
         self._started = False
 
@@ -751,14 +755,17 @@ class PiezoStageVectorEnv(VectorEnv):
             self._const = arrs
         return self._const
 
-    def _info(self, S, VI, VB, margins) -> dict[str, Any]:
+    def _info(self, S, VI, VB, margins, why_none: bool = False) -> dict[str, Any]:
         """The batched info of a period (statistics ``S``, the step's integers ``VI`` and flags ``VB``,
-        ``step_kernel.VI_*``, ``VB_*``), each key with its ``_key`` mask (one shared read-only array).
-        The episodes' constants (reference, frequency, amplitude, noise seed) are read-only arrays
-        shared by the steps of an episode; every other array is this step's own."""
+        ``step_kernel.VI_*``, ``VB_*``), each key with its ``_key`` mask (one read-only array shared by
+        all steps). The episodes' constants (reference, frequency, amplitude, noise seed) are read-only
+        arrays shared by the steps of an episode, and ``termination`` of a step where no stage ended
+        (``why_none``) is one read-only array of "" shared by such steps; every other array is this
+        step's own."""
         names, freq, amp, seeds = self._constants()
-        mask = self._all.copy()
-        mask.flags.writeable = False
+        mask = self._all   # read-only, shared by the steps
+        # no stage ended: every termination code is 0 (a code is set only with terminated or truncated)
+        why = self._no_why if why_none else _WHY[VI[K.VI_WHY]]
         info = {
             "error_std_nm_a": S[K.S_STD_A], "_error_std_nm_a": mask,
             "error_std_nm_b": S[K.S_STD_B], "_error_std_nm_b": mask,
@@ -773,7 +780,7 @@ class PiezoStageVectorEnv(VectorEnv):
             "noise_seed": seeds, "_noise_seed": mask,
             "tick": VI[K.VI_TICK], "_tick": mask,
             "reference": names, "_reference": mask,
-            "termination": _WHY[VI[K.VI_WHY]], "_termination": mask,
+            "termination": why, "_termination": mask,
         }
         if margins is not None:
             info["robust_margin"] = margins
@@ -802,7 +809,7 @@ class PiezoStageVectorEnv(VectorEnv):
                 chg = st.I[:, K.I_MCHG] != 0
                 self._mval[chg] = self._margins(st.gainvec[chg])
             margins = self._mval.copy()
-        info = self._info(st.S, VI, VB, margins)
+        info = self._info(st.S, VI, VB, margins, st.n_done == 0)
         if st.n_done:
             done = term | trunc
             idx = np.flatnonzero(done)
