@@ -165,3 +165,41 @@ def test_scheduling_id_leaves_out_the_period_dicts_and_vectorises():
     venv = gym.make_vec("piezo_env/PiezoStageScheduling-v0", num_envs=3, vectorization_mode="vector_entry_point")
     obs, vinfo = venv.reset(seed=0)
     assert obs.shape == (3, 26) and not vinfo["_tick"].flags.writeable
+
+
+def test_packed_buffers_views_and_fresh_vector_info():
+    """The step's persistent arrays are views of its packed buffers (step_kernel.pack); a strided
+    float64 action gives the same step as its contiguous copy without compiling another variant;
+    the vector env's per-step arrays stay as they were when a later step runs."""
+    from piezo_env.envs import step_kernel as K
+
+    a = [np.arange(6.0).reshape(2, 3), np.arange(24.0).reshape(2, 3, 4), np.arange(5.0)]
+    buf, views, lay = K.pack(a, np.float64)
+    assert buf.size == 35 and lay.tolist() == [[0, 2, 3, 1], [6, 2, 3, 4], [30, 5, 1, 1]]
+    for x, v in zip(a, views):
+        assert np.array_equal(x, v) and np.shares_memory(v, buf) and v.flags.c_contiguous
+    env = PiezoStageEnv(decision_period=1)
+    st = env._st
+    assert np.shares_memory(st.I, st.IB) and np.shares_memory(st.batch.kb.fs, st.FB)
+    assert np.shares_memory(st.batch.NZ, st.batch.EB)
+    twin = PiezoStageEnv(decision_period=1)
+    env.reset(seed=3)
+    twin.reset(seed=3)
+    wide = np.zeros((5, 2))
+    wide[:, 0] = [0.3, -0.2, 0.1, 0.5, -0.4]
+    o2, r2, *_ = twin.step(np.ascontiguousarray(wide[:, 0]))
+    n_sig = len(K.env_step.signatures)
+    o1, r1, *_ = env.step(wide[:, 0])                                 # strided float64
+    assert np.array_equal(o1, o2) and r1 == r2 and len(K.env_step.signatures) == n_sig
+    venv = PiezoStageVectorEnv(3, decision_period=1)
+    venv.reset(seed=0)
+    act = np.zeros((3, 5), np.float32)
+    _, rew, term, trunc, info = venv.step(act)
+    kept = {k: v.copy() for k, v in info.items()}
+    kept_rew, kept_term = rew.copy(), term.copy()
+    for _ in range(3):
+        venv.step(act + 0.5)
+    for k, v in info.items():
+        assert np.array_equal(v, kept[k], equal_nan=v.dtype.kind == "f"), k
+    assert np.array_equal(rew, kept_rew) and np.array_equal(term, kept_term)
+    assert info["tick"].tolist() == [1, 1, 1] and not info["_tick"].flags.writeable
