@@ -116,19 +116,38 @@ class _Stages:
         self.OB = np.stack(cfg.obs_bounds()).astype(np.float32)          # observation box: lo, hi
         self.olo, self.ohi = self.OB[0], self.OB[1]
         self.AM = np.stack([cfg.idx.astype(np.float64), cfg.lo, cfg.hi])  # action j → gain column, lo, hi
-        self.S = np.full((K.NS, n), np.nan)
+        self.RS = np.full((1 + K.NS, n), np.nan)   # the last step's rewards and statistics
         #: episodes started so far (a cache of the episodes' constants compares it)
         self.started = 0
         self.n_done = self.n_changed = 0
         self._args_key = None
         self._obs_shape, self._rs_shape = (n, cfg.n_obs), (1 + K.NS, n)
+        self._vi_shape, self._vb_shape = (K.NVI, n), (K.NVB, n)
+        #: the single env's scratch for the vector info (the vector env allocates it per step)
+        self._vi, self._vb = np.empty(self._vi_shape, np.int64), np.empty(self._vb_shape, bool)
         na = len(cfg.action_gains)
         self._shape1, self._shape_n = (na,), (n, na)
+        self._pack()
+
+    def _pack(self) -> None:
+        """Move the persistent arrays of the step (this object's and the batch's) into the two buffers
+        of the compiled step, ``FB`` float64 and ``IB`` int64 (``step_kernel.pack``); the attributes
+        become views of them (same shapes and values; the batch's ``kb.P`` etc. too)."""
+        b, kb = self.batch, self.batch.kb
+        self.FB, views, flay = K.pack([self.action, self.gainvec, self.AM, self.mkey, kb.P, kb.B, kb.A, kb.hcoef,
+                                       self.sim.htable, kb.ccoef, kb.ctable, b.seg_gains, kb.fs, kb.cs, kb.stk,
+                                       kb.pre, kb.m, self.episode_m, self.F, self.C], np.float64)
+        (self.action, self.gainvec, self.AM, self.mkey, kb.P, kb.B, kb.A, kb.hcoef, _, kb.ccoef, kb.ctable,
+         b.seg_gains, kb.fs, kb.cs, kb.stk, kb.pre, kb.m, self.episode_m, self.F, self.C) = views
+        self.IB, (kb.meta, b.I), ilay = K.pack([kb.meta, b.I], np.int64)
+        self.I = b.I
+        self._lay_fixed = np.concatenate([flay, ilay])
 
     freq = property(lambda self: self.F[:, K.F_FREQ], doc="float64[n] reference frequency [Hz] (0 = stair)")
     amp = property(lambda self: self.F[:, K.F_AMP], doc="float64[n] reference amplitude [µm]")
     ema = property(lambda self: self.F[:, K.F_EMA], doc="float64[n] averaged amplifier-limit fraction")
     period = property(lambda self: self.I[:, K.I_PERIOD], doc="int64[n] ticks of a decision period")
+    S = property(lambda self: self.RS[1:], doc="float64[NS, n] the last period's statistics (``step_kernel.S_*``)")
 
     def start(self, s: int, rng: np.random.Generator, options: dict | None) -> None:
         options = dict(options or {})
@@ -162,43 +181,56 @@ class _Stages:
         return obs[idx]
 
     def actions64(self, action, n: int | None) -> np.ndarray:
-        """The action(s) as float64[n, n_act] (shape checked as ``EnvConfig.check_action`` does)."""
-        a = action if (type(action) is np.ndarray and action.dtype == np.float64) else np.asarray(action, np.float64)
+        """The action(s) as C-contiguous float64[n, n_act] (shape checked as ``EnvConfig.check_action``
+        does; a float64 array is not copied when it is already C-contiguous)."""
+        if type(action) is np.ndarray:
+            a = action if action.dtype == np.float64 else action.astype(np.float64)
+        else:
+            a = np.asarray(action, np.float64)
         if a.shape != (self._shape1 if n is None else self._shape_n):
             self.cfg.check_action(action, n)   # raises, naming the shape
-        return a.reshape(self._shape_n)
+        if n is None:
+            a = a[None]
+        # a strided or Fortran-ordered array would compile another variant of the step
+        return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
     def _kernel_args(self):
-        """The compiled step's persistent arrays, in its argument order (rebuilt when the batch
-        reallocates its episode arrays): ``fn(a, *args, obs, RS)``."""
-        b, kb, sim = self.batch, self.batch.kb, self.sim
+        """The compiled step and its persistent arguments (rebuilt when the batch reallocates its
+        episode arrays): ``fn(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB)``."""
+        b = self.batch
         if self._args_key != b.version:   # set_record and a longer episode reallocate (and count)
             self._args_key = b.version
             self._fn = K.env_step_any if (b.record or b.fx) else K.env_step
-            self._args = (self.action, self.gainvec, self.AM, self.mkey, kb.P, kb.B, kb.A, sim.hkind, kb.hcoef,
-                          sim.htable, kb.ccoef, kb.ctable, b.R, b.UFF, b.NZ, b.MK, b.OUT, b.record, b.seg_gains,
-                          kb.fs, kb.cs, kb.stk, kb.pre, kb.meta, kb.m, self.episode_m, self.I, self.F, self.C,
-                          self.OB)
-        return self._fn, self._args
+            lay = np.concatenate([self._lay_fixed, b.elay])
+            # the compiled step makes its views without bounds checks: every slot inside its buffer
+            sizes = [self.FB.size] * K.SL_META + [self.IB.size] * (K.SL_R - K.SL_META) + [b.EB.size] * (K.NSL - K.SL_R)
+            if lay.shape != (K.NSL, 4) or np.any(lay[:, 0] + lay[:, 1:].prod(axis=1) > sizes) or np.any(lay < 0):
+                raise AssertionError(f"packed step arguments: a slot outside its buffer ({lay.tolist()})")
+            lay = lay.ravel()
+            self._lay = np.concatenate([lay, [self.sim.hkind, int(b.record)]]).astype(np.int64)
+        return self._fn, self._lay
 
-    def step(self, action, n: int | None, record: bool = False):
+    def step(self, action, n: int | None, record: bool = False, vi=None, vb=None):
         """Apply the actions and run one decision period of every stage on the twin (one compiled call).
 
-        :returns: (observations float32[n, n_obs], rewards float64[n]); the period's accumulators are
-            in ``batch.m``, the flags in ``I``, the period's statistics in ``S``.
+        :param vi, vb: int64[NVI, n] and bool[NVB, n] that receive the vector info's integers and flags
+            (``step_kernel.VI_*``, ``VB_*``; default: a scratch of this object).
+        :returns: (observations float32[n, n_obs], ``RS`` float64[1 + NS, n]: the rewards ``RS[0]``, then
+            the period's statistics ``S``); the period's accumulators are in ``batch.m``, the flags in ``I``.
         """
         a = self.actions64(action, n)
-        if record != self.batch.record:
-            self.batch.set_record(record)
-        fn, args = self._kernel_args()
+        b = self.batch
+        if record != b.record:
+            b.set_record(record)
+        fn, lay = self._kernel_args() if self._args_key != b.version else (self._fn, self._lay)
         obs = np.empty(self._obs_shape, np.float32)
-        rs = np.empty(self._rs_shape)
-        self.S = rs[1:]
-        bad, self.n_done, self.n_changed = fn(a, *args, obs, rs)
+        self.RS = rs = np.empty(self._rs_shape)
+        bad, self.n_done, self.n_changed = fn(a, lay, self.FB, self.IB, b.EB, self.OB, b.MK, obs, rs,
+                                              self._vi if vi is None else vi, self._vb if vb is None else vb)
         if bad >= 0:
             self.cfg.check_action(a if n is not None else a[0], n)   # raises, naming the component
             raise AssertionError("unreachable: env_step refused a finite action")  # pragma: no cover
-        return obs, rs[0]
+        return obs, rs
 
     def apply(self, action, n: int | None) -> None:
         """Check the actions and write them into the gain vectors (the real-time backends' step)."""
@@ -208,16 +240,15 @@ class _Stages:
         K.apply_actions(a, self.action, self.gainvec, self.AM, self.I, self.mkey)
 
     def finish(self, m: np.ndarray, ticks: np.ndarray):
-        """Observation and reward after a period a real-time backend ran (accumulators ``m``)."""
+        """Observation and ``RS`` (as :meth:`step`) after a period a real-time backend ran (accumulators ``m``)."""
         b = self.batch
         b.kb.m[:] = m
         self.I[:, K.I_ADV] = ticks
         obs = np.empty(self._obs_shape, np.float32)
-        rs = np.empty(self._rs_shape)
-        self.S = rs[1:]
+        self.RS = rs = np.empty(self._rs_shape)
         K.finish_batch(b.kb.m, self.episode_m, self.I, self.F, b.cs, b.fs, self.C, self.action, self.olo, self.ohi,
-                       obs, rs[0], self.S)
-        return obs, rs[0]
+                       obs, rs[0], rs[1:])
+        return obs, rs
 
 
 def _spaces(cfg: EnvConfig):
@@ -466,7 +497,7 @@ class PiezoStageEnv(gym.Env):
         self._started = False
         self._signals: list[np.ndarray] = []
         self._hw = self._session = None
-        self._margin = None
+        self._margin = self._base_dict = None
         if self.backend != "sim":
             from ..hardware import make_backend
 
@@ -481,7 +512,8 @@ class PiezoStageEnv(gym.Env):
 
     # -- the step -----------------------------------------------------
     def _run(self, action):
-        """Apply ``action`` and run one decision period: ``(obs float32[1, n_obs], reward float64[1])``.
+        """Apply ``action`` and run one decision period: ``(obs float32[1, n_obs], RS float64[1 + NS, 1])``
+        (the reward ``RS[0, 0]``).
 
         ``"sim"``: one compiled call (:func:`~piezo_env.envs.step_kernel.env_step`). Other backends:
         the real-time session runs the same controller tick by tick behind the safety layer; a
@@ -494,9 +526,9 @@ class PiezoStageEnv(gym.Env):
             if not record:
                 return st.step(action, None, False)
             start = int(st.I[0, K.I_POS])
-            obs, rew = st.step(action, None, True)
+            obs, rs = st.step(action, None, True)
             self._signals.append(st.batch.OUT[0, start:start + int(st.I[0, K.I_ADV])].copy())
-            return obs, rew
+            return obs, rs
         st.apply(action, None)
         b = st.batch
         ref, k = b.refs[0], int(b.pos[0])
@@ -527,31 +559,35 @@ class PiezoStageEnv(gym.Env):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         st = self._st
-        obs, rew = self._run(action)
+        obs, rs = self._run(action)
         i = st.I[0].tolist()
         term, trunc = i[K.I_TERM], i[K.I_TRUNC]
-        info = self._info(st.batch.kb.m[0], i[K.I_CLIPPED], K.WHY[i[K.I_WHY]], i[K.I_MCHG])
+        info = self._info(st.batch.kb.m[0] if self.period_info else None, i[K.I_CLIPPED], K.WHY[i[K.I_WHY]],
+                          i[K.I_MCHG], i[K.I_POS])
         if term or trunc:
             self._started = False
             info["episode_metrics"] = _metrics(st.episode_m[0])
-        return obs[0], float(rew[0]), term != 0, trunc != 0, info
+        return obs[0], rs.item(0), term != 0, trunc != 0, info
 
-    def _info(self, m, clipped: int, why: str, margin_changed: bool = True) -> dict:
+    def _info(self, m, clipped: int, why: str, margin_changed: bool = True, tick: int | None = None) -> dict:
+        """The info of a step (``tick`` given; ``m`` the period's accumulators, None without
+        ``period_info``) or of ``reset`` (``tick`` and ``m`` None: the episode's constants are read
+        once, here; the base gains' dict is cached)."""
         st = self._st
-        if m is None:   # at reset: the episode's constants, once
+        reset = tick is None
+        if reset:
             self._static = {"reference": st.names[0], "frequency_hz": float(st.F[0, K.F_FREQ]),
                             "amplitude_um": float(st.F[0, K.F_AMP]), "noise_seed": int(st.noise_seed[0])}
-            self._base_dict = self.cfg.base_gains.as_dict()
-        info = {"metrics": None, "gains": None} if self.period_info or m is None else {}
-        if "gains" in info:
-            info["gains"] = g = dict(self._base_dict)
+            tick = int(st.I[0, K.I_POS])
+        if self.period_info or reset:
+            if self._base_dict is None or self._base_dict[0] is not self.cfg.base_gains:
+                self._base_dict = (self.cfg.base_gains, self.cfg.base_gains.as_dict())
+            g = dict(self._base_dict[1])
             g.update(zip(_GAIN_NAMES, st.gainvec[0, _GAIN_COLS].tolist()))
-        if m is not None and self.period_info:
-            info["metrics"] = _metrics(m)
-        info["action_clipped"] = clipped
-        info["tick"] = int(st.I[0, K.I_POS])
-        info.update(self._static)
-        info["termination"] = why or None
+            info = {"metrics": None if m is None else _metrics(m), "gains": g, "action_clipped": clipped,
+                    "tick": tick, **self._static, "termination": why or None}
+        else:
+            info = {"action_clipped": clipped, "tick": tick, **self._static, "termination": why or None}
         if self._margins is not None:
             if margin_changed or self._margin is None:
                 self._margin = float(self._margins(st.gainvec[:1])[0])
@@ -646,9 +682,10 @@ class PiezoStageVectorEnv(VectorEnv):
     [Hz], ``amplitude_um`` [µm], ``noise_seed``, ``tick``, ``reference``, ``termination`` (""
     while running) and ``robust_margin`` (as :class:`PiezoStageEnv`'s; left out with
     ``robust_margin=False``). ``final_info`` holds the same keys with masks True for the stages
-    that ended. The masks of one ``info`` are one shared read-only array, and ``reference``,
+    that ended. The masks of ``info`` are one read-only array shared by all steps, ``reference``,
     ``frequency_hz``, ``amplitude_um`` and ``noise_seed`` are read-only arrays shared by the steps
-    of an episode (copy them to change them). ``period_info`` is accepted (the registered ids
+    of an episode, and ``termination`` of a step where no stage ended is one read-only array of
+    "" shared by such steps (copy them to change them); the other arrays are each step's own. ``period_info`` is accepted (the registered ids
     pass it) and has nothing to leave out: this ``info`` has no per-period dicts. No rendering.
     """
 
@@ -684,6 +721,9 @@ class PiezoStageVectorEnv(VectorEnv):
                 raise ValueError(f"max_episode_steps = {max_episode_steps!r}: an integer >= 1 or None")
             self._st.C[K.C_MAX_STEPS] = float(max_episode_steps)
         self._all = np.ones(self.num_envs, bool)
+        self._all.flags.writeable = False
+        self._no_why = np.full(self.num_envs, "", dtype=object)
+        self._no_why.flags.writeable = False
         self._mval = None
         self._started = False
 
@@ -715,53 +755,61 @@ class PiezoStageVectorEnv(VectorEnv):
             self._const = arrs
         return self._const
 
-    def _info(self, S, m, It, margins) -> dict[str, Any]:
-        """The batched info of a period (statistics ``S``, accumulators ``m``, the transposed integers
-        ``It`` of ``_Stages.I``), each key with its ``_key`` mask. The episodes' constants (reference,
-        frequency, amplitude, noise seed) are read-only arrays shared by the steps of an episode."""
+    def _info(self, S, VI, VB, margins, why_none: bool = False) -> dict[str, Any]:
+        """The batched info of a period (statistics ``S``, the step's integers ``VI`` and flags ``VB``,
+        ``step_kernel.VI_*``, ``VB_*``), each key with its ``_key`` mask (one read-only array shared by
+        all steps). The episodes' constants (reference, frequency, amplitude, noise seed) are read-only
+        arrays shared by the steps of an episode, and ``termination`` of a step where no stage ended
+        (``why_none``) is one read-only array of "" shared by such steps; every other array is this
+        step's own."""
         names, freq, amp, seeds = self._constants()
+        mask = self._all   # read-only, shared by the steps
+        # no stage ended: every termination code is 0 (a code is set only with terminated or truncated)
+        why = self._no_why if why_none else _WHY[VI[K.VI_WHY]]
         info = {
-            "error_std_nm_a": S[K.S_STD_A],
-            "error_std_nm_b": S[K.S_STD_B],
-            "sync_std_nm": S[K.S_STD_SYNC],
-            "effort_rms_v_u0": S[K.S_EFF0],
-            "effort_rms_v_u1": S[K.S_EFF1],
-            "amplifier_limit": m[:, L.M_AMP_HIT].astype(np.int64),
-            "diverged": m[:, L.M_STATUS] != L.STATUS_OK,
-            "action_clipped": It[K.I_CLIPPED],
-            "frequency_hz": freq,
-            "amplitude_um": amp,
-            "noise_seed": seeds,
-            "tick": It[K.I_POS],
-            "reference": names,
-            "termination": _WHY[It[K.I_WHY]],
+            "error_std_nm_a": S[K.S_STD_A], "_error_std_nm_a": mask,
+            "error_std_nm_b": S[K.S_STD_B], "_error_std_nm_b": mask,
+            "sync_std_nm": S[K.S_STD_SYNC], "_sync_std_nm": mask,
+            "effort_rms_v_u0": S[K.S_EFF0], "_effort_rms_v_u0": mask,
+            "effort_rms_v_u1": S[K.S_EFF1], "_effort_rms_v_u1": mask,
+            "amplifier_limit": VI[K.VI_AMP], "_amplifier_limit": mask,
+            "diverged": VB[K.VB_DIVERGED], "_diverged": mask,
+            "action_clipped": VI[K.VI_CLIPPED], "_action_clipped": mask,
+            "frequency_hz": freq, "_frequency_hz": mask,
+            "amplitude_um": amp, "_amplitude_um": mask,
+            "noise_seed": seeds, "_noise_seed": mask,
+            "tick": VI[K.VI_TICK], "_tick": mask,
+            "reference": names, "_reference": mask,
+            "termination": why, "_termination": mask,
         }
         if margins is not None:
             info["robust_margin"] = margins
-        return _with_masks(info, self._all)
+            info["_robust_margin"] = mask
+        return info
 
     def _fresh_info(self) -> dict[str, Any]:
         """The info of stages at the start of their episode (after ``reset``)."""
         n = self.num_envs
-        It = np.zeros((K.NI, n), np.int64)
-        It[K.I_POS] = self._st.I[:, K.I_POS]
-        return self._info(np.full((K.NS, n), np.nan), new_accumulators(n), It,
+        VI = np.zeros((K.NVI, n), np.int64)
+        VI[K.VI_TICK] = self._st.I[:, K.I_POS]
+        return self._info(np.full((K.NS, n), np.nan), VI, np.zeros((K.NVB, n), bool),
                           None if self._mval is None else self._mval.copy())
 
     def step(self, actions):
         if not self._started:
             raise RuntimeError("call reset() before step()")
         st = self._st
-        obs, rew = st.step(actions, self.num_envs)
-        It = st.I.T.copy()
-        term, trunc = It[K.I_TERM] != 0, It[K.I_TRUNC] != 0
+        VI, VB = np.empty(st._vi_shape, np.int64), np.empty(st._vb_shape, bool)
+        obs, rs = st.step(actions, self.num_envs, False, VI, VB)
+        rew = rs[0]
+        term, trunc = VB[K.VB_TERM], VB[K.VB_TRUNC]
         margins = None
         if self._margins is not None:
             if st.n_changed:
-                chg = It[K.I_MCHG] != 0
+                chg = st.I[:, K.I_MCHG] != 0
                 self._mval[chg] = self._margins(st.gainvec[chg])
             margins = self._mval.copy()
-        info = self._info(st.S, st.batch.kb.m, It, margins)
+        info = self._info(st.S, VI, VB, margins, st.n_done == 0)
         if st.n_done:
             done = term | trunc
             idx = np.flatnonzero(done)

@@ -24,6 +24,11 @@ Array arguments (n stages; ``layout`` and ``envs.core`` name the columns):
 * ``C`` float64[NC]: the constants (tick [s], τ of the EMA [s], saturation limit, safety penalty,
   the five reward weights, the observer's c_p, c_e, T_em, the vector env's ``max_episode_steps``
   (0: none)).
+
+:func:`env_step` itself takes these and the kernel's arrays packed (:func:`pack`, the ``SL_*``
+slots of the layout table ``LAY``): unboxing an array argument costs ~50 ns, and the 33 separate
+arguments it took were ~3 µs of a ~9 µs single-env step; now there are 11, and the views are
+made by :func:`_view` (not ``reshape``).
 """
 
 from __future__ import annotations
@@ -32,6 +37,10 @@ import math
 
 import numba as nb
 import numpy as np
+from numba.core import cgutils, types
+from numba.core.imputils import impl_ret_borrowed
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array, populate_array
 
 from .. import layout as L
 from ..control.controller import CS_F1_0, CS_F1_1, CS_INTEG, CS_SYNC
@@ -256,19 +265,46 @@ INLINE_TICKS = 4
 @nb.njit(cache=True, inline="always")
 def _run_plain(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains, mask,
                fs, cs, stk, pre, meta, m, out, record, fx):
-    """:func:`_run` for a stage without effects, not recording.
+    """:func:`_run` for a stage without effects, not recording: the compiled ``run_stage_norec``."""
+    return run_stage_norec(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start,
+                           seg_gains, mask, fs, cs, stk, pre, meta, m, out)
+
+
+@nb.njit(cache=True, inline="always")
+def _advance_short(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, seg_gains,
+                   fs, cs, stk, pre, meta, m, I, nt):
+    """:func:`_advance` of stages without effects, not recording, for a period of ``nt`` ticks, at most
+    :data:`INLINE_TICKS` (e.g. ``decision_period=1``): the kernel's stage loop inlined.
 
     A call per stage of the compiled stage loop with its 23 array arguments costs ~0.5 µs of
-    argument passing and reference counting, ten times a tick, so short periods (at most
-    :data:`INLINE_TICKS`, e.g. ``decision_period=1``) run the stage loop inlined here. Its ticks are
-    slower (~200 ns against ~90 ns, measured with 64 stages: the loop sits inside two more loops),
-    so longer periods call the compiled ``run_stage_norec``. Both give the same numbers.
+    argument passing and reference counting, ten times a tick, so short periods run the loop
+    inlined here, on the stage's own rows; only a padded rest (a stage at its reference's end)
+    calls the compiled ``run_stage_norec``. Longer periods (:func:`_advance`) call it for every
+    stage: there the inlined loop's ticks are slower (~200 ns against ~90 ns with 64 stages).
+    Both give the same numbers as :func:`_advance`.
     """
-    if k1 - k0 <= INLINE_TICKS:
-        return run_stage(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start, seg_gains,
-                         mask, fs, cs, stk, pre, meta, m, out, False, False)
-    return run_stage_norec(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noise, seg_start,
-                            seg_gains, mask, fs, cs, stk, pre, meta, m, out)
+    seg_start = np.zeros(1, np.int64)
+    for s in range(P.shape[0]):
+        ms = m[s]
+        _clear_chunk(ms)
+        if ms[L.M_STATUS] != L.STATUS_OK:
+            I[s, I_ADV] = 0
+            continue
+        pos = I[s, I_POS]
+        q = min(I[s, I_LEN] - pos, nt)
+        stop = run_stage(pos, pos + q, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, R[s], UFF, NZ[s],
+                         seg_start, seg_gains[s], MK[s], fs[s], cs[s], stk[s], pre[s], meta[s], ms, OUT[s],
+                         False, False) - pos
+        if stop == q and q < nt:   # the padding: held reference, no noise, unscored
+            npad = nt - q
+            stop += run_stage_norec(0, npad, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable,
+                                    np.full(npad, R[s, I[s, I_LEN] - 1]), UFF, np.zeros((npad, L.NNOISE)),
+                                    seg_start, seg_gains[s], np.zeros(npad, np.uint8), fs[s], cs[s], stk[s],
+                                    pre[s], meta[s], ms, OUT[s])
+        if ms[L.M_STATUS] != L.STATUS_OK:
+            ms[L.M_STOP_TICK] = pos + stop
+        I[s, I_ADV] = min(stop, q)
+        I[s, I_POS] = pos + q
 
 
 @nb.njit(cache=True, inline="always")
@@ -335,9 +371,19 @@ def advance_stages(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK,
 @nb.njit(cache=True)
 def advance_plain(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
                   fs, cs, stk, pre, meta, m, I, n_ticks):
-    """:func:`_advance` for stages without effects, not recording."""
-    _advance(_run_plain, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
-             fs, cs, stk, pre, meta, m, I, n_ticks)
+    """:func:`_advance` for stages without effects, not recording (:func:`_advance_short` for a period of
+    at most :data:`INLINE_TICKS` ticks)."""
+    rem_max = 1
+    for s in range(P.shape[0]):
+        rem = I[s, I_LEN] - I[s, I_POS]
+        if rem > rem_max:
+            rem_max = rem
+    if min(n_ticks, rem_max) <= INLINE_TICKS:
+        _advance_short(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, seg_gains,
+                       fs, cs, stk, pre, meta, m, I, min(n_ticks, rem_max))
+    else:
+        _advance(_run_plain, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
+                 fs, cs, stk, pre, meta, m, I, n_ticks)
 
 
 @nb.njit(cache=True)
@@ -408,33 +454,156 @@ def step_begin(a, act, gainvec, AM, mkey, seg_gains, I):
     return -1, period
 
 
+# ---- the packed arguments of env_step / env_step_any (docs/ENV.md, "Speed") ----
+# Passing an array to a compiled function costs ~50 ns of unboxing, and the step had 33 of them
+# (~3 µs of a ~9 µs single-env step). The persistent arrays therefore live in four contiguous
+# buffers that Python allocates once (``pack``); their public attributes are views into them, and
+# the step takes the buffers and a layout table ``LAY`` (int64: per slot offset, up to three
+# dimensions; then the Preisach kind and the recording flag) and makes the same views inside.
+#: slots of the float64 buffer ``FB`` (_Stages: fixed for the env's lifetime)
+(SL_ACT, SL_GAINVEC, SL_AM, SL_MKEY, SL_P, SL_B, SL_A, SL_HCOEF, SL_HTABLE, SL_CCOEF, SL_CTABLE, SL_SEG_GAINS,
+ SL_FS, SL_CS, SL_STK, SL_PRE, SL_M, SL_EPM, SL_F, SL_C) = range(20)
+#: slots of the int64 buffer ``IB``
+SL_META, SL_I = 20, 21
+#: slots of the float64 episode buffer ``EB`` (StageBatch: reallocated with a longer episode or recording)
+SL_R, SL_NZ, SL_UFF, SL_OUT = 22, 23, 24, 25
+NSL = 26
+LAY_HKIND, LAY_RECORD = 4 * NSL, 4 * NSL + 1
+NLAY = 4 * NSL + 2
+#: rows of the vector info's integers ``VI`` int64[NVI, n] and flags ``VB`` bool[NVB, n] (written by the step)
+VI_TICK, VI_CLIPPED, VI_WHY, VI_AMP = range(4)
+NVI = 4
+VB_TERM, VB_TRUNC, VB_DIVERGED = range(3)
+NVB = 3
+
+
+def pack(arrays, dtype):
+    """One contiguous buffer holding copies of ``arrays`` (each 1-3 dimensional), and C-contiguous
+    views of it in their shapes.
+
+    :returns: (buffer dtype[total], the views, layout int64[len(arrays), 4]: offset and dimensions
+        (unused dimensions 1) of each, the rows of ``LAY``).
+    """
+    sizes = [int(np.prod(a.shape)) for a in arrays]
+    buf = np.empty(sum(sizes), dtype)
+    lay = np.ones((len(arrays), 4), np.int64)
+    views, o = [], 0
+    for j, (a, size) in enumerate(zip(arrays, sizes)):
+        if not 1 <= a.ndim <= 3:
+            raise ValueError(f"pack: array {j} has {a.ndim} dimensions; 1 to 3 supported")
+        v = buf[o:o + size].reshape(a.shape)
+        v[...] = a
+        lay[j, 0] = o
+        lay[j, 1:1 + a.ndim] = a.shape
+        views.append(v)
+        o += size
+    return buf, views, lay
+
+
+@intrinsic
+def _view(typingctx, buf, offset, shape):
+    """A C-contiguous view ``buf[offset:offset + prod(shape)]`` in ``shape`` (a tuple of ints) of a
+    1-D C-contiguous array, sharing its memory and keeping it alive, as ``reshape`` of that slice
+    gives it, but built in place: numba's ``reshape`` calls a C helper (~14 ns a view, ~1.3 µs of
+    a step's 28 views, measured). No bounds check: the offsets and shapes come from :func:`pack`
+    (``_Stages._kernel_args`` checks that every slot fits its buffer)."""
+    if not (isinstance(buf, types.Array) and buf.ndim == 1 and buf.layout == "C"
+            and isinstance(offset, types.Integer) and isinstance(shape, types.UniTuple)
+            and isinstance(shape.dtype, types.Integer)):
+        return None
+    retty = types.Array(buf.dtype, len(shape), "C")
+
+    def codegen(context, builder, sig, args):
+        src = make_array(sig.args[0])(context, builder, args[0])
+        dims = [context.cast(builder, d, shape.dtype, types.intp) for d in cgutils.unpack_tuple(builder, args[2])]
+        strides, step = [], src.itemsize
+        for d in reversed(dims):
+            strides.insert(0, step)
+            step = builder.mul(step, d)
+        off = context.cast(builder, args[1], sig.args[1], types.intp)
+        dst = make_array(retty)(context, builder)
+        populate_array(dst, data=builder.gep(src.data, [off]), shape=dims, strides=strides, itemsize=src.itemsize,
+                       meminfo=src.meminfo, parent=src.parent)
+        return impl_ret_borrowed(context, builder, retty, dst._getvalue())
+
+    return retty(buf, offset, shape), codegen
+
+
+@nb.njit(cache=True, inline="always")
+def _v1(buf, lay, j):
+    return _view(buf, lay[4 * j], (lay[4 * j + 1],))
+
+
+@nb.njit(cache=True, inline="always")
+def _v2(buf, lay, j):
+    return _view(buf, lay[4 * j], (lay[4 * j + 1], lay[4 * j + 2]))
+
+
+@nb.njit(cache=True, inline="always")
+def _v3(buf, lay, j):
+    return _view(buf, lay[4 * j], (lay[4 * j + 1], lay[4 * j + 2], lay[4 * j + 3]))
+
+
+@nb.njit(cache=True, inline="always")
+def _vector_info(I, m, VI, VB):
+    """The vector env's per-stage integers and flags of ``info`` (fresh arrays of the caller)."""
+    for s in range(I.shape[0]):
+        VI[VI_TICK, s] = I[s, I_POS]
+        VI[VI_CLIPPED, s] = I[s, I_CLIPPED]
+        VI[VI_WHY, s] = I[s, I_WHY]
+        VI[VI_AMP, s] = np.int64(m[s, L.M_AMP_HIT])
+        VB[VB_TERM, s] = I[s, I_TERM] != 0
+        VB[VB_TRUNC, s] = I[s, I_TRUNC] != 0
+        VB[VB_DIVERGED, s] = m[s, L.M_STATUS] != L.STATUS_OK
+
+
+@nb.njit(cache=True, inline="always")
+def _unpack(LAY, FB, IB, EB):
+    """The views of the packed buffers, in the order of the kernel's stage loop's arguments."""
+    return (_v2(FB, LAY, SL_ACT), _v2(FB, LAY, SL_GAINVEC), _v2(FB, LAY, SL_AM), _v2(FB, LAY, SL_MKEY),
+            _v2(FB, LAY, SL_P), _v3(FB, LAY, SL_B), _v3(FB, LAY, SL_A), LAY[LAY_HKIND], _v3(FB, LAY, SL_HCOEF),
+            _v2(FB, LAY, SL_HTABLE), _v3(FB, LAY, SL_CCOEF), _v2(FB, LAY, SL_CTABLE), _v2(EB, LAY, SL_R),
+            _v2(EB, LAY, SL_UFF), _v3(EB, LAY, SL_NZ), _v3(EB, LAY, SL_OUT), LAY[LAY_RECORD] != 0,
+            _v3(FB, LAY, SL_SEG_GAINS), _v2(FB, LAY, SL_FS), _v2(FB, LAY, SL_CS), _v3(FB, LAY, SL_STK),
+            _v3(FB, LAY, SL_PRE), _v3(IB, LAY, SL_META), _v2(FB, LAY, SL_M), _v2(FB, LAY, SL_EPM),
+            _v2(IB, LAY, SL_I), _v2(FB, LAY, SL_F), _v1(FB, LAY, SL_C))
+
+
 @nb.njit(cache=True)
-def env_step(a, act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT,
-             record, seg_gains, fs, cs, stk, pre, meta, m, ep_m, I, F, C, OB, obs, RS):
+def env_step(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB):
     """One step of n stages without effects, not recording: :func:`step_begin`, :func:`advance_plain`
-    for the longest decision period, :func:`finish_batch` (``OB`` float32[2, n_obs]: the observation
-    box; ``RS`` float64[1 + NS, n]: the rewards, then the statistics ``S``).
+    for the longest decision period, :func:`finish_batch`, the vector info's ``VI``, ``VB``.
+
+    The persistent arrays are the packed buffers ``FB``, ``IB``, ``EB`` with their layout ``LAY``
+    (:func:`pack`, the ``SL_*`` slots); ``OB`` float32[2, n_obs] the observation box; ``MK`` the
+    scoring masks; the outputs are ``obs`` float32[n, n_obs], ``RS`` float64[1 + NS, n] (the rewards,
+    then the statistics ``S``), ``VI`` int64[NVI, n] and ``VB`` bool[NVB, n].
 
     :returns: (-1, or the flat index of the first non-finite action (then nothing was changed);
         stages whose episode ended; stages whose margin gains changed).
     """
+    (act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, OUT, record, seg_gains,
+     fs, cs, stk, pre, meta, m, ep_m, I, F, C) = _unpack(LAY, FB, IB, EB)
     bad, period = step_begin(a, act, gainvec, AM, mkey, seg_gains, I)
     if bad >= 0:
         return bad, 0, 0
     advance_plain(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
                   fs, cs, stk, pre, meta, m, I, period)
     finish_batch(m, ep_m, I, F, cs, fs, C, act, OB[0], OB[1], obs, RS[0], RS[1:])
+    _vector_info(I, m, VI, VB)
     return step_counts(I)
 
 
 @nb.njit(cache=True)
-def env_step_any(a, act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK,
-                 OUT, record, seg_gains, fs, cs, stk, pre, meta, m, ep_m, I, F, C, OB, obs, RS):
+def env_step_any(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB):
     """:func:`env_step` for any stages (effects on or off), recording or not (:func:`advance_stages`)."""
+    (act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, OUT, record, seg_gains,
+     fs, cs, stk, pre, meta, m, ep_m, I, F, C) = _unpack(LAY, FB, IB, EB)
     bad, period = step_begin(a, act, gainvec, AM, mkey, seg_gains, I)
     if bad >= 0:
         return bad, 0, 0
     advance_stages(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
                    fs, cs, stk, pre, meta, m, I, period)
     finish_batch(m, ep_m, I, F, cs, fs, C, act, OB[0], OB[1], obs, RS[0], RS[1:])
+    _vector_info(I, m, VI, VB)
     return step_counts(I)
