@@ -189,6 +189,10 @@ class Guard:
                                  f"({sample_rate_hz / 2:g} Hz)")
             self.osc = OscillationDetector(cfg.osc_highpass_hz, cfg.osc_window, cfg.osc_floor_um, cfg.osc_allowance,
                                            cfg.osc_memory_ticks, cfg.osc_sustain, sample_rate_hz)
+            # compile (or load) the detector now, before a session's clock runs: its first compile inside the
+            # loop stalled an emulator run for seconds (its watchdog then ramped the outputs and the episode changed)
+            self.osc.update(0.0, 0.0, 0.0)
+            self.osc.reset()
 
     def reset(self) -> None:
         self.prev = (self.cfg.safe_v, self.cfg.safe_v)
