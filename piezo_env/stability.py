@@ -108,7 +108,8 @@ from .errors import PiezoLabError
 
 __all__ = ["StabilityError", "LinearLoop", "linear_loop", "small_gain", "margins", "closed_loop_poles",
            "simulate_linear", "growth_rate", "printed_m", "ss_freqresp", "literal_params", "thesis_table",
-           "THESIS_HINF", "PSI_THESIS", "uncertain_margin", "loop_curves", "margin_texts", "FastMargin"]
+           "THESIS_HINF", "PSI_THESIS", "uncertain_margin", "loop_curves", "margin_texts", "FastMargin",
+           "small_gain_batch"]
 
 #: the thesis's published result (ch. 6.4) and its ψ = W (ch. 6.4, 7.1)
 THESIS_HINF = 0.847
@@ -133,8 +134,10 @@ def _tf2ss(num, den):
     den = np.atleast_1d(np.asarray(den, float))
     num, den = num / den[0], den / den[0]
     n = max(num.size, den.size) - 1
-    num = np.pad(num, (0, n + 1 - num.size))
-    den = np.pad(den, (0, n + 1 - den.size))
+    if num.size < n + 1:                 # zero-padding (np.pad did this at ~4x the cost)
+        num = np.concatenate([num, np.zeros(n + 1 - num.size)])
+    if den.size < n + 1:
+        den = np.concatenate([den, np.zeros(n + 1 - den.size)])
     b0 = num[0]
     A = np.zeros((n, n))
     if n:
@@ -647,6 +650,101 @@ def small_gain(gains, params: TwinParams | None = None, psi=None, w: float = PSI
             ms["open_loop_unstable_poles"] = int(np.sum(np.abs(ps) > 1 + 1e-9))
             out["sync"] = ms
     return out
+
+
+def small_gain_batch(gains_list, params: TwinParams | None = None, *, n_grid: int = 600,
+                     f_min_hz: float = 1e-3) -> dict:
+    """:func:`small_gain` (``with_margins=False``, the twin's actuator, the default weight) of many gain
+    sets in one batched pass: the same model, grid, peak refinement and nominal-stability test, so the
+    same numbers (to the last bits of rounding: ``tests/test_stability.py`` compares it with
+    :func:`small_gain` and checks that no feasibility decision at 0.2 differs), at a fraction of the
+    per-call Python overhead (the tuner's constraint of a batch of trials, ``tuners.bo``).
+
+    :param gains_list: :class:`~piezo_env.control.gains.Gains` (or dicts), any sync modes.
+    :returns: ``{"margin": float[n]`` (1/‖T_I‖∞, 0 if nominally unstable, inf without feedback),
+        ``"hinf": float[n]`` (‖M‖∞, inf if unstable), ``"stable": bool[n]}``.
+    """
+    import dataclasses
+
+    if not (isinstance(n_grid, (int, np.integer)) and n_grid >= 50):
+        raise StabilityError(f"n_grid = {n_grid!r}: expected an integer >= 50")
+    if not (isinstance(f_min_hz, (int, float)) and 0 < f_min_hz < 1.0):
+        raise StabilityError(f"f_min_hz = {f_min_hz!r}: expected 0 < f_min_hz < 1 Hz")
+    gl = [_as_gains(g) for g in gains_list]
+    n = len(gl)
+    out = {"margin": np.zeros(n), "hinf": np.full(n, math.inf), "stable": np.zeros(n, bool)}
+    if n == 0:
+        return out
+    base = linear_loop(gl[0], params)
+    if not np.allclose(base.w_rel, base.w_rel[0]):   # pragma: no cover (relative weights are equal)
+        raise StabilityError("small_gain_batch: unequal weights, use small_gain")
+    ts, fn = base.ts, 0.5 / base.ts
+    grid0 = [np.logspace(math.log10(f_min_hz), math.log10(fn), n_grid // 2), np.linspace(fn / n_grid, fn, n_grid)]
+    loops = [dataclasses.replace(base, kp=float(g.kp), ki=float(g.ki), beta_f=float(g.beta_f), dp=float(g.sync_kp),
+                                 di=float(g.sync_ki), mode=g.sync_mode) for g in gl]
+    As = [lp.state_space()[0] for lp in loops]
+    rho = np.zeros(n)
+    poles = [np.zeros(0)] * n
+    by_shape: dict = {}
+    for i, A in enumerate(As):
+        by_shape.setdefault(A.shape, []).append(i)
+    for shape, idx in by_shape.items():              # one LAPACK loop per state dimension
+        if shape[0] == 0:
+            continue
+        ev = np.linalg.eigvals(np.stack([As[i] for i in idx]))
+        for j, i in enumerate(idx):
+            poles[i] = ev[j]
+            rho[i] = float(np.max(np.abs(ev[j])))
+    grids = [_grid_with(grid0, ts, f_min_hz, poles[i]) for i in range(n)]
+    for mode in sorted({lp.mode for lp in loops}):
+        idx = [i for i, lp in enumerate(loops) if lp.mode == mode]
+
+        def sig(fs, idx=idx, mode=mode):
+            """σ̄(T_I) at the frequencies fs[k] (one array per loop of idx), concatenated."""
+            lens = [f.size for f in fs]
+            rep = lambda attr: np.repeat([getattr(loops[i], attr) for i in idx], lens)   # noqa: E731
+            lp = dataclasses.replace(base, kp=rep("kp"), ki=rep("ki"), beta_f=rep("beta_f"), dp=rep("dp"),
+                                     di=rep("di"), mode=mode)
+            s = _sigma_max(lp.T_input(np.concatenate(fs)))
+            return np.split(s, np.cumsum(lens)[:-1])
+
+        ss = sig([grids[i] for i in idx])
+        best_s, best_f, lo, hi = [], [], [], []
+        for i, s in zip(idx, ss):
+            f = grids[i]
+            k = int(np.argmax(s))
+            best_f.append(f[k])
+            best_s.append(s[k])
+            lo.append(f[max(k - 1, 0)])
+            hi.append(f[min(k + 1, f.size - 1)])
+        for _ in range(3):                           # the refinements of _peak
+            ffs = [np.linspace(a, b, 41) for a, b in zip(lo, hi)]
+            sss = sig(ffs)
+            for j, (ff, s2) in enumerate(zip(ffs, sss)):
+                jj = int(np.argmax(s2))
+                if s2[jj] > best_s[j]:
+                    best_f[j], best_s[j] = ff[jj], s2[jj]
+                lo[j], hi[j] = ff[max(jj - 1, 0)], ff[min(jj + 1, ff.size - 1)]
+        for j, i in enumerate(idx):
+            t_peak = float(best_s[j])
+            stable = rho[i] < 1.0 - 1e-9
+            out["stable"][i] = stable
+            out["margin"][i] = _certified_residue(t_peak) if stable else 0.0
+            out["hinf"][i] = float(base.w_rel[0] * t_peak) if stable else math.inf
+    return out
+
+
+def _grid_with(parts0, ts, f_min, poles):
+    """:func:`_grid` with its log and linear parts given (``parts0``): the same frequencies."""
+    fn = 0.5 / ts
+    parts = list(parts0)
+    for pl in np.atleast_1d(poles):
+        m = abs(pl)
+        if 0.8 < m < 1.25 and m != 1.0:
+            fp = abs(np.angle(pl)) / (2 * math.pi * ts)
+            bw = max(abs(math.log(m)) / (math.pi * ts), 1e-3)
+            parts.append(fp + bw * np.linspace(-4.0, 4.0, 17))
+    return np.unique(np.clip(np.concatenate(parts), f_min, fn))
 
 
 class FastMargin:

@@ -535,3 +535,32 @@ def test_stability_cli_writes_the_plots_and_names_the_margin_frequencies(tmp_pat
     f.write_text("x")
     assert main(["stability", "--plots", str(f)]) == 2                   # a file is not a plot directory
     assert "not a directory" in capsys.readouterr().err
+
+
+def test_small_gain_batch_matches_small_gain_around_the_tuning_boundary():
+    """The tuner's batched constraint (small_gain_batch) against small_gain one gain set at a time, on
+    300 random gain sets of the BO box (GAIN_BOUNDS, the three sync laws), most near the 0.2 boundary:
+    the same margins and ‖M‖∞ (to 1e-12; the same computation, batched) and not one feasibility
+    decision at 0.2 differs."""
+    from piezo_env.control.gains import GAIN_BOUNDS
+
+    rng = np.random.default_rng(16)
+    gl = []
+    near = {"kp": (0.5, 1.0), "ki": (0.15, 0.3), "beta_f": (0.7, 0.9), "sync_kp": (0.0, 0.3), "sync_ki": (0.0, 0.4)}
+    for i in range(300):      # a third from the whole box, the rest from where the tuned rows' margins are ~0.2
+        box = GAIN_BOUNDS if i % 3 == 0 else near
+        kw = {k: float(rng.uniform(box[k][0], box[k][1])) for k in near}
+        gl.append(Gains(**kw, sync_mode=("stage2", "both", "off")[i % 3]))
+    b = st.small_gain_batch(gl)
+    ex = [st.small_gain(g, with_margins=False) for g in gl]
+    m = np.array([e["max_relative_uncertainty"] for e in ex])
+    h = np.array([e["hinf"] for e in ex])
+    assert np.sum(np.abs(m - 0.2) < 0.03) >= 10 and np.sum(m >= 0.2) >= 20 and np.sum(m < 0.2) >= 20
+    assert np.array_equal(b["stable"], np.array([e["stable"] for e in ex]))
+    assert np.array_equal(b["margin"] >= 0.2, m >= 0.2)
+    fin = np.isfinite(m)
+    assert np.array_equal(fin, np.isfinite(b["margin"]))
+    assert np.max(np.abs(b["margin"][fin] - m[fin])) <= 1e-12
+    fin = np.isfinite(h)
+    assert np.array_equal(fin, np.isfinite(b["hinf"]))
+    assert np.max(np.abs(b["hinf"][fin] - h[fin])) <= 1e-12 * max(1.0, np.max(h[fin]))

@@ -422,9 +422,21 @@ class Objective:
             trial.report(risk, 1)
         return risk, stats
 
-    def constrain(self, trial, gains) -> float:
-        """Record the robust-stability constraint of ``gains`` on ``trial`` (before anything can fail)."""
-        m, h = self.margin(gains)
+    def margins_batch(self, gains_list) -> list[tuple[float, float]]:
+        """:meth:`margin` of several gain sets: on the nominal twin alone (no ensemble, no delay or gain
+        uncertainty) in one batched pass (``stability.small_gain_batch``, the same numbers as
+        ``small_gain``), else one at a time."""
+        if len(self.sims) > 1 or self.cfg.delay_uncertainty or self.cfg.gain_uncertainty:
+            return [self.margin(g) for g in gains_list]
+        from piezo_env.stability import small_gain_batch
+
+        r = small_gain_batch(gains_list, self.sim.params)
+        return [(float(m), float(h)) for m, h in zip(r["margin"], r["hinf"])]
+
+    def constrain(self, trial, gains, margin: tuple[float, float] | None = None) -> float:
+        """Record the robust-stability constraint of ``gains`` on ``trial`` (before anything can fail);
+        ``margin``: its (margin, ‖M‖∞) if already computed (:meth:`margins_batch`)."""
+        m, h = self.margin(gains) if margin is None else margin
         c = self.cfg.min_margin - m if m > 0 else self.cfg.min_margin + 1.0   # unstable: clearly infeasible
         trial.set_user_attr("constraint", c)
         trial.set_user_attr("margin", m)
@@ -444,7 +456,7 @@ class Objective:
 
         ns, cfg = len(self.cfg.seeds), self.cfg
         gains = [gains_from_params(self.suggest(t), cfg.sync_mode) for t in trials]
-        cons = [self.constrain(t, g) for t, g in zip(trials, gains)]
+        cons = [self.constrain(t, g, mh) for t, g, mh in zip(trials, gains, self.margins_batch(gains))]
         batches = [ChunkedBatch(sm, self.ref, [g for g in gains for _ in range(ns)], list(cfg.seeds) * len(gains))
                    for sm in self.sims]
         half = [b.advance(self.k_half) for b in batches]
