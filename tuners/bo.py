@@ -799,8 +799,9 @@ def add_trials_bulk(study, trials) -> None:
 
     ``Study.add_trials`` writes each trial with a query per parameter and attribute (about 40
     statements and a commit per trial: 80-105 ms on SQLite here, the whole cost of a trial). This
-    inserts the same rows (Optuna's own ORM models, ``optuna.storages._rdb.models``) for a whole
-    batch at once, numbered after the study's existing trials under the study's row lock, as
+    inserts the same rows (Optuna's own ORM models and their tables, ``optuna.storages._rdb.models``:
+    the trial rows through the ORM, their parameters, values and attributes as one ``executemany``
+    per table) for a whole batch at once, numbered after the study's existing trials under the study's row lock, as
     ``RDBStorage`` numbers them. The models are Optuna's internals: on any storage or Optuna
     version this does not recognise, it falls back to ``Study.add_trials`` (same result, slower);
     ``tests/test_robust_tune.py`` reads the trials back through the public API.
@@ -812,7 +813,7 @@ def add_trials_bulk(study, trials) -> None:
         from optuna.storages import RDBStorage
         from optuna.storages._rdb import models
         from optuna.storages._rdb.storage import _create_scoped_session
-        from sqlalchemy import func
+        from sqlalchemy import func, insert
 
         backend = getattr(study._storage, "_backend", study._storage)
         if not isinstance(backend, RDBStorage):
@@ -831,26 +832,32 @@ def add_trials_bulk(study, trials) -> None:
         models.StudyModel.find_or_raise_by_id(study._study_id, session, for_update=True)
         base = session.query(func.count(models.TrialModel.trial_id)).filter(
             models.TrialModel.study_id == study._study_id).scalar()
-        for i, t in enumerate(trials):
-            m = models.TrialModel(study_id=study._study_id, number=int(base) + i, state=t.state,
+        # the trial rows through the ORM (its datetime conversion), one flush for their ids; the
+        # rest (~20 rows a trial) as one executemany per table: the ORM's unit of work for those
+        # child rows was ~7 ms a trial, the whole storage cost of a batched trial
+        rows = [models.TrialModel(study_id=study._study_id, number=int(base) + i, state=t.state,
                                   datetime_start=t.datetime_start, datetime_complete=t.datetime_complete)
-            m.params = [models.TrialParamModel(param_name=k, param_value=t.distributions[k].to_internal_repr(v),
-                                               distribution_json=distribution_to_json(t.distributions[k]))
-                        for k, v in t.params.items()]
-            if t.values is not None:
-                m.values = []
-                for j, v in enumerate(t.values):
-                    sv, ty = V.value_to_stored_repr(float(v))
-                    m.values.append(V(objective=j, value=sv, value_type=ty))
-            m.user_attributes = [models.TrialUserAttributeModel(key=k, value_json=_json.dumps(v))
-                                 for k, v in t.user_attrs.items()]
-            m.system_attributes = [models.TrialSystemAttributeModel(key=k, value_json=_json.dumps(v))
-                                   for k, v in t.system_attrs.items()]
-            m.intermediate_values = []
+                for i, t in enumerate(trials)]
+        session.add_all(rows)
+        session.flush()
+        params, values, uattrs, sattrs, ivals = [], [], [], [], []
+        for m, t in zip(rows, trials):
+            tid = m.trial_id
+            params += [{"trial_id": tid, "param_name": k, "param_value": t.distributions[k].to_internal_repr(v),
+                        "distribution_json": distribution_to_json(t.distributions[k])} for k, v in t.params.items()]
+            for j, v in enumerate(t.values or ()):
+                sv, ty = V.value_to_stored_repr(float(v))
+                values.append({"trial_id": tid, "objective": j, "value": sv, "value_type": ty})
+            uattrs += [{"trial_id": tid, "key": k, "value_json": _json.dumps(v)} for k, v in t.user_attrs.items()]
+            sattrs += [{"trial_id": tid, "key": k, "value_json": _json.dumps(v)} for k, v in t.system_attrs.items()]
             for step, v in t.intermediate_values.items():
                 sv, ty = IV.intermediate_value_to_stored_repr(float(v))
-                m.intermediate_values.append(IV(step=int(step), intermediate_value=sv, intermediate_value_type=ty))
-            session.add(m)
+                ivals.append({"trial_id": tid, "step": int(step), "intermediate_value": sv,
+                              "intermediate_value_type": ty})
+        for model, data in ((models.TrialParamModel, params), (V, values), (models.TrialUserAttributeModel, uattrs),
+                            (models.TrialSystemAttributeModel, sattrs), (IV, ivals)):
+            if data:
+                session.execute(insert(model.__table__), data)
 
 
 def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", storage, worker: int = 0,
