@@ -174,6 +174,37 @@ def test_linear_cmaes_sampler_samples_as_optunas():
     assert len({(p["x"], p["y"]) for p in ours}) == 60        # CMA-ES moved: not one point repeated
 
 
+@pytest.mark.parametrize("batch", [6, 4, 9])
+def test_linear_cmaes_sampler_asks_batches_as_optunas(batch):
+    """Batches asked before they are told (optimize_batched): the sampler reuses the optimizer told at
+    the first ask of a generation instead of re-telling it at every ask; the points are exactly the
+    stock CmaEsSampler's, for a batch of one generation (6), smaller (4) and spanning two (9)."""
+    import warnings
+
+    import optuna
+
+    def run(sampler):
+        st = optuna.create_study(sampler=sampler)
+        for b in range(0, 72, batch):
+            ts = [st.ask() for _ in range(batch)]
+            xy = [(t.suggest_float("x", -2.0, 2.0), t.suggest_float("y", 0.1, 10.0, log=True)) for t in ts]
+            for i, (t, (x, y)) in enumerate(zip(ts, xy)):      # all suggested, then all told (as run_batch)
+                v = (x - 0.3) ** 2 + (y - 2.0) ** 2
+                t.report(v * 1.5, 0)
+                st.tell(t, state=optuna.trial.TrialState.PRUNED) if (b + i) % 3 == 1 else st.tell(t, v)
+        stored = sum(any(k.startswith("cma:optimizer") for k in t.system_attrs) for t in st.get_trials())
+        return [t.params for t in st.get_trials()], stored
+
+    kw = dict(seed=7, n_startup_trials=1, x0={"x": 0.0, "y": 1.0}, sigma0=0.15, popsize=6,
+              consider_pruned_trials=True, warn_independent_sampling=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        (ours, n_ours), (stock, n_stock) = run(bo._cmaes_sampler_class()(**kw)), run(optuna.samplers.CmaEsSampler(**kw))
+    assert ours == stock
+    assert 0 < n_ours < n_stock         # the reuse ran: fewer trials store a re-told optimizer
+    assert len({(p["x"], p["y"]) for p in ours}) == len(ours)   # CMA-ES moved: not one point repeated
+
+
 def test_bulk_written_trials_read_back_as_added_one_by_one(tmp_path):
     """add_trials_bulk (one transaction, Optuna's ORM rows) against Study.add_trials (the public
     API, one trial at a time): the same trials come back through load_study."""

@@ -692,6 +692,40 @@ def _cmaes_sampler_class():
         return base
 
     class LinearCmaEsSampler(base):
+        # A batch asks all its trials before any is told, so the stock sampler restores the previous
+        # generation's optimizer at every ask of it (hex-decode, unpickle), tells it the same finished
+        # generation again and pickles the result into each trial's system attributes: ~4 ms an ask.
+        # Here the optimizer told at the batch's first ask is kept and reused while that same stored
+        # state is the newest one (the same tell of the same trials gives the same optimizer; its ask
+        # is reseeded per trial as before), so the other asks skip the tell and the pickling. The
+        # samples are the same (tests/test_robust_tune.py); only the first trial of a generation
+        # then stores the optimizer, which is the state a resumed study restores either way.
+        _piezo_told = None
+        _piezo_restored = None
+        _piezo_key = None
+
+        def sample_relative(self, study, trial, search_space):
+            self._piezo_key, self._piezo_restored = (id(study._storage), study._study_id), None
+            out = super().sample_relative(study, trial, search_space)
+            r = self._piezo_restored
+            if r is not None and r[1].generation != r[2]:     # this ask told a generation: keep the result
+                self._piezo_told = (r[0], r[1])
+            return out
+
+        def _restore_optimizer(self, completed_trials):
+            pre = self._attr_key_optimizer
+            for t in reversed(completed_trials):
+                if not any(k.startswith(pre) for k in t.system_attrs):
+                    continue
+                key = (self._piezo_key, t._trial_id)
+                if self._piezo_told is not None and self._piezo_told[0] == key:
+                    return self._piezo_told[1]
+                opt = super()._restore_optimizer([t])
+                if opt is not None:
+                    self._piezo_restored = (key, opt, opt.generation)
+                return opt
+            return None
+
         def _get_trials(self, study):
             out = []
             for t in study._get_trials(deepcopy=False, use_cache=True):
@@ -861,9 +895,11 @@ def add_trials_bulk(study, trials) -> None:
 
 
 def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", storage, worker: int = 0,
-                     prev: dict | None = None, progress=None) -> int:
+                     prev: dict | None = None, progress=None, out: dict | None = None) -> int:
     """Run the study of one frequency in batches of ``cfg.batch`` trials until the RDB study holds
-    ``cfg.n_trials`` finished ones; returns the number of trials this call ran.
+    ``cfg.n_trials`` finished ones; returns the number of trials this call ran. ``out``: a dict whose
+    ``"study"`` is then a study with the RDB study's trials (the in-memory copy if this call ran any, so
+    that the caller does not load the whole study back from the RDB storage: 0.8 s of a 480-trial run).
 
     The sampler works on an in-memory copy of the study (its finished trials loaded from the RDB
     storage, so CMA-ES resumes its generations from their system attributes); each batch is
@@ -880,6 +916,8 @@ def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", st
     rdb = open_study(cfg, freq_hz, storage, worker, prev, enqueue=False)
     done = [t for t in rdb.get_trials(deepcopy=True) if t.state.is_finished()]
     remaining = cfg.n_trials - n_finished(rdb)
+    if out is not None:
+        out["study"] = rdb
     if remaining <= 0:
         return 0
     n_startup = max(3, min(10, cfg.n_trials // 3))
@@ -887,6 +925,8 @@ def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", st
     sampler = make_sampler(cfg.sampler, derived_seed(cfg.seed, freq_hz, worker) + len(done), n_startup, x0)
     mem = optuna.create_study(storage=InMemoryStorage(), sampler=sampler, pruner=rdb.pruner, direction="minimize")
     mem.add_trials(done)
+    if out is not None:
+        out["study"] = mem
     if not done:
         if cfg.enqueue_thesis:
             mem.enqueue_trial(thesis_start(cfg, freq_hz), user_attrs={"start": "thesis Table 7-1, PCHIP in log f"})
@@ -944,8 +984,9 @@ def run_worker(cfg: TuneConfig, worker: int = 0, progress=None) -> dict:
         obj = Objective(cfg, f, sims, worker)
         start = prev if cfg.warm_start and prev is not None and _better_start(obj, prev, cfg, f) else None
         if cfg.batch > 0:
-            ran[f] = optimize_batched(cfg, f, obj, storage, worker, start, progress)
-            study = open_study(cfg, f, storage, worker, start, enqueue=False)
+            got = {}
+            ran[f] = optimize_batched(cfg, f, obj, storage, worker, start, progress, got)
+            study = got["study"]            # its best: the in-memory copy, not a reload of the RDB study
         else:
             study = open_study(cfg, f, storage, worker, start)
             ran[f] = optimize_until(study, obj, cfg.n_trials, progress)
