@@ -84,7 +84,8 @@ M and the loop transfer functions are computed independently by 2×2 algebra, an
 :func:`simulate_linear` steps the same loop tick by tick in the kernel's order.
 
 API: :func:`linear_loop` (the model), :func:`small_gain` (the constraint tuners call: ≈ 3 ms
-without margins, ≈ 20 ms with them), :class:`FastMargin` (its margin for many gain sets at once,
+without margins, ≈ 20 ms with them), :func:`small_gain_batch` (its margin for a batch of gain sets,
+the same numbers, the batched tuner's constraint), :class:`FastMargin` (its margin for many gain sets at once,
 ≈ 0.5 ms each, the RL's penalty),
 :func:`margins` (classical margins of any sampled loop), :func:`simulate_linear`,
 :func:`printed_m`, :func:`thesis_table`. ``python -m piezo_env.stability`` prints the table

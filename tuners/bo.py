@@ -3,7 +3,8 @@
 One Optuna study per breakpoint frequency f [Hz]. A trial:
 
 1. samples the gains of :data:`SEARCH_SPACE` (K_A0, K_A1, β1, Dp, Di; optionally Kp, Ki);
-2. computes the robust margin m = 1/‖T_I‖∞ with ``piezo_env.stability.small_gain`` (3 ms)
+2. computes the robust margin m = 1/‖T_I‖∞ with ``piezo_env.stability.small_gain`` (3 ms; a batch of
+   trials: ``small_gain_batch``, the same numbers)
    and the constraint ``c = min_margin − m`` (feasible iff c ≤ 0), stored in
    ``trial.user_attrs`` *before* anything can fail or be pruned;
 3. simulates the sine reference at f for all seeds in ONE batch, in two chunks of the
