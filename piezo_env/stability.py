@@ -700,16 +700,23 @@ def small_gain_batch(gains_list, params: TwinParams | None = None, *, n_grid: in
     for mode in sorted({lp.mode for lp in loops}):
         idx = [i for i, lp in enumerate(loops) if lp.mode == mode]
 
-        def sig(fs, idx=idx, mode=mode):
-            """σ̄(T_I) at the frequencies fs[k] (one array per loop of idx), concatenated."""
+        def sig(fs, idx=idx, mode=mode, shared=False):
+            """σ̄(T_I) at the frequencies fs[k] (one array per loop of idx); ``shared``: the arrays share
+            most frequencies (the grids), so the gain-independent plant H is computed once per frequency."""
             lens = [f.size for f in fs]
             rep = lambda attr: np.repeat([getattr(loops[i], attr) for i in idx], lens)   # noqa: E731
             lp = dataclasses.replace(base, kp=rep("kp"), ki=rep("ki"), beta_f=rep("beta_f"), dp=rep("dp"),
                                      di=rep("di"), mode=mode)
-            s = _sigma_max(lp.T_input(np.concatenate(fs)))
+            fa = np.concatenate(fs)
+            if shared:
+                uf, inv = np.unique(fa, return_inverse=True)
+                H = base.plant_H(base.responses(uf))[inv]
+            else:
+                H = base.plant_H(base.responses(fa))
+            s = _sigma_max(_t_input_with_plant(lp, fa, H))
             return np.split(s, np.cumsum(lens)[:-1])
 
-        ss = sig([grids[i] for i in idx])
+        ss = sig([grids[i] for i in idx], shared=True)
         best_s, best_f, lo, hi = [], [], [], []
         for i, s in zip(idx, ss):
             f = grids[i]
@@ -733,6 +740,18 @@ def small_gain_batch(gains_list, params: TwinParams | None = None, *, n_grid: in
             out["margin"][i] = _certified_residue(t_peak) if stable else 0.0
             out["hinf"][i] = float(base.w_rel[0] * t_peak) if stable else math.inf
     return out
+
+
+def _t_input_with_plant(lp: LinearLoop, f, H):
+    """:meth:`LinearLoop.T_input` at f with the plant's H = z^{−d}·Ĝ·Ψ at f given (it does not depend on
+    the gains): the same operations on the same numbers (``responses``' C, F, D, then K·H)."""
+    zi = np.exp(-2j * np.pi * f * lp.ts)
+    integ = 1.0 / (1.0 - zi)
+    C = lp.kp + lp.ki * integ
+    F = (1.0 - lp.beta_f) / (1.0 - lp.beta_f * zi)
+    D = (lp.dp + lp.di * integ) if lp.mode != "off" else np.zeros_like(zi)
+    L = lp.controller_K(dict(C=C, F=F, D=D)) @ H
+    return np.linalg.solve(np.eye(2) + L, L)
 
 
 def _grid_with(parts0, ts, f_min, poles):
