@@ -3,7 +3,8 @@
 One Optuna study per breakpoint frequency f [Hz]. A trial:
 
 1. samples the gains of :data:`SEARCH_SPACE` (K_A0, K_A1, β1, Dp, Di; optionally Kp, Ki);
-2. computes the robust margin m = 1/‖T_I‖∞ with ``piezo_env.stability.small_gain`` (3 ms)
+2. computes the robust margin m = 1/‖T_I‖∞ with ``piezo_env.stability.small_gain`` (3 ms; a batch of
+   trials: ``small_gain_batch``, the same numbers)
    and the constraint ``c = min_margin − m`` (feasible iff c ≤ 0), stored in
    ``trial.user_attrs`` *before* anything can fail or be pruned;
 3. simulates the sine reference at f for all seeds in ONE batch, in two chunks of the
@@ -422,9 +423,21 @@ class Objective:
             trial.report(risk, 1)
         return risk, stats
 
-    def constrain(self, trial, gains) -> float:
-        """Record the robust-stability constraint of ``gains`` on ``trial`` (before anything can fail)."""
-        m, h = self.margin(gains)
+    def margins_batch(self, gains_list) -> list[tuple[float, float]]:
+        """:meth:`margin` of several gain sets: on the nominal twin alone (no ensemble, no delay or gain
+        uncertainty) in one batched pass (``stability.small_gain_batch``, the same numbers as
+        ``small_gain``), else one at a time."""
+        if len(self.sims) > 1 or self.cfg.delay_uncertainty or self.cfg.gain_uncertainty:
+            return [self.margin(g) for g in gains_list]
+        from piezo_env.stability import small_gain_batch
+
+        r = small_gain_batch(gains_list, self.sim.params)
+        return [(float(m), float(h)) for m, h in zip(r["margin"], r["hinf"])]
+
+    def constrain(self, trial, gains, margin: tuple[float, float] | None = None) -> float:
+        """Record the robust-stability constraint of ``gains`` on ``trial`` (before anything can fail);
+        ``margin``: its (margin, ‖M‖∞) if already computed (:meth:`margins_batch`)."""
+        m, h = self.margin(gains) if margin is None else margin
         c = self.cfg.min_margin - m if m > 0 else self.cfg.min_margin + 1.0   # unstable: clearly infeasible
         trial.set_user_attr("constraint", c)
         trial.set_user_attr("margin", m)
@@ -444,7 +457,7 @@ class Objective:
 
         ns, cfg = len(self.cfg.seeds), self.cfg
         gains = [gains_from_params(self.suggest(t), cfg.sync_mode) for t in trials]
-        cons = [self.constrain(t, g) for t, g in zip(trials, gains)]
+        cons = [self.constrain(t, g, mh) for t, g, mh in zip(trials, gains, self.margins_batch(gains))]
         batches = [ChunkedBatch(sm, self.ref, [g for g in gains for _ in range(ns)], list(cfg.seeds) * len(gains))
                    for sm in self.sims]
         half = [b.advance(self.k_half) for b in batches]
@@ -680,6 +693,40 @@ def _cmaes_sampler_class():
         return base
 
     class LinearCmaEsSampler(base):
+        # A batch asks all its trials before any is told, so the stock sampler restores the previous
+        # generation's optimizer at every ask of it (hex-decode, unpickle), tells it the same finished
+        # generation again and pickles the result into each trial's system attributes: ~4 ms an ask.
+        # Here the optimizer told at the batch's first ask is kept and reused while that same stored
+        # state is the newest one (the same tell of the same trials gives the same optimizer; its ask
+        # is reseeded per trial as before), so the other asks skip the tell and the pickling. The
+        # samples are the same (tests/test_robust_tune.py); only the first trial of a generation
+        # then stores the optimizer, which is the state a resumed study restores either way.
+        _piezo_told = None
+        _piezo_restored = None
+        _piezo_key = None
+
+        def sample_relative(self, study, trial, search_space):
+            self._piezo_key, self._piezo_restored = (id(study._storage), study._study_id), None
+            out = super().sample_relative(study, trial, search_space)
+            r = self._piezo_restored
+            if r is not None and r[1].generation != r[2]:     # this ask told a generation: keep the result
+                self._piezo_told = (r[0], r[1])
+            return out
+
+        def _restore_optimizer(self, completed_trials):
+            pre = self._attr_key_optimizer
+            for t in reversed(completed_trials):
+                if not any(k.startswith(pre) for k in t.system_attrs):
+                    continue
+                key = (self._piezo_key, t._trial_id)
+                if self._piezo_told is not None and self._piezo_told[0] == key:
+                    return self._piezo_told[1]
+                opt = super()._restore_optimizer([t])
+                if opt is not None:
+                    self._piezo_restored = (key, opt, opt.generation)
+                return opt
+            return None
+
         def _get_trials(self, study):
             out = []
             for t in study._get_trials(deepcopy=False, use_cache=True):
@@ -787,8 +834,9 @@ def add_trials_bulk(study, trials) -> None:
 
     ``Study.add_trials`` writes each trial with a query per parameter and attribute (about 40
     statements and a commit per trial: 80-105 ms on SQLite here, the whole cost of a trial). This
-    inserts the same rows (Optuna's own ORM models, ``optuna.storages._rdb.models``) for a whole
-    batch at once, numbered after the study's existing trials under the study's row lock, as
+    inserts the same rows (Optuna's own ORM models and their tables, ``optuna.storages._rdb.models``:
+    the trial rows through the ORM, their parameters, values and attributes as one ``executemany``
+    per table) for a whole batch at once, numbered after the study's existing trials under the study's row lock, as
     ``RDBStorage`` numbers them. The models are Optuna's internals: on any storage or Optuna
     version this does not recognise, it falls back to ``Study.add_trials`` (same result, slower);
     ``tests/test_robust_tune.py`` reads the trials back through the public API.
@@ -800,7 +848,7 @@ def add_trials_bulk(study, trials) -> None:
         from optuna.storages import RDBStorage
         from optuna.storages._rdb import models
         from optuna.storages._rdb.storage import _create_scoped_session
-        from sqlalchemy import func
+        from sqlalchemy import func, insert
 
         backend = getattr(study._storage, "_backend", study._storage)
         if not isinstance(backend, RDBStorage):
@@ -819,32 +867,40 @@ def add_trials_bulk(study, trials) -> None:
         models.StudyModel.find_or_raise_by_id(study._study_id, session, for_update=True)
         base = session.query(func.count(models.TrialModel.trial_id)).filter(
             models.TrialModel.study_id == study._study_id).scalar()
-        for i, t in enumerate(trials):
-            m = models.TrialModel(study_id=study._study_id, number=int(base) + i, state=t.state,
+        # the trial rows through the ORM (its datetime conversion), one flush for their ids; the
+        # rest (~20 rows a trial) as one executemany per table: the ORM's unit of work for those
+        # child rows was ~7 ms a trial, the whole storage cost of a batched trial
+        rows = [models.TrialModel(study_id=study._study_id, number=int(base) + i, state=t.state,
                                   datetime_start=t.datetime_start, datetime_complete=t.datetime_complete)
-            m.params = [models.TrialParamModel(param_name=k, param_value=t.distributions[k].to_internal_repr(v),
-                                               distribution_json=distribution_to_json(t.distributions[k]))
-                        for k, v in t.params.items()]
-            if t.values is not None:
-                m.values = []
-                for j, v in enumerate(t.values):
-                    sv, ty = V.value_to_stored_repr(float(v))
-                    m.values.append(V(objective=j, value=sv, value_type=ty))
-            m.user_attributes = [models.TrialUserAttributeModel(key=k, value_json=_json.dumps(v))
-                                 for k, v in t.user_attrs.items()]
-            m.system_attributes = [models.TrialSystemAttributeModel(key=k, value_json=_json.dumps(v))
-                                   for k, v in t.system_attrs.items()]
-            m.intermediate_values = []
+                for i, t in enumerate(trials)]
+        session.add_all(rows)
+        session.flush()
+        params, values, uattrs, sattrs, ivals = [], [], [], [], []
+        for m, t in zip(rows, trials):
+            tid = m.trial_id
+            params += [{"trial_id": tid, "param_name": k, "param_value": t.distributions[k].to_internal_repr(v),
+                        "distribution_json": distribution_to_json(t.distributions[k])} for k, v in t.params.items()]
+            for j, v in enumerate(t.values or ()):
+                sv, ty = V.value_to_stored_repr(float(v))
+                values.append({"trial_id": tid, "objective": j, "value": sv, "value_type": ty})
+            uattrs += [{"trial_id": tid, "key": k, "value_json": _json.dumps(v)} for k, v in t.user_attrs.items()]
+            sattrs += [{"trial_id": tid, "key": k, "value_json": _json.dumps(v)} for k, v in t.system_attrs.items()]
             for step, v in t.intermediate_values.items():
                 sv, ty = IV.intermediate_value_to_stored_repr(float(v))
-                m.intermediate_values.append(IV(step=int(step), intermediate_value=sv, intermediate_value_type=ty))
-            session.add(m)
+                ivals.append({"trial_id": tid, "step": int(step), "intermediate_value": sv,
+                              "intermediate_value_type": ty})
+        for model, data in ((models.TrialParamModel, params), (V, values), (models.TrialUserAttributeModel, uattrs),
+                            (models.TrialSystemAttributeModel, sattrs), (IV, ivals)):
+            if data:
+                session.execute(insert(model.__table__), data)
 
 
 def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", storage, worker: int = 0,
-                     prev: dict | None = None, progress=None) -> int:
+                     prev: dict | None = None, progress=None, out: dict | None = None) -> int:
     """Run the study of one frequency in batches of ``cfg.batch`` trials until the RDB study holds
-    ``cfg.n_trials`` finished ones; returns the number of trials this call ran.
+    ``cfg.n_trials`` finished ones; returns the number of trials this call ran. ``out``: a dict whose
+    ``"study"`` is then a study with the RDB study's trials (the in-memory copy if this call ran any, so
+    that the caller does not load the whole study back from the RDB storage: 0.8 s of a 480-trial run).
 
     The sampler works on an in-memory copy of the study (its finished trials loaded from the RDB
     storage, so CMA-ES resumes its generations from their system attributes); each batch is
@@ -861,6 +917,8 @@ def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", st
     rdb = open_study(cfg, freq_hz, storage, worker, prev, enqueue=False)
     done = [t for t in rdb.get_trials(deepcopy=True) if t.state.is_finished()]
     remaining = cfg.n_trials - n_finished(rdb)
+    if out is not None:
+        out["study"] = rdb
     if remaining <= 0:
         return 0
     n_startup = max(3, min(10, cfg.n_trials // 3))
@@ -868,6 +926,8 @@ def optimize_batched(cfg: TuneConfig, freq_hz: float, objective: "Objective", st
     sampler = make_sampler(cfg.sampler, derived_seed(cfg.seed, freq_hz, worker) + len(done), n_startup, x0)
     mem = optuna.create_study(storage=InMemoryStorage(), sampler=sampler, pruner=rdb.pruner, direction="minimize")
     mem.add_trials(done)
+    if out is not None:
+        out["study"] = mem
     if not done:
         if cfg.enqueue_thesis:
             mem.enqueue_trial(thesis_start(cfg, freq_hz), user_attrs={"start": "thesis Table 7-1, PCHIP in log f"})
@@ -925,8 +985,9 @@ def run_worker(cfg: TuneConfig, worker: int = 0, progress=None) -> dict:
         obj = Objective(cfg, f, sims, worker)
         start = prev if cfg.warm_start and prev is not None and _better_start(obj, prev, cfg, f) else None
         if cfg.batch > 0:
-            ran[f] = optimize_batched(cfg, f, obj, storage, worker, start, progress)
-            study = open_study(cfg, f, storage, worker, start, enqueue=False)
+            got = {}
+            ran[f] = optimize_batched(cfg, f, obj, storage, worker, start, progress, got)
+            study = got["study"]            # its best: the in-memory copy, not a reload of the RDB study
         else:
             study = open_study(cfg, f, storage, worker, start)
             ran[f] = optimize_until(study, obj, cfg.n_trials, progress)
