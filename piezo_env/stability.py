@@ -496,15 +496,8 @@ def _grid(ts, n, f_min, poles=()):
     """Log grid from f_min, linear grid up to Nyquist, and clusters around the frequencies of
     lightly damped poles (a resonance of bandwidth −ln|p|/(π Ts) Hz is resolved)."""
     fn = 0.5 / ts
-    parts = [np.logspace(math.log10(f_min), math.log10(fn), n // 2), np.linspace(fn / n, fn, n)]
-    for pl in np.atleast_1d(poles):
-        m = abs(pl)
-        if 0.8 < m < 1.25 and m != 1.0:
-            fp = abs(np.angle(pl)) / (2 * math.pi * ts)
-            bw = max(abs(math.log(m)) / (math.pi * ts), 1e-3)
-            parts.append(fp + bw * np.linspace(-4.0, 4.0, 17))
-    f = np.concatenate(parts)
-    return np.unique(np.clip(f, f_min, fn))
+    return _grid_with([np.logspace(math.log10(f_min), math.log10(fn), n // 2), np.linspace(fn / n, fn, n)],
+                      ts, f_min, poles)
 
 
 def margins(Lfun, ts: float, f_grid=None) -> dict:
