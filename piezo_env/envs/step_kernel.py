@@ -569,6 +569,22 @@ def _unpack(LAY, FB, IB, EB):
             _v2(IB, LAY, SL_I), _v2(FB, LAY, SL_F), _v1(FB, LAY, SL_C))
 
 
+@nb.njit(cache=True, inline="always")
+def _step(advance, a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB):
+    """The body of :func:`env_step` and :func:`env_step_any`; ``advance`` is :func:`advance_plain` or
+    :func:`advance_stages` (inlined, so each compiles its own variant, as :func:`_advance` does with ``run``)."""
+    (act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, OUT, record, seg_gains,
+     fs, cs, stk, pre, meta, m, ep_m, I, F, C) = _unpack(LAY, FB, IB, EB)
+    bad, period = step_begin(a, act, gainvec, AM, mkey, seg_gains, I)
+    if bad >= 0:
+        return bad, 0, 0
+    advance(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
+            fs, cs, stk, pre, meta, m, I, period)
+    finish_batch(m, ep_m, I, F, cs, fs, C, act, OB[0], OB[1], obs, RS[0], RS[1:])
+    _vector_info(I, m, VI, VB)
+    return step_counts(I)
+
+
 @nb.njit(cache=True)
 def env_step(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB):
     """One step of n stages without effects, not recording: :func:`step_begin`, :func:`advance_plain`
@@ -582,28 +598,10 @@ def env_step(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB):
     :returns: (-1, or the flat index of the first non-finite action (then nothing was changed);
         stages whose episode ended; stages whose margin gains changed).
     """
-    (act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, OUT, record, seg_gains,
-     fs, cs, stk, pre, meta, m, ep_m, I, F, C) = _unpack(LAY, FB, IB, EB)
-    bad, period = step_begin(a, act, gainvec, AM, mkey, seg_gains, I)
-    if bad >= 0:
-        return bad, 0, 0
-    advance_plain(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
-                  fs, cs, stk, pre, meta, m, I, period)
-    finish_batch(m, ep_m, I, F, cs, fs, C, act, OB[0], OB[1], obs, RS[0], RS[1:])
-    _vector_info(I, m, VI, VB)
-    return step_counts(I)
+    return _step(advance_plain, a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB)
 
 
 @nb.njit(cache=True)
 def env_step_any(a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB):
     """:func:`env_step` for any stages (effects on or off), recording or not (:func:`advance_stages`)."""
-    (act, gainvec, AM, mkey, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, OUT, record, seg_gains,
-     fs, cs, stk, pre, meta, m, ep_m, I, F, C) = _unpack(LAY, FB, IB, EB)
-    bad, period = step_begin(a, act, gainvec, AM, mkey, seg_gains, I)
-    if bad >= 0:
-        return bad, 0, 0
-    advance_stages(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, record, seg_gains,
-                   fs, cs, stk, pre, meta, m, I, period)
-    finish_batch(m, ep_m, I, F, cs, fs, C, act, OB[0], OB[1], obs, RS[0], RS[1:])
-    _vector_info(I, m, VI, VB)
-    return step_counts(I)
+    return _step(advance_stages, a, LAY, FB, IB, EB, OB, MK, obs, RS, VI, VB)
