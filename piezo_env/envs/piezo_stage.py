@@ -838,19 +838,12 @@ class PiezoStageVectorEnv(VectorEnv):
         pass
 
 
-_MASK_NAMES: dict[str, str] = {}
-
-
 def _with_masks(info: dict, mask: np.ndarray) -> dict:
     """``info`` with a boolean mask ``_key`` after each key: one read-only copy of ``mask``, shared."""
     mask = mask.copy()
     mask.flags.writeable = False
-    names = _MASK_NAMES
     out = {}
     for k, v in info.items():
         out[k] = v
-        mk = names.get(k)
-        if mk is None:
-            mk = names[k] = "_" + k
-        out[mk] = mask
+        out["_" + k] = mask
     return out
