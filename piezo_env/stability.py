@@ -268,12 +268,17 @@ class LinearLoop:
         else:
             Gh = G
         psi = np.stack([_tf_eval(self.act_num[i], self.act_den[i], zi) for i in range(2)], axis=1)
+        C, F, D = self.controller_responses(zi)
+        dl = zi ** self.delay
+        return dict(G=G, Gh=Gh, psi=psi, C=C, F=F, D=D, delay=dl)
+
+    def controller_responses(self, zi):
+        """(C, F, D) at z⁻¹ = ``zi`` (each [nf]): the outer PI, the feedback filter F1, the sync PI."""
         integ = 1.0 / (1.0 - zi)
         C = self.kp + self.ki * integ
         F = (1.0 - self.beta_f) / (1.0 - self.beta_f * zi)
         D = (self.dp + self.di * integ) if self.mode != "off" else np.zeros_like(zi)
-        dl = zi ** self.delay
-        return dict(G=G, Gh=Gh, psi=psi, C=C, F=F, D=D, delay=dl)
+        return C, F, D
 
     def plant_H(self, r):
         """H = z^{−d}·Ĝ·Ψ: actuator inputs a → positions y, [nf,2,2]."""
@@ -737,12 +742,8 @@ def small_gain_batch(gains_list, params: TwinParams | None = None, *, n_grid: in
 
 def _t_input_with_plant(lp: LinearLoop, f, H):
     """:meth:`LinearLoop.T_input` at f with the plant's H = z^{−d}·Ĝ·Ψ at f given (it does not depend on
-    the gains): the same operations on the same numbers (``responses``' C, F, D, then K·H)."""
-    zi = np.exp(-2j * np.pi * f * lp.ts)
-    integ = 1.0 / (1.0 - zi)
-    C = lp.kp + lp.ki * integ
-    F = (1.0 - lp.beta_f) / (1.0 - lp.beta_f * zi)
-    D = (lp.dp + lp.di * integ) if lp.mode != "off" else np.zeros_like(zi)
+    the gains): the same operations on the same numbers (``controller_responses``, then K·H)."""
+    C, F, D = lp.controller_responses(np.exp(-2j * np.pi * f * lp.ts))
     L = lp.controller_K(dict(C=C, F=F, D=D)) @ H
     return np.linalg.solve(np.eye(2) + L, L)
 
