@@ -383,6 +383,11 @@ class Objective:
     def suggest(self, trial) -> dict:
         return {k: trial.suggest_float(k, lo, hi, log=log) for k, (lo, hi, log, _, _) in self.space.items()}
 
+    @property
+    def uncertain(self) -> bool:
+        """The margin is taken over more plants than the nominal twin (an ensemble, delay or gain uncertainty)."""
+        return len(self.sims) > 1 or bool(self.cfg.delay_uncertainty) or bool(self.cfg.gain_uncertainty)
+
     def margin(self, gains) -> tuple[float, float]:
         """(robust margin, ‖M‖∞ of the nominal twin): the smallest margin over the twins, each with
         the configured delay and gain uncertainty (``stability.uncertain_margin``)."""
@@ -390,7 +395,7 @@ class Objective:
 
         r = small_gain(gains, self.sim.params, with_margins=False)
         m = float(r["max_relative_uncertainty"])
-        if len(self.sims) > 1 or self.cfg.delay_uncertainty or self.cfg.gain_uncertainty:
+        if self.uncertain:
             for sm in self.sims:
                 m = min(m, uncertain_margin(gains, sm.params, delay_samples=self.cfg.delay_uncertainty,
                                             gain_rel=self.cfg.gain_uncertainty)["margin"])
@@ -427,7 +432,7 @@ class Objective:
         """:meth:`margin` of several gain sets: on the nominal twin alone (no ensemble, no delay or gain
         uncertainty) in one batched pass (``stability.small_gain_batch``, the same numbers as
         ``small_gain``), else one at a time."""
-        if len(self.sims) > 1 or self.cfg.delay_uncertainty or self.cfg.gain_uncertainty:
+        if self.uncertain:
             return [self.margin(g) for g in gains_list]
         from piezo_env.stability import small_gain_batch
 
