@@ -271,6 +271,19 @@ def _run_plain(k0, k1, P, B, A, hkind, hcoef, htable, ccoef, ctable, r, uff, noi
 
 
 @nb.njit(cache=True, inline="always")
+def _period_begin(ms, I, s, nt):
+    """Start stage ``s``'s period of at most ``nt`` ticks: clear its period accumulators ``ms``; a
+    diverged stage is not run (``I[s, I_ADV] = 0``, returns (-1, 0)); else (its position, the ticks
+    of its episode this period runs)."""
+    _clear_chunk(ms)
+    if ms[L.M_STATUS] != L.STATUS_OK:
+        I[s, I_ADV] = 0
+        return -1, 0
+    pos = I[s, I_POS]
+    return pos, min(I[s, I_LEN] - pos, nt)
+
+
+@nb.njit(cache=True, inline="always")
 def _advance_short(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, OUT, seg_gains,
                    fs, cs, stk, pre, meta, m, I, nt):
     """:func:`_advance` of stages without effects, not recording, for a period of ``nt`` ticks, at most
@@ -286,12 +299,9 @@ def _advance_short(P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK,
     seg_start = np.zeros(1, np.int64)
     for s in range(P.shape[0]):
         ms = m[s]
-        _clear_chunk(ms)
-        if ms[L.M_STATUS] != L.STATUS_OK:
-            I[s, I_ADV] = 0
+        pos, q = _period_begin(ms, I, s, nt)
+        if pos < 0:
             continue
-        pos = I[s, I_POS]
-        q = min(I[s, I_LEN] - pos, nt)
         stop = run_stage(pos, pos + q, P[s], B[s], A[s], hkind, hcoef[s], htable, ccoef[s], ctable, R[s], UFF, NZ[s],
                          seg_start, seg_gains[s], MK[s], fs[s], cs[s], stk[s], pre[s], meta[s], ms, OUT[s],
                          False, False) - pos
@@ -332,12 +342,9 @@ def _advance(run, P, B, A, hkind, hcoef, htable, ccoef, ctable, R, UFF, NZ, MK, 
     seg_start = np.zeros(1, np.int64)
     for s in range(n):
         ms = m[s]
-        _clear_chunk(ms)
-        if ms[L.M_STATUS] != L.STATUS_OK:
-            I[s, I_ADV] = 0
+        pos, q = _period_begin(ms, I, s, nt)
+        if pos < 0:
             continue
-        pos = I[s, I_POS]
-        q = min(I[s, I_LEN] - pos, nt)
         fx = P[s, L.P_FX] != 0.0
         # two pieces, one call site (``run`` may be inlined: one copy of the kernel's loop): the
         # episode's own ticks, then, if the period is longer, the padding (held reference, no
